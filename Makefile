@@ -1,0 +1,37 @@
+# The two commands of the README: `make demo` (the main job on the default scene) and `make test`.
+# Both create .venv from the pinned requirements by themselves; a second run installs nothing.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test bench clean
+
+DEPS := $(VENV)/.deps-installed
+SOURCES := $(shell find soft_tissue_sim haptic_bridge msgs_util config launch -type f \
+                 -not -name '*.pyc' 2>/dev/null)
+
+$(DEPS): requirements.txt
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --disable-pip-version-check -r requirements.txt
+	touch $(DEPS)
+
+# A regular (not editable) install: pip puts the console scripts in .venv/bin, where setup.cfg's
+# ament layout (lib/haptic_anatomy, for `ros2 run`) would otherwise send an editable install.
+$(STAMP): $(DEPS) setup.py setup.cfg package.xml $(SOURCES)
+	$(BIN)/python -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation \
+	    --force-reinstall .
+	rm -rf build haptic_anatomy.egg-info
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/haptic-anatomy build-model config/scenes/default.yaml
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q test
+
+bench: $(STAMP)
+	$(BIN)/python bench/build.py
+
+clean:
+	rm -rf $(VENV) build install log *.egg-info

@@ -1,0 +1,1 @@
+"""Haptic device bridge: device poses to tool constraints, feedback to device wrenches."""

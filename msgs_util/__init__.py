@@ -1,0 +1,1 @@
+"""numpy <-> ROS 2 messages, MCAP recording and reading."""

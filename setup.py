@@ -1,0 +1,34 @@
+"""ament_python package of the haptic anatomy workstation."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = 'haptic_anatomy'
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    packages=find_packages(include=['soft_tissue_sim*', 'haptic_bridge*', 'msgs_util*']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
+        ('share/' + PACKAGE, ['package.xml']),
+        ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
+        ('share/' + PACKAGE + '/config/scenes', glob('config/scenes/*.yaml')),
+        ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=False,
+    maintainer='Haptic anatomy workstation team',
+    maintainer_email='haptic-anatomy@example.org',
+    description='Soft-tissue simulation with force feedback for anatomy teaching (ROS 2).',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'haptic-anatomy = soft_tissue_sim.cli:main',
+            'simulator = soft_tissue_sim.simulator_node:main',
+            'haptic_bridge = haptic_bridge.bridge_node:main',
+            'virtual_device = haptic_bridge.virtual_device:main',
+            'session_recorder = msgs_util.recorder_node:main',
+        ],
+    },
+)

@@ -1,0 +1,41 @@
+"""`haptic-anatomy`: the workstation's command-line tool.
+
+Each subcommand lives in the module that does its work; that module provides
+``add_arguments(parser)`` and ``run(args) -> int``. Bad input ends with its message on stderr and
+exit status 2, never a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import InputError
+
+#: subcommand -> (module, one-line help)
+SUBCOMMANDS = {
+    'build-model': ('soft_tissue_sim.builder', 'build the mass-spring model of a scene'),
+    'simulate': ('soft_tissue_sim.headless', 'drive the tool along a trajectory, no ROS graph'),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog='haptic-anatomy', description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
+    modules = {}
+    for name, (module_name, summary) in SUBCOMMANDS.items():
+        module = importlib.import_module(module_name)
+        module.add_arguments(sub.add_parser(name, help=summary, description=summary))
+        modules[name] = module
+    args = parser.parse_args(argv)
+    try:
+        return modules[args.command].run(args)
+    except InputError as exc:
+        print(f'haptic-anatomy {args.command}: error: {exc}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())
