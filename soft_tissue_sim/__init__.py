@@ -2,3 +2,5 @@
 
 A plain numpy library (no ROS import); the ROS nodes are thin adapters over it.
 """
+
+__version__ = '0.1.0'

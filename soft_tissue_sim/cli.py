@@ -20,16 +20,19 @@ SUBCOMMANDS = {
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = argparse.ArgumentParser(prog='haptic-anatomy', description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
-    modules = {}
+    chosen = next((a for a in argv if not a.startswith('-')), None)
+    module = None
     for name, (module_name, summary) in SUBCOMMANDS.items():
-        module = importlib.import_module(module_name)
-        module.add_arguments(sub.add_parser(name, help=summary, description=summary))
-        modules[name] = module
+        command = sub.add_parser(name, help=summary, description=summary)
+        if name == chosen:  # only the chosen subcommand's module is imported
+            module = importlib.import_module(module_name)
+            module.add_arguments(command)
     args = parser.parse_args(argv)
     try:
-        return modules[args.command].run(args)
+        return module.run(args)
     except InputError as exc:
         print(f'haptic-anatomy {args.command}: error: {exc}', file=sys.stderr)
         return 2

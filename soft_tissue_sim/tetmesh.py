@@ -90,7 +90,7 @@ def read(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     if suffix == '.msh':
         import gmsh
         with _GMSH_LOCK:
-            gmsh.initialize(['gmsh', '-noenv'], readConfigFiles=False)
+            gmsh.initialize(readConfigFiles=False)
             try:
                 gmsh.option.setNumber('General.Terminal', 0)
                 gmsh.open(str(path))
@@ -133,7 +133,7 @@ def tetrahedralize(vertices: np.ndarray, faces: np.ndarray, edge_length: float,
     """
     import gmsh
     with _GMSH_LOCK:
-        gmsh.initialize(['gmsh', '-noenv'], readConfigFiles=False)
+        gmsh.initialize(readConfigFiles=False)
         try:
             gmsh.option.setNumber('General.Terminal', 0)
             gmsh.option.setNumber('General.NumThreads', 1)

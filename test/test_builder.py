@@ -1,0 +1,141 @@
+"""The model builder on real organ meshes (../shared/data) and on broken input."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+import yaml
+
+from soft_tissue_sim import cli
+from soft_tissue_sim.builder import model_for_scene
+from soft_tissue_sim.surface import SurfaceError, load_surface
+
+MATERIAL = {'E': 5000, 'rho': 1060, 'zeta': 0.1}
+
+
+def scene_file(tmp_path: Path, organs, interfaces=(), name='scene.yaml') -> Path:
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump({'name': 'test', 'organs': list(organs),
+                                    'interfaces': list(interfaces)}))
+    return path
+
+
+def organ(name, mesh, units='mm', resolution=0.008, **extra):
+    return {'name': name, 'source': {'mesh': str(mesh), 'units': units},
+            'material': MATERIAL, 'resolution': resolution, **extra}
+
+
+def build_json(capsys, *args) -> dict:
+    assert cli.main(['build-model', *map(str, args), '--json']) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_sofa_liver_msh_loads_as_its_own_nodes_and_tets(shared_data, tmp_path, capsys):
+    path = scene_file(tmp_path, [organ('liver', shared_data / 'sofa/liver.msh', units='cm')])
+    info = build_json(capsys, path)
+    liver = info['organs'][0]
+    assert (liver['particles'], liver['tets']) == (181, 596)
+    assert liver['surface_triangles'] == 276  # the boundary of SOFA's mesh: 140 vertices, 276 faces
+    assert liver['mass_kg'] == pytest.approx(1060 * liver['volume_m3'])
+
+
+def test_open_lapgym_liver_is_repaired_and_says_so(shared_data):
+    mesh, notes = load_surface(shared_data / 'lapgym/liver_visual.stl', 'mm', 0.001)
+    assert mesh.is_watertight and mesh.volume > 0
+    assert any(n.startswith('dropped') and 'small components' in n for n in notes)
+    assert any(n.startswith('filled 1 hole') for n in notes)
+    assert 0.15 < mesh.extents.max() < 0.25  # metres
+
+
+def test_lapgym_liver_and_gallbladder_get_repulsive_springs(shared_data, tmp_path, capsys):
+    lap = shared_data / 'lapgym'
+    path = scene_file(
+        tmp_path, [organ('liver', lap / 'liver_volumetric.vtk'),
+                   organ('gallbladder', lap / 'gallbladder_volumetric.vtk')],
+        [{'organs': ['gallbladder', 'liver'], 'capture_distance': 0.005, 'stiffness': 300,
+          'attached': True}])
+    info = build_json(capsys, path)
+    assert info['interfaces'][0]['pairs'] > 0
+    assert any('lie inside liver' in n for n in info['notes'])  # the meshes overlap
+    model = model_for_scene(path)
+    pairs = model.interface_pairs
+    assert np.all(model.particle_organ[pairs[:, 0]] == 1)  # gallbladder side first
+    assert np.all(model.particle_organ[pairs[:, 1]] == 0)
+    gaps = np.linalg.norm(model.rest_positions[pairs[:, 1]] - model.rest_positions[pairs[:, 0]],
+                          axis=1)
+    assert gaps.max() <= 0.005
+
+
+def test_surface_mesh_is_tetrahedralised_deterministically(shared_data, tmp_path, capsys):
+    path = scene_file(tmp_path, [organ('liver', shared_data / 'sofa/liver-smooth.obj',
+                                       units='cm', resolution=0.006)])
+    first = build_json(capsys, path, '--no-cache')
+    second = build_json(capsys, path, '--no-cache')
+    assert first['hash'] == second['hash']
+    assert first['organs'][0]['particles'] > 300
+    third = build_json(capsys, path)
+    fourth = build_json(capsys, path)
+    assert not third['from_cache'] and fourth['from_cache']
+    assert fourth['hash'] == first['hash']
+    # the tet mesh fills the surface it was made from
+    source = trimesh.load(shared_data / 'sofa/liver-smooth.obj')
+    assert first['organs'][0]['volume_m3'] == pytest.approx(source.volume * 1e-6, rel=0.05)
+
+
+def sphere_file(tmp_path: Path, name: str, mesh: trimesh.Trimesh) -> Path:
+    path = tmp_path / name
+    mesh.export(path)
+    return path
+
+
+def test_inward_normals_are_flipped(tmp_path):
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=30.0)
+    sphere.invert()
+    mesh, notes = load_surface(sphere_file(tmp_path, 'inward.stl', sphere), 'mm', 0.001)
+    assert mesh.volume > 0
+    assert 'normals pointed inward: flipped' in notes
+
+
+@pytest.mark.parametrize('make, units, message', [
+    (lambda: trimesh.creation.icosphere(radius=30.0), 'm', 'not plausible for an organ'),
+    (lambda: trimesh.Trimesh(*_half_sphere()), 'mm', 'opening of perimeter'),
+])
+def test_unrepairable_surfaces_are_refused(tmp_path, make, units, message):
+    path = sphere_file(tmp_path, 'bad.stl', make())
+    with pytest.raises(SurfaceError, match=message):
+        load_surface(path, units, {'m': 1.0, 'mm': 0.001}[units])
+
+
+def _half_sphere():
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=30.0)
+    keep = sphere.triangles_center[:, 2] > 0
+    return sphere.vertices, sphere.faces[keep]
+
+
+def test_refusal_exits_2_with_the_file_named_and_writes_nothing(tmp_path, capsys):
+    bad = sphere_file(tmp_path, 'huge.stl', trimesh.creation.icosphere(radius=30.0))
+    path = scene_file(tmp_path, [organ('liver', bad, units='m')])
+    out = tmp_path / 'model.npz'
+    assert cli.main(['build-model', str(path), '-o', str(out)]) == 2
+    err = capsys.readouterr().err
+    assert 'huge.stl' in err and 'not plausible' in err and 'Traceback' not in err
+    assert not out.exists() and not list(tmp_path.glob('*.tmp'))
+
+
+def test_anchor_that_fixes_nothing_is_refused(tmp_path, capsys):
+    sphere = sphere_file(tmp_path, 'ball.stl', trimesh.creation.icosphere(radius=30.0))
+    anchor = {'box': {'min': [1, 1, 1], 'max': [2, 2, 2]}}
+    path = scene_file(tmp_path, [organ('ball', sphere, resolution=0.01, anchors=[anchor])])
+    assert cli.main(['build-model', str(path)]) == 2
+    assert 'organs[0].anchors[0] (box) fixes no particle' in capsys.readouterr().err
+
+
+def test_plane_anchor_fixes_the_particles_near_it(tmp_path):
+    sphere = sphere_file(tmp_path, 'ball.stl', trimesh.creation.icosphere(radius=30.0))
+    anchor = {'plane': {'point': [0, 0, -0.03], 'normal': [0, 0, 1]}, 'distance': 0.01}
+    path = scene_file(tmp_path, [organ('ball', sphere, resolution=0.01, anchors=[anchor])])
+    model = model_for_scene(path)
+    z = model.rest_positions[:, 2]
+    np.testing.assert_array_equal(model.fixed, np.abs(z + 0.03) <= 0.01)
+    assert 0 < model.fixed.sum() < model.n_particles
