@@ -62,7 +62,7 @@ def _surface_from_source(source: SourceSpec, resolution: float, name: str,
     """Closed outward surface (m) of a mesh or volume source, decimated toward ``resolution``."""
     if source.mesh is not None:
         mesh, notes = surface.load_surface(source.mesh, source.units, scene_mod.UNITS[source.units])
-        return surface.decimate(mesh, resolution / 2.0), notes
+        return surface.decimate(mesh, resolution / 2.0)[0], notes
     from .volume import label_mask, mask_surface
     volume = volumes.get(source.volume)
     if source.label is not None:

@@ -41,6 +41,7 @@ import yaml
 
 from .errors import InputError
 from .model import InterfaceInfo, Material
+from .phantom import VOXEL_SIZE_RANGE
 
 #: Length units a mesh file may state, in metres.
 UNITS = {'m': 1.0, 'cm': 0.01, 'mm': 0.001}
@@ -309,7 +310,7 @@ def parse(data: Any, path: Path) -> Scene:
                 raise v.error('phantom', f'must be one of {list(PHANTOMS)}, got {phantom!r}')
             volumes[name] = VolumeSpec(name, phantom=phantom,
                                        phantom_seed=int(v.number('seed', 0, 0, 2**31)),
-                                       voxel_size=v.number('voxel_size', 0.0015, 0.0002, 0.01))
+                                       voxel_size=v.number('voxel_size', 0.0015, *VOXEL_SIZE_RANGE))
         else:
             volumes[name] = VolumeSpec(name, path=_path(v, 'path', base))
         v.done()

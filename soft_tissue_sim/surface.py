@@ -27,6 +27,10 @@ JUNK_FRACTION = 0.01
 #: diagonal; larger openings are refused (the organ is not closed).
 HOLE_FRACTION = 0.1
 
+#: Quadric decimation leaves triangles less regular than equilateral: this many times the
+#: equilateral face count gives the requested mean edge (measured on organ masks: 1.4).
+FACE_FACTOR = 1.4
+
 
 class SurfaceError(InputError):
     """A surface mesh that cannot be turned into a closed organ surface."""
@@ -159,17 +163,37 @@ def load_surface(path: str | os.PathLike, units: str, scale: float
     return repair(mesh, str(path))
 
 
-def decimate(mesh: trimesh.Trimesh, edge_length: float) -> trimesh.Trimesh:
-    """Reduce a closed surface to a mean edge of about ``edge_length`` (m), keeping it closed.
+def closed(mesh: trimesh.Trimesh) -> bool:
+    """Watertight, consistently wound outward, one piece."""
+    return (mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
+            and mesh.body_count == 1)
 
-    Quadric decimation (fast_simplification); if the result is not watertight, the input is
-    returned unchanged (gmsh re-meshes it to the target size anyway, only slower).
+
+def decimate(mesh: trimesh.Trimesh, edge: float) -> tuple[trimesh.Trimesh, bool]:
+    """Quadric decimation (fast_simplification) to a mean edge of about ``edge`` (m).
+
+    A closed surface of area A with equilateral faces of edge e has A / (sqrt(3)/4 e^2) faces.
+    A gentle setting (``agg=1.5``) is as fast here as the default (7) and still reaches the
+    face count, with far fewer slivers and no folded faces on the phantom's organs (the default
+    folds a few dozen faces of the liver by over 90 degrees). A result that is not closed (see
+    :func:`closed`; decimation now and then pinches an edge into four faces) is retried
+    gentler, then with more faces.
+    returns : the mesh (the input itself if it is already coarse enough or no attempt stayed
+        closed), and False if decimation was needed but no attempt stayed closed
     """
-    area_per_face = np.sqrt(3.0) / 4.0 * edge_length ** 2
-    target = max(200, int(mesh.area / area_per_face))
-    if len(mesh.faces) <= target:
-        return mesh
-    reduced = mesh.simplify_quadric_decimation(face_count=target)
-    if not reduced.is_watertight or reduced.volume <= 0:
-        return mesh
-    return reduced
+    import fast_simplification
+
+    target = int(FACE_FACTOR * mesh.area / (np.sqrt(3.0) / 4.0 * edge ** 2))
+    if target >= len(mesh.faces):
+        return mesh, True
+    for count, aggressiveness in ((target, 1.5), (target, 1.0), (2 * target, 1.0),
+                                  (4 * target, 1.0)):
+        if count >= len(mesh.faces):
+            break
+        points, faces = fast_simplification.simplify(
+            np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64),
+            target_count=count, agg=aggressiveness)
+        result = trimesh.Trimesh(points, faces, process=True)
+        if closed(result):
+            return result, True
+    return mesh, False

@@ -20,6 +20,7 @@ import trimesh
 from scipy import ndimage
 
 from .errors import InputError
+from .surface import closed, decimate
 
 #: File name endings :func:`load_volume` reads.
 VOLUME_SUFFIXES = ('.nii', '.nii.gz', '.nrrd', '.nhdr')
@@ -37,6 +38,8 @@ _NRRD_SPACES = {'right-anterior-superior': (1, 1, 1), 'ras': (1, 1, 1),
                 'left-posterior-superior': (-1, -1, 1), 'lps': (-1, -1, 1),
                 'scanner-xyz': (1, 1, 1), '3d-right-handed': (1, 1, 1)}
 
+#: Taubin smoothing passes (half shrink, half inflate): enough to remove the voxel staircase.
+_TAUBIN_ITERATIONS = 20
 
 class VolumeError(InputError):
     """A volume, label or mask that cannot be used; the message names the file or source."""
@@ -102,7 +105,7 @@ def _suffix(path: Path) -> str:
 def _read_nifti(path: Path) -> tuple[np.ndarray, np.ndarray]:
     import nibabel as nib
     try:
-        image = nib.load(str(path))
+        image = nib.load(str(path), mmap=False)
         data = np.asanyarray(image.dataobj)
         affine = np.array(image.affine, dtype=np.float64)
         unit = image.header.get_xyzt_units()[0]
@@ -161,9 +164,10 @@ def load_volume(path: str | os.PathLike) -> Volume:
     """Read a NIfTI (.nii, .nii.gz) or NRRD (.nrrd, .nhdr) volume into world RAS metres.
 
     NIfTI: nibabel's affine (the sform when its code is set, else the qform), scaled by the
-    header's spatial unit (mm when unstated). NRRD: ``space directions`` and ``space origin``,
-    LPS and LAS spaces turned into RAS, ``space units`` honoured (mm when unstated). A 4-D volume
-    with a single frame is squeezed to 3-D.
+    header's spatial unit (mm when unstated). NRRD: ``space directions`` and ``space origin``
+    (or ``spacings``), LPS and LAS spaces turned into RAS (no ``space`` field: taken as RAS),
+    ``space units`` honoured (mm when unstated). A 4-D volume with a single frame (or one
+    non-spatial NRRD axis of length one) is squeezed to 3-D.
 
     Raises :class:`VolumeError` naming the file for an unknown extension, an unreadable or
     corrupt file, data that is not 3-D, or a singular or non-finite affine.
@@ -176,6 +180,10 @@ def load_volume(path: str | os.PathLike) -> Volume:
     if not path.is_file():
         raise VolumeError(f'{path}: no such file')
     data, affine = _read_nifti(path) if suffix in ('.nii', '.nii.gz') else _read_nrrd(path)
+    if not (np.issubdtype(data.dtype, np.integer) or np.issubdtype(data.dtype, np.floating)
+            or data.dtype == bool):
+        raise VolumeError(f'{path}: voxel type {data.dtype} is not a number (RGB or complex '
+                          'volumes are not supported)')
     if data.ndim == 4 and data.shape[3] == 1:
         data = data[..., 0]
     if data.ndim != 3:
@@ -270,58 +278,20 @@ def mask_surface(volume: Volume, mask: np.ndarray, target_edge: float,
     padded = np.pad(filled, 1).astype(np.float32)
     verts, faces, _, _ = marching_cubes(padded, level=0.5, allow_degenerate=False)
     mesh = trimesh.Trimesh(volume.index_to_world(verts + offset), faces, process=True)
-    pieces = mesh.split(only_watertight=False)
-    if len(pieces) > 1:
-        # Marching cubes joins voxels touching along an edge or corner only, or splits them;
-        # keep the biggest closed piece.
-        mesh = max(pieces, key=lambda m: abs(m.volume))
-        notes.append(f'dropped {len(pieces) - 1} small surface piece(s) left by marching cubes')
     if mesh.volume < 0:
         mesh.invert()  # a negative-determinant affine mirrors the winding
-    if not _closed(mesh):
+    if not closed(mesh):
         raise VolumeError(f'{name}: marching cubes did not give a closed surface of the mask')
     marching_faces = len(mesh.faces)
     trimesh.smoothing.filter_taubin(mesh, lamb=0.5, nu=0.52, iterations=_TAUBIN_ITERATIONS)
-    mesh, reduced = _decimate(mesh, target_edge / 2.0)
-    if not reduced:
+    mesh, decimated_closed = decimate(mesh, target_edge / 2.0)
+    if not decimated_closed:
         notes.append('decimation would have opened the surface: kept the smoothed marching-cubes '
                      'surface undecimated')
+    decimated = (f'decimated to {len(mesh.faces)} faces' if len(mesh.faces) < marching_faces
+                 else 'not decimated (already coarse enough)')
     notes.append(f'surface from {voxels} voxels ({volume_m3 * 1e6:.1f} mL): marching cubes '
-                 f'{marching_faces} faces, Taubin-smoothed, decimated to {len(mesh.faces)} '
-                 f'faces (mean edge {mesh.edges_unique_length.mean() * 1e3:.2f} mm), enclosed '
-                 f'volume {mesh.volume * 1e6:.1f} mL')
+                 f'{marching_faces} faces, Taubin-smoothed, {decimated} (mean edge '
+                 f'{mesh.edges_unique_length.mean() * 1e3:.2f} mm), enclosed volume '
+                 f'{mesh.volume * 1e6:.1f} mL')
     return mesh, notes
-
-
-#: Taubin smoothing passes (half shrink, half inflate): enough to remove the voxel staircase.
-_TAUBIN_ITERATIONS = 20
-
-
-def _closed(mesh: trimesh.Trimesh) -> bool:
-    """Watertight, consistently wound outward, one piece."""
-    return (mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
-            and mesh.body_count == 1)
-
-
-def _decimate(mesh: trimesh.Trimesh, edge: float) -> tuple[trimesh.Trimesh, bool]:
-    """Quadric decimation (fast_simplification) to a mean edge of about ``edge`` (m).
-
-    A closed surface of area A with equilateral faces of edge e has A / (sqrt(3)/4 e^2) faces.
-    If a result is not closed (see :func:`_closed`), gentler reductions are tried.
-    returns : the mesh (the input itself if no reduction kept it closed), whether it was reduced
-    """
-    import fast_simplification
-
-    target = int(mesh.area / (np.sqrt(3.0) / 4.0 * edge ** 2))
-    if target >= len(mesh.faces):
-        return mesh, True
-    for count in (target, 2 * target, 4 * target):
-        if count >= len(mesh.faces):
-            break
-        points, faces = fast_simplification.simplify(
-            np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64),
-            target_count=count)
-        result = trimesh.Trimesh(points, faces, process=True)
-        if _closed(result):
-            return result, True
-    return mesh, False

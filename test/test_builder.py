@@ -139,3 +139,24 @@ def test_plane_anchor_fixes_the_particles_near_it(tmp_path):
     z = model.rest_positions[:, 2]
     np.testing.assert_array_equal(model.fixed, np.abs(z + 0.03) <= 0.01)
     assert 0 < model.fixed.sum() < model.n_particles
+
+
+def test_default_scene_builds_from_the_phantom_and_comes_back_from_cache(capsys):
+    default = Path(__file__).resolve().parents[1] / 'config' / 'scenes' / 'default.yaml'
+    info = build_json(capsys, default)
+    keys = {'name', 'particles', 'tets', 'springs', 'surface_triangles', 'volume_m3', 'mass_kg',
+            'fixed'}
+    assert all(keys <= set(o) for o in info['organs'])
+    organs = {o['name']: o for o in info['organs']}
+    assert set(organs) == {'liver', 'gallbladder', 'kidney'}
+    assert info['particles'] >= 4000
+    assert 1.2e-3 < organs['liver']['volume_m3'] < 1.9e-3
+    assert organs['liver']['fixed'] > 0 and organs['kidney']['fixed'] > 0
+    assert info['interfaces'][0]['organs'] == ['gallbladder', 'liver']
+    assert info['interfaces'][0]['pairs'] > 50
+    assert info['hard_tissue'] == ['skeleton']
+    model = model_for_scene(default)
+    liver = model.rest_positions[model.organ_slice('particle', model.organ_index('liver'))]
+    assert 0.15 <= np.ptp(liver[:, 0]) <= 0.20  # a liver 15-20 cm wide, in metres
+    again = build_json(capsys, default)
+    assert again['from_cache'] and again['hash'] == info['hash']

@@ -1,0 +1,25 @@
+# session_recorder parameters: `session_recorder --ros-args --params-file config/recorder.yaml`.
+# Every parameter is described, with its range, by `ros2 param describe /session_recorder NAME`.
+# The file is an MCAP file in rosbag2's layout: `ros2 bag info FILE`, `ros2 bag play FILE`,
+# Foxglove and `haptic-anatomy replay FILE` read it; `haptic-anatomy recover FILE` completes one
+# whose recorder was killed.
+session_recorder:
+  ros__parameters:
+    # Relative names resolve in the recorder's namespace; a topic is subscribed when it has a
+    # publisher (its type comes from the graph), also if that publisher appears later.
+    topics: [measured_cp, servo_cf, tool_pose, feedback_wrench, joy, /diagnostics, particles]
+    rate_limits: ['particles=10.0']     # 'topic=Hz': keep at most this rate, drop the rest
+    output: ''                          # file to write; empty: <output_dir>/session_<id>.mcap
+    output_dir: .
+    session_id: ''                      # empty: UTC date-time + random suffix
+    scene_path: ''                      # scene YAML, attached to the file (the simulator's)
+    model_hash: ''                      # model content hash (the simulator's)
+    chunk_period: 1.0                   # s: a chunk is written and fsynced this long after its
+                                        # first message: the most a crash can lose
+    chunk_max_bytes: 4194304            # a chunk is also written once this large
+    compression: zstd                   # zstd, lz4 or none
+    compression_level: 1
+    fsync: true
+    history_depth: 500                  # reader history per topic between two polls
+    poll_period: 0.01                   # s
+    discovery_period: 0.5               # s

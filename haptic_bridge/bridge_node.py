@@ -1,0 +1,353 @@
+"""The ``haptic_bridge`` node: device pose -> tool pose in the scene, feedback -> device wrench.
+
+Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`):
+
+- in  ``measured_cp`` (geometry_msgs/PoseStamped, device frame, m; best effort, depth 1): the
+  stylus pose (CRTK name). Every message is answered by one ``servo_cf`` message.
+- out ``tool_pose`` (geometry_msgs/PoseStamped, frame ``scene_frame``; best effort, depth 1): the
+  mapped tool pose, the simulator's displacement constraint. Not published for a refused pose.
+- in  ``feedback_wrench`` (geometry_msgs/WrenchStamped, scene frame, N and N m; best effort): the
+  simulator's feedback force on the hand.
+- out ``servo_cf`` (geometry_msgs/WrenchStamped, frame ``device_frame``; best effort, depth 1): the
+  filtered device wrench (CRTK name), stamped with the stamp of the device pose it answers.
+- out ``servo_cf_wrench`` (geometry_msgs/Wrench) if ``wrench_adapter``, for drivers that take an
+  unstamped wrench (Touch X); out ``servo_cf_array`` (std_msgs/Float64MultiArray, [fx fy fz] or
+  [fx fy fz tx ty tz]) if ``array_adapter`` is 3 or 6 (Force Dimension through ros2_control).
+- in  ``joy`` (sensor_msgs/Joy; best effort) if ``clutch_button`` >= 0: the clutch.
+- out ``workspace`` (visualization_msgs/Marker, scene frame; reliable, transient local): the
+  workspace box, once.
+- out ``/diagnostics`` (diagnostic_msgs/DiagnosticArray) at ``diagnostics_rate`` if > 0.
+
+Services: ``~/emergency_stop`` (std_srvs/Trigger: zero wrench at once, latched) and ``~/reset``
+(std_srvs/Trigger: release it; the force comes back at the rate limit).
+
+Bad input never crashes the node and never reaches the device: a device pose with NaN/Inf, a bad
+quaternion, a frame other than ``device_frame`` or a stamp earlier than the previous pose's is
+refused (no tool pose; the reply is the filter's current output, which ramps to zero if valid poses
+stop; once poses have been stale for ``pose_timeout``, a stamp that went back is taken as a new
+timeline, e.g. a restarted driver); an empty frame id is taken as ``device_frame``;
+out-of-workspace poses are clamped and pose jumps slowed (:mod:`.mapping`); feedback with NaN/Inf
+or another frame is refused and the watchdog ramps the force to zero when it stays away
+(:mod:`.safety`). Each case logs a throttled warning.
+If device poses stop, a watchdog timer keeps publishing the ramp to zero. On shutdown (SIGINT,
+SIGTERM) a zero wrench is published before the node ends.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped, Wrench, WrenchStamped
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Joy
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import Marker
+
+from msgs_util.convert import (pose_from_msg, pose_stamped, wrench_array, wrench_stamped,
+                               wrench_stamped_from_msg)
+from msgs_util.nodes import (EVENT_QOS, LATCHED_QOS, STREAM_QOS, declare, declare_vector,
+                             run_node)
+
+from .mapping import DeviceMapping, normalized_quaternion, quaternion_from_rpy
+from .safety import SafetyFilter, SafetyLimits
+
+#: s between two warnings of the same kind
+WARN_PERIOD_S = 1.0
+#: How often the zero wrench is sent on shutdown, and how far apart (s): best effort may drop one.
+SHUTDOWN_REPEATS, SHUTDOWN_GAP_S = 3, 0.01
+#: Buttons: best effort so that any publisher matches (joy_node publishes reliable), depth 10.
+BUTTON_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+class HapticBridge(Node):
+    """Device pose -> tool pose, feedback -> safe device wrench (module docstring)."""
+
+    mapping: DeviceMapping
+    safety: SafetyFilter
+    device_frame: str
+    scene_frame: str
+    clutch_button: int
+    clutch: bool
+    poses: int                      # device poses received
+    refused_poses: int              # device poses refused (NaN, frame, time, quaternion)
+    clamped_poses: int              # tool poses clamped into the workspace
+    jumps: int                      # tool poses slowed by the jump limit
+    refused_feedback: int           # feedback wrenches refused (frame, NaN)
+
+    def __init__(self, **node_options) -> None:
+        """node_options : passed to rclpy's Node (e.g. context, parameter_overrides)."""
+        super().__init__('haptic_bridge', **node_options)
+        self.device_frame = declare(self, 'device_frame', 'device',
+                                    'frame id of the device poses and wrenches')
+        self.scene_frame = declare(self, 'scene_frame', 'scene',
+                                   'frame id of the scene (tool pose, feedback)')
+        rpy = declare_vector(self, 'rotation_rpy', (0.0, 0.0, 0.0),
+                             'device -> scene rotation, fixed-axis roll pitch yaw', unit='rad')
+        self.mapping = DeviceMapping(
+            scale=declare(self, 'scale', 1.0, 'scene metres per device metre',
+                          low=1e-3, high=1e3),
+            rotation=quaternion_from_rpy(*rpy),
+            offset=declare_vector(self, 'offset', (0.0, 0.0, 0.0),
+                                  'scene position of the device origin', unit='m'),
+            workspace_min=declare_vector(self, 'workspace_min', (-0.5, -0.5, -0.5),
+                                         'workspace box, lower corner, scene frame', unit='m'),
+            workspace_max=declare_vector(self, 'workspace_max', (0.5, 0.5, 0.5),
+                                         'workspace box, upper corner, scene frame', unit='m'),
+            force_scale=declare(self, 'force_scale', 1.0,
+                                'device force per scene force (not tied to scale)',
+                                low=1e-3, high=1e3),
+            max_step=declare(self, 'max_step', 0.01,
+                             'largest tool move per device sample (pose jump limit), scene frame',
+                             low=1e-6, high=10.0, unit='m'))
+        self.safety = SafetyFilter(SafetyLimits(
+            peak_force=declare(self, 'peak_force', 3.3, 'device peak force limit',
+                               low=0.01, high=100.0, unit='N'),
+            continuous_force=declare(self, 'continuous_force', 0.88,
+                                     'device continuous force limit (0: none)',
+                                     low=0.0, high=100.0, unit='N'),
+            continuous_window=declare(self, 'continuous_window', 30.0,
+                                      'time constant of the RMS force held to continuous_force',
+                                      low=0.1, high=3600.0, unit='s'),
+            max_force_rate=declare(self, 'max_force_rate', 200.0, 'force rate limit',
+                                   low=0.1, high=1e5, unit='N/s'),
+            peak_torque=declare(self, 'peak_torque', 0.0,
+                                'device torque limit (0: no torque, 3-DoF devices)',
+                                low=0.0, high=10.0, unit='N m'),
+            max_torque_rate=declare(self, 'max_torque_rate', 1.0, 'torque rate limit',
+                                    low=1e-3, high=1e4, unit='N m/s'),
+            feedback_timeout=declare(self, 'feedback_timeout', 0.05,
+                                     'simulator feedback older than this is stale',
+                                     low=1e-3, high=1.0, unit='s'),
+            pose_timeout=declare(self, 'pose_timeout', 0.05,
+                                 'device poses older than this are stale',
+                                 low=1e-3, high=1.0, unit='s'),
+            stale_ramp_time=declare(self, 'stale_ramp_time', 0.02,
+                                    'time to ramp from peak force to zero when stale',
+                                    low=1e-3, high=1.0, unit='s')))
+        self.clutch_button = declare(self, 'clutch_button', -1,
+                                     'Joy button index of the clutch (-1: no clutch)',
+                                     low=-1, high=127)
+        wrench_adapter = declare(self, 'wrench_adapter', False,
+                                 'also publish geometry_msgs/Wrench on servo_cf_wrench')
+        self._array_components = declare(
+            self, 'array_adapter', 0,
+            'also publish std_msgs/Float64MultiArray on servo_cf_array: 0 no, 3 force, '
+            '6 force and torque', low=0, high=6, step=3)
+        watchdog_rate = declare(self, 'watchdog_rate', 200.0,
+                                'rate of the ramp to zero sent when device poses stop',
+                                low=1.0, high=2000.0, unit='Hz')
+        diagnostics_rate = declare(self, 'diagnostics_rate', 1.0,
+                                   'rate of /diagnostics (0: none)', low=0.0, high=100.0,
+                                   unit='Hz')
+
+        self.clutch = False
+        self.poses = self.refused_poses = self.clamped_poses = self.jumps = 0
+        self.refused_feedback = 0
+        self._last_stamp: int | None = None      # ns, stamp of the last accepted device pose
+        self._ramping = False                    # watchdog is sending the ramp to zero
+
+        self._tool_pub = self.create_publisher(PoseStamped, 'tool_pose', STREAM_QOS)
+        self._servo_pub = self.create_publisher(WrenchStamped, 'servo_cf', STREAM_QOS)
+        self._wrench_pub = (self.create_publisher(Wrench, 'servo_cf_wrench', STREAM_QOS)
+                            if wrench_adapter else None)
+        self._array_pub = (self.create_publisher(Float64MultiArray, 'servo_cf_array', STREAM_QOS)
+                           if self._array_components else None)
+        self.create_subscription(PoseStamped, 'measured_cp', self._on_pose, STREAM_QOS)
+        self.create_subscription(WrenchStamped, 'feedback_wrench', self._on_feedback, STREAM_QOS)
+        if self.clutch_button >= 0:
+            self.create_subscription(Joy, 'joy', self._on_joy, BUTTON_QOS)
+        self.create_service(Trigger, '~/emergency_stop', self._on_emergency_stop)
+        self.create_service(Trigger, '~/reset', self._on_reset)
+        self.create_timer(1.0 / watchdog_rate, self._on_watchdog)
+        if diagnostics_rate > 0:
+            self._diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics',
+                                                          EVENT_QOS)
+            self.create_timer(1.0 / diagnostics_rate, self._on_diagnostics)
+        self._publish_workspace()
+        self.get_logger().info(
+            f'{self.device_frame} -> {self.scene_frame}: scale {self.mapping.scale}, force '
+            f'limit {self.safety.limits.peak_force} N peak, '
+            f'{self.safety.limits.continuous_force} N continuous')
+
+    # --- device poses ----------------------------------------------------------------------------
+
+    def _on_pose(self, msg: PoseStamped) -> None:
+        now = time.monotonic()
+        self.poses += 1
+        position, quaternion, stamp, frame = pose_from_msg(msg)
+        quaternion = self._accept_pose(position, quaternion, stamp, frame, now)
+        if quaternion is not None:
+            tool = self.mapping.update(position, quaternion, self.clutch)
+            if tool.clamped:
+                self.clamped_poses += 1
+                self.get_logger().warning('device pose outside the workspace: tool clamped to '
+                                          'the workspace box', throttle_duration_sec=WARN_PERIOD_S)
+            if tool.jumped:
+                self.jumps += 1
+                self.get_logger().warning(f'device pose jumped more than '
+                                          f'{self.mapping.max_step} m: tool slowed down',
+                                          throttle_duration_sec=WARN_PERIOD_S)
+            self._tool_pub.publish(pose_stamped(tool.position, tool.quaternion,
+                                                stamp or time.time_ns(), self.scene_frame))
+        self._ramping = False
+        force, torque = self.safety.output(now, engaged=not self.clutch)
+        self._publish_wrench(force, torque, stamp)
+
+    def _accept_pose(self, position: np.ndarray, quaternion: np.ndarray, stamp: int,
+                     frame: str, now: float) -> np.ndarray | None:
+        """Checks of one device pose: its unit quaternion, or None if refused (counted, warned)."""
+        log = self.get_logger()
+        unit = normalized_quaternion(quaternion)
+        if frame not in (self.device_frame, ''):
+            log.warning(f'device pose in frame {frame!r}, expected {self.device_frame!r}: '
+                        f'refused', throttle_duration_sec=WARN_PERIOD_S)
+        elif not np.isfinite(position).all() or unit is None:
+            log.warning('device pose with NaN/Inf or a non-unit quaternion: refused',
+                        throttle_duration_sec=WARN_PERIOD_S)
+        elif (stamp and self._last_stamp and stamp < self._last_stamp
+              and self.safety.pose_age(now) <= self.safety.limits.pose_timeout):
+            log.warning(f'device pose stamp went back {(self._last_stamp - stamp) / 1e6:.3f} ms: '
+                        f'refused', throttle_duration_sec=WARN_PERIOD_S)
+        else:
+            if not frame:
+                log.warning(f'device pose with an empty frame id: taken as '
+                            f'{self.device_frame!r}', throttle_duration_sec=WARN_PERIOD_S)
+            self._last_stamp = stamp or self._last_stamp
+            self.safety.note_pose(now)
+            return unit
+        self.refused_poses += 1
+        return None
+
+    # --- feedback, clutch, services --------------------------------------------------------------
+
+    def _on_feedback(self, msg: WrenchStamped) -> None:
+        force, torque, _, frame = wrench_stamped_from_msg(msg)
+        if frame not in (self.scene_frame, ''):
+            self.refused_feedback += 1
+            self.get_logger().warning(f'feedback wrench in frame {frame!r}, expected '
+                                      f'{self.scene_frame!r}: refused',
+                                      throttle_duration_sec=WARN_PERIOD_S)
+            return
+        force, torque = self.mapping.force_to_device(force, torque)
+        if not self.safety.set_feedback(force, torque, time.monotonic()):
+            self.refused_feedback += 1
+            self.get_logger().warning('feedback wrench with NaN/Inf: refused',
+                                      throttle_duration_sec=WARN_PERIOD_S)
+
+    def _on_joy(self, msg: Joy) -> None:
+        if self.clutch_button < len(msg.buttons):
+            self.clutch = bool(msg.buttons[self.clutch_button])
+        else:
+            self.get_logger().warning(f'Joy message has {len(msg.buttons)} buttons, the clutch '
+                                      f'is button {self.clutch_button}',
+                                      throttle_duration_sec=WARN_PERIOD_S)
+
+    def _on_emergency_stop(self, request: Trigger.Request,
+                           response: Trigger.Response) -> Trigger.Response:
+        self.safety.emergency_stop()
+        self.publish_zero()
+        self.get_logger().error('emergency stop: device wrench held at zero until ~/reset')
+        response.success, response.message = True, 'emergency stop: wrench zero until reset'
+        return response
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        was_stopped = self.safety.stopped
+        self.safety.reset()
+        self.get_logger().info('reset: device wrench released')
+        response.success = True
+        response.message = 'emergency stop released' if was_stopped else 'was not stopped'
+        return response
+
+    # --- output ----------------------------------------------------------------------------------
+
+    def _publish_wrench(self, force: np.ndarray, torque: np.ndarray, stamp: int) -> None:
+        """servo_cf (and the adapters): force (3,) N, torque (3,) N m, device frame; stamp ns."""
+        msg = wrench_stamped(force, torque, stamp, self.device_frame)
+        self._servo_pub.publish(msg)
+        if self._wrench_pub is not None:
+            self._wrench_pub.publish(msg.wrench)
+        if self._array_pub is not None:
+            self._array_pub.publish(
+                wrench_array(force, torque if self._array_components == 6 else None))
+
+    def _on_watchdog(self) -> None:
+        """Device poses stopped: keep sending the filter's ramp to zero until it is zero."""
+        now = time.monotonic()
+        if self.safety.pose_age(now) <= self.safety.limits.pose_timeout:
+            return
+        if not self._ramping and not (self.safety.force.any() or self.safety.torque.any()):
+            return
+        if not self._ramping:
+            self.get_logger().warning('device poses stopped: ramping the wrench to zero',
+                                      throttle_duration_sec=WARN_PERIOD_S)
+        force, torque = self.safety.output(now)
+        self._ramping = bool(force.any() or torque.any())
+        self._publish_wrench(force, torque, time.time_ns())
+
+    def publish_zero(self) -> None:
+        """Publish a zero wrench on every output now."""
+        self._publish_wrench(np.zeros(3), np.zeros(3), time.time_ns())
+
+    def before_shutdown(self) -> None:
+        """Called by :func:`msgs_util.nodes.run_node` while the context is still valid."""
+        self.safety.emergency_stop()
+        for _ in range(SHUTDOWN_REPEATS):
+            self.publish_zero()
+            time.sleep(SHUTDOWN_GAP_S)
+
+    def _publish_workspace(self) -> None:
+        low, high = self.mapping.workspace_min, self.mapping.workspace_max
+        if not (np.isfinite(low).all() and np.isfinite(high).all()):
+            return
+        marker = Marker(ns='workspace', id=0, type=Marker.CUBE, action=Marker.ADD)
+        marker.header.frame_id = self.scene_frame
+        marker.pose.position.x, marker.pose.position.y, marker.pose.position.z = \
+            ((low + high) / 2).tolist()
+        marker.pose.orientation.w = 1.0
+        marker.scale.x, marker.scale.y, marker.scale.z = np.maximum(high - low, 1e-6).tolist()
+        marker.color.r = marker.color.g = marker.color.b = 0.8
+        marker.color.a = 0.15
+        self._workspace_pub = self.create_publisher(Marker, 'workspace', LATCHED_QOS)
+        self._workspace_pub.publish(marker)
+
+    def _on_diagnostics(self) -> None:
+        now = time.monotonic()
+        safety = self.safety
+        status = DiagnosticStatus(name=f'{self.get_name()}: device safety',
+                                  hardware_id=self.device_frame)
+        if safety.stopped:
+            status.level, status.message = DiagnosticStatus.ERROR, 'emergency stop'
+        elif safety.stale(now):
+            status.level, status.message = DiagnosticStatus.WARN, 'feedback or device poses stale'
+        else:
+            status.level, status.message = DiagnosticStatus.OK, 'rendering'
+        values = {
+            'device_poses': self.poses, 'refused_poses': self.refused_poses,
+            'clamped_poses': self.clamped_poses, 'pose_jumps': self.jumps,
+            'refused_feedback': self.refused_feedback + safety.rejected,
+            'feedback_age_s': _age(safety.feedback_age(now)),
+            'pose_age_s': _age(safety.pose_age(now)),
+            'force_N': f'{math.sqrt(float(safety.force @ safety.force)):.4f}',
+            'rms_force_N': f'{math.sqrt(safety.mean_square_force):.4f}',
+            'clutch': self.clutch, 'emergency_stop': safety.stopped,
+        }
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._diagnostics_pub.publish(array)
+
+
+def _age(seconds: float) -> str:
+    return 'never' if math.isinf(seconds) else f'{seconds:.4f}'
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node(HapticBridge, argv, description=__doc__.splitlines()[0])
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

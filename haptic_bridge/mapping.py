@@ -1,0 +1,202 @@
+"""Device frame -> scene frame: the tool pose from the stylus pose, and the feedback force back.
+
+Pure numpy, no ROS. Two frames are named here: the *device* frame of the stylus poses a driver
+publishes (``measured_cp``, metres) and the *scene* frame of the organs (metres).
+
+Position:    p_scene = scale * R p_device + offset, then clamped into the workspace box
+Orientation: q_scene = q_anchor * q_R * q_device (q_anchor: identity until a clutch re-anchors it)
+Force:       f_device = force_scale * R^T f_scene, and torque likewise (rotation only)
+
+R (quaternion q_R) rotates device-frame vectors into the scene frame; ``scale`` is scene metres per
+device metre (a 0.16 m Touch workspace driving a 0.32 m abdomen: scale 2). The force is NOT
+divided by the position scale: it is rendered as the simulation computed it, times
+``force_scale`` (default 1). A scaled workspace with force_scale 1 therefore makes tissue feel
+``scale`` times stiffer per device metre; set force_scale = 1 / scale to keep the apparent
+stiffness instead. The device-safety filter (:mod:`.safety`) clamps the result either way.
+
+Clutch: while the clutch is held, the tool stays where it is (position and orientation) while the
+stylus moves freely; on release, the offset and the orientation anchor are re-computed so that the
+current stylus pose maps onto the held tool pose: the tool does not jump.
+
+Pose jumps: a tool position that moves more than ``max_step`` (m, scene frame) from the previous
+tool position in one device sample is approached at ``max_step`` per sample instead (the jump is
+reported), so a glitching driver cannot throw the tool through an organ in one step.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from soft_tissue_sim.errors import InputError
+
+
+class MappingError(InputError):
+    """A device mapping that cannot be used (zero scale, empty workspace, bad rotation)."""
+
+
+# --- quaternions (x, y, z, w) --------------------------------------------------------------------
+
+def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b of quaternions (4,) x y z w: rotation b first, then a."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array((aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz))
+
+
+def quaternion_conjugate(q: np.ndarray) -> np.ndarray:
+    """Inverse rotation of a unit quaternion (4,) x y z w."""
+    return np.array((-q[0], -q[1], -q[2], q[3]))
+
+
+def quaternion_matrix(q: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation matrix of a unit quaternion (4,) x y z w."""
+    x, y, z, w = q
+    return np.array(((1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
+                     (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
+                     (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y))))
+
+
+def quaternion_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """Unit quaternion (4,) x y z w of fixed-axis roll (x), then pitch (y), then yaw (z); rad."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return np.array((sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+                     cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy))
+
+
+def normalized_quaternion(q: np.ndarray) -> np.ndarray | None:
+    """q / |q|, or None if q is not finite or too far from unit length (|q| outside 0.5..2)."""
+    norm = float(np.sqrt(q @ q))
+    if not math.isfinite(norm) or not 0.5 < norm < 2.0:
+        return None
+    return q / norm
+
+
+@dataclass
+class MappedPose:
+    """One tool pose in the scene frame and what the mapping did to get it.
+
+    position : (3,) m, scene frame; quaternion : (4,) x y z w, scene frame
+    clamped : the mapped position lay outside the workspace box and was clamped onto it
+    jumped : the position moved more than max_step since the last sample and was slowed down
+    held : the clutch was held: this is the held pose, not the stylus's
+    """
+
+    position: np.ndarray
+    quaternion: np.ndarray
+    clamped: bool = False
+    jumped: bool = False
+    held: bool = False
+
+
+class DeviceMapping:
+    """The device -> scene map with workspace clamp, jump limit and clutch (module docstring)."""
+
+    def __init__(self, scale: float = 1.0, rotation: np.ndarray = (0.0, 0.0, 0.0, 1.0),
+                 offset: np.ndarray = (0.0, 0.0, 0.0),
+                 workspace_min: np.ndarray = (-math.inf,) * 3,
+                 workspace_max: np.ndarray = (math.inf,) * 3,
+                 force_scale: float = 1.0, max_step: float = math.inf) -> None:
+        """
+        scale : scene metres per device metre, > 0
+        rotation : (4,) x y z w, device -> scene (normalised here)
+        offset : (3,) m, scene frame: where the device origin lands
+        workspace_min, workspace_max : (3,) m, scene frame, the box the tool is clamped into
+        force_scale : > 0, device force per scene force (module docstring)
+        max_step : m, scene frame, largest tool move per device sample (inf: no limit)
+        """
+        rotation = normalized_quaternion(np.asarray(rotation, dtype=float))
+        self.workspace_min = np.asarray(workspace_min, dtype=float).reshape(3)
+        self.workspace_max = np.asarray(workspace_max, dtype=float).reshape(3)
+        if not (math.isfinite(scale) and scale > 0):
+            raise MappingError(f'scale must be a positive number, got {scale}')
+        if not (math.isfinite(force_scale) and force_scale > 0):
+            raise MappingError(f'force_scale must be a positive number, got {force_scale}')
+        if rotation is None:
+            raise MappingError('rotation must be a finite quaternion of about unit length')
+        if np.isnan(self.workspace_min).any() or np.isnan(self.workspace_max).any() or \
+                np.any(self.workspace_min > self.workspace_max):
+            raise MappingError(f'workspace_min {self.workspace_min.tolist()} must not exceed '
+                               f'workspace_max {self.workspace_max.tolist()}')
+        if not max_step > 0:
+            raise MappingError(f'max_step must be positive, got {max_step}')
+        self.scale = float(scale)
+        self.force_scale = float(force_scale)
+        self.max_step = float(max_step)
+        self.rotation = rotation
+        self.matrix = quaternion_matrix(rotation)             # device -> scene
+        self._force_matrix = self.force_scale * self.matrix.T  # scene -> device wrench
+        self.offset = np.asarray(offset, dtype=float).reshape(3).copy()
+        self.anchor = np.array((0.0, 0.0, 0.0, 1.0))          # scene-frame orientation re-anchor
+        self._tool: MappedPose | None = None                  # last tool pose
+        self._held = False
+
+    # --- the pure map ----------------------------------------------------------------------------
+
+    def map_pose(self, position: np.ndarray,
+                 quaternion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Device pose -> scene pose with the current offset and anchor (no clamp, no clutch).
+
+        position : (3,) m, device frame; quaternion : (4,) unit, device frame
+        """
+        p = self.scale * (self.matrix @ position) + self.offset
+        q = quaternion_multiply(self.anchor, quaternion_multiply(self.rotation, quaternion))
+        return p, q
+
+    def unmap_pose(self, position: np.ndarray,
+                   quaternion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Scene pose -> device pose: the exact inverse of :meth:`map_pose`."""
+        p = self.matrix.T @ ((position - self.offset) / self.scale)
+        q = quaternion_multiply(quaternion_conjugate(self.rotation),
+                                quaternion_multiply(quaternion_conjugate(self.anchor), quaternion))
+        return p, q
+
+    def force_to_device(self, force: np.ndarray,
+                        torque: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Scene-frame wrench -> device-frame wrench: force_scale * R^T (rotation only).
+
+        force : (3,) N, scene frame; torque : (3,) N m, scene frame, about the tool point
+        """
+        return self._force_matrix @ force, self._force_matrix @ torque
+
+    def clamp(self, position: np.ndarray) -> np.ndarray:
+        """(3,) scene position clamped into the workspace box."""
+        return np.minimum(np.maximum(position, self.workspace_min), self.workspace_max)
+
+    # --- the tool --------------------------------------------------------------------------------
+
+    def update(self, position: np.ndarray, quaternion: np.ndarray,
+               clutch: bool = False) -> MappedPose:
+        """Tool pose for one device sample.
+
+        position : (3,) m, device frame, finite; quaternion : (4,) unit, device frame
+        clutch : the clutch button is held
+        """
+        if clutch and self._tool is not None:
+            self._held = True
+            self._tool = MappedPose(self._tool.position, self._tool.quaternion, held=True)
+            return self._tool
+        if self._held:                                        # released: re-anchor, no jump
+            self._held = False
+            device_q = quaternion_multiply(self.rotation, quaternion)
+            self.anchor = quaternion_multiply(self._tool.quaternion,
+                                              quaternion_conjugate(device_q))
+            self.offset = self._tool.position - self.scale * (self.matrix @ position)
+        target, q = self.map_pose(position, quaternion)
+        p = self.clamp(target)
+        clamped = bool(np.any(p != target))
+        jumped = False
+        if self._tool is not None:
+            step = p - self._tool.position
+            distance = float(np.sqrt(step @ step))
+            if distance > self.max_step:
+                p = self._tool.position + step * (self.max_step / distance)
+                jumped = True
+        self._tool = MappedPose(p, q, clamped=clamped, jumped=jumped)
+        return self._tool

@@ -1,0 +1,189 @@
+"""The device-safety filter: what may be sent to a haptic device, whatever the simulation says.
+
+Pure numpy, no ROS, no clock: every call takes the time ``now`` (seconds, any monotonic origin),
+so the filter is tested without clocks. Forces are in the device frame (newtons, newton-metres).
+
+Rules, in the order they apply to the target (the latest accepted feedback wrench):
+
+1. Rejection: a feedback wrench with a NaN or Inf component is refused (``set_feedback`` returns
+   False) and the previous target stays; it does not count as fresh feedback.
+2. Staleness: if no feedback was accepted for longer than ``feedback_timeout``, or no device pose
+   for longer than ``pose_timeout``, the target is zero and the output ramps down at least at
+   ``peak_force / stale_ramp_time`` (and ``peak_torque / stale_ramp_time``), counted from the
+   moment the input became stale (not from the previous output, which may be long before when
+   device poses stop): it is zero at most ``timeout + stale_ramp_time`` after the last fresh
+   input, and never drops in one step.
+3. Disengaged (the clutch is held): the target is zero; the output ramps at the normal rate.
+4. Magnitude: the target is clamped to ``peak_force`` (``peak_torque``). With a continuous limit,
+   the RMS force over ``continuous_window`` (an exponential average of |F|^2) is tracked, and
+   while it exceeds ``continuous_force`` the target is clamped to ``continuous_force``: peaks are
+   allowed for short times only, as a device's motors are rated.
+5. Rate: the output moves toward the target by at most ``max_force_rate * dt`` (vector norm;
+   ``max_torque_rate`` for torque), dt = time since the previous output (0 if time went back),
+   at most ``max_output_interval``: after a pause the force comes back at the rate limit instead
+   of in one step.
+6. The output itself never exceeds ``peak_force`` / ``peak_torque``.
+7. Emergency stop: the output is exactly zero, at once, until ``reset``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from soft_tissue_sim.errors import InputError
+
+_ZERO = np.zeros(3)
+
+
+class SafetyConfigError(InputError):
+    """Safety limits that cannot be used; the message names the limit."""
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Limits of the device and the watchdog (defaults: a Geomagic Touch, 3-DoF force).
+
+    peak_force : N, > 0; continuous_force : N, 0 = no continuous limit; continuous_window : s
+    max_force_rate : N/s, > 0
+    peak_torque : N m, >= 0 (0: torque always zero); max_torque_rate : N m/s, > 0
+    feedback_timeout, pose_timeout : s, > 0; stale_ramp_time : s, > 0
+    max_output_interval : s, > 0, the longest dt one output step is granted (rule 5)
+    """
+
+    peak_force: float = 3.3
+    continuous_force: float = 0.88
+    continuous_window: float = 30.0
+    max_force_rate: float = 200.0
+    peak_torque: float = 0.0
+    max_torque_rate: float = 1.0
+    feedback_timeout: float = 0.05
+    pose_timeout: float = 0.05
+    stale_ramp_time: float = 0.02
+    max_output_interval: float = 0.01
+
+    def __post_init__(self) -> None:
+        for name in ('peak_force', 'continuous_window', 'max_force_rate', 'max_torque_rate',
+                     'feedback_timeout', 'pose_timeout', 'stale_ramp_time',
+                     'max_output_interval'):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise SafetyConfigError(f'safety limit {name} must be a positive number, '
+                                        f'got {value}')
+        for name in ('continuous_force', 'peak_torque'):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise SafetyConfigError(f'safety limit {name} must be >= 0, got {value}')
+        if self.continuous_force > self.peak_force:
+            raise SafetyConfigError(f'continuous_force {self.continuous_force} N exceeds '
+                                    f'peak_force {self.peak_force} N')
+
+
+def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
+    norm = float(np.sqrt(v @ v))
+    return v * (limit / norm) if norm > limit else v
+
+
+def _toward(current: np.ndarray, target: np.ndarray, max_change: float) -> np.ndarray:
+    step = target - current
+    norm = float(np.sqrt(step @ step))
+    return target.copy() if norm <= max_change else current + step * (max_change / norm)
+
+
+class SafetyFilter:
+    """Stateful filter of the rules in the module docstring; one per device."""
+
+    def __init__(self, limits: SafetyLimits) -> None:
+        self.limits = limits
+        self.force = _ZERO.copy()           # (3,) N, last output
+        self.torque = _ZERO.copy()          # (3,) N m, last output
+        self.stopped = False                # emergency stop latched
+        self.rejected = 0                   # feedback wrenches refused (NaN/Inf)
+        self.mean_square_force = 0.0        # N^2, exponential average of |output|^2
+        self._target_force = _ZERO.copy()
+        self._target_torque = _ZERO.copy()
+        self._t_feedback = -math.inf
+        self._t_pose = -math.inf
+        self._t_output: float | None = None
+
+    def set_feedback(self, force: np.ndarray, torque: np.ndarray, now: float) -> bool:
+        """Offer a new target wrench (device frame: force (3,) N, torque (3,) N m) at ``now`` (s).
+
+        Returns False, keeping the previous target, if any component is NaN or Inf.
+        """
+        if not (np.isfinite(force).all() and np.isfinite(torque).all()):
+            self.rejected += 1
+            return False
+        self._target_force = np.array(force, dtype=float)
+        self._target_torque = np.array(torque, dtype=float)
+        self._t_feedback = now
+        return True
+
+    def note_pose(self, now: float) -> None:
+        """A valid device pose arrived at ``now`` (s): the device is alive."""
+        self._t_pose = now
+
+    def feedback_age(self, now: float) -> float:
+        """s since the last accepted feedback (inf if none yet)."""
+        return now - self._t_feedback
+
+    def pose_age(self, now: float) -> float:
+        """s since the last valid device pose (inf if none yet)."""
+        return now - self._t_pose
+
+    def stale(self, now: float) -> bool:
+        """Feedback or device poses are older than their timeouts."""
+        return (self.feedback_age(now) > self.limits.feedback_timeout
+                or self.pose_age(now) > self.limits.pose_timeout)
+
+    def _stale_since(self) -> float:
+        """s, the earliest time at which feedback or device poses became stale."""
+        return min(self._t_feedback + self.limits.feedback_timeout,
+                   self._t_pose + self.limits.pose_timeout)
+
+    def output(self, now: float, engaged: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """The wrench to send at ``now`` (s): (force (3,) N, torque (3,) N m), device frame.
+
+        engaged : False while the clutch is held (the target is then zero)
+        """
+        lim = self.limits
+        dt = 0.0 if self._t_output is None else min(max(0.0, now - self._t_output),
+                                                    lim.max_output_interval)
+        self._t_output = now if self._t_output is None else max(now, self._t_output)
+        if self.stopped:
+            self.force, self.torque = _ZERO.copy(), _ZERO.copy()
+            return self.force, self.torque
+        stale = self.stale(now)
+        if stale or not engaged:
+            target_f, target_t = _ZERO, _ZERO
+        else:
+            force_limit = lim.peak_force
+            if lim.continuous_force > 0 and self.mean_square_force > lim.continuous_force ** 2:
+                force_limit = lim.continuous_force
+            target_f = _clip_norm(self._target_force, force_limit)
+            target_t = _clip_norm(self._target_torque, lim.peak_torque)
+        force_rate, torque_rate, ramp_dt = lim.max_force_rate, lim.max_torque_rate, dt
+        if stale:
+            force_rate = max(force_rate, lim.peak_force / lim.stale_ramp_time)
+            torque_rate = max(torque_rate, lim.peak_torque / lim.stale_ramp_time)
+            ramp_dt = min(dt, max(0.0, now - self._stale_since()))
+        self.force = _clip_norm(_toward(self.force, target_f, force_rate * ramp_dt),
+                                lim.peak_force)
+        self.torque = _clip_norm(_toward(self.torque, target_t, torque_rate * ramp_dt),
+                                 lim.peak_torque)
+        if dt > 0:
+            blend = -math.expm1(-dt / lim.continuous_window)
+            self.mean_square_force += (float(self.force @ self.force)
+                                       - self.mean_square_force) * blend
+        return self.force, self.torque
+
+    def emergency_stop(self) -> None:
+        """Zero output at once, latched until :meth:`reset`."""
+        self.stopped = True
+        self.force, self.torque = _ZERO.copy(), _ZERO.copy()
+
+    def reset(self) -> None:
+        """Leave the emergency stop; the output starts again from zero at the rate limit."""
+        self.stopped = False
+        self.force, self.torque = _ZERO.copy(), _ZERO.copy()

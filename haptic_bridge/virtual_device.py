@@ -1,0 +1,322 @@
+"""The ``virtual_device`` node: a stand-in haptic device, with an optional hand holding the stylus.
+
+It publishes stylus poses at ``rate`` (1 kHz) on ``measured_cp`` (geometry_msgs/PoseStamped,
+frame ``device_frame``, best effort, depth 1) along a built-in probing pattern (press, hold,
+release onto ``target``, :class:`ProbingPattern`) or, if the ``trajectory`` parameter names a
+TRAJ.csv file (the format of ``haptic-anatomy simulate``, read by
+:func:`soft_tissue_sim.trajectory.read_trajectory`), along that trajectory taken in the device frame
+(:class:`TrajectoryPattern`), and takes the device wrench back on ``servo_cf``
+(geometry_msgs/WrenchStamped, device frame).
+
+With ``hand_model`` on, the stylus is not moved along the pattern directly: a hand (mass, spring
+and damper, :class:`HandModel`) pulls it toward the pattern's set-point while the device force
+pushes it, integrated at the publishing rate: the loop device -> bridge -> simulator -> bridge ->
+device is closed, and its stability is exercised without hardware. With it off, the pattern is
+played open loop.
+
+Nothing unsafe is published: poses are always finite; a hand state that goes non-finite or
+strays more than ``max_deviation`` from the set-point is reset onto the set-point (warned); device
+wrenches with NaN/Inf are ignored, larger than ``force_limit`` are clamped, older than
+``force_timeout`` count as zero.
+
+Each ``servo_cf`` reply carries the stamp of the pose it answers (the bridge copies it): the node
+counts answered poses and the pose -> wrench round trip, and logs them on shutdown
+(:meth:`VirtualDevice.latency_summary`).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from geometry_msgs.msg import PoseStamped, WrenchStamped
+from rclpy.node import Node
+
+from msgs_util.convert import pose_stamped, wrench_stamped_from_msg
+from msgs_util.nodes import STREAM_QOS, declare, declare_vector, run_node
+from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.trajectory import UNITS, Trajectory, read_trajectory
+
+IDENTITY = np.array((0.0, 0.0, 0.0, 1.0))
+#: s between two warnings of the same kind
+WARN_PERIOD_S = 1.0
+#: round trips kept for the latency summary (a minute at 1 kHz)
+LATENCY_SAMPLES = 60_000
+
+
+class VirtualDeviceError(InputError):
+    """A probing pattern or hand model that cannot be used."""
+
+
+@dataclass(frozen=True)
+class ProbingPattern:
+    """Press, hold, release onto a target point, repeated; device frame, metres and seconds.
+
+    target : (3,) m, the point pressed onto
+    direction : (3,) the press direction (normalised here; default (0, 0, -1): downward)
+    approach : m, the stylus starts and rests this far before the target, against ``direction``
+    depth : m, how far beyond the target the press goes
+    press_time, hold_time, release_time, rest_time : s, the phases of one cycle
+    cycles : number of cycles, 0 = forever; afterwards the stylus rests at the start
+
+    Moves between rest and the deepest point follow a half cosine (zero speed at both ends).
+    """
+
+    target: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    direction: tuple[float, float, float] = (0.0, 0.0, -1.0)
+    approach: float = 0.02
+    depth: float = 0.01
+    press_time: float = 1.0
+    hold_time: float = 1.0
+    release_time: float = 1.0
+    rest_time: float = 0.5
+    cycles: int = 0
+
+    def __post_init__(self) -> None:
+        norm = math.sqrt(sum(c * c for c in self.direction))
+        if not norm > 1e-9:
+            raise VirtualDeviceError(f'press direction {self.direction} has no length')
+        for name in ('press_time', 'release_time'):
+            if not getattr(self, name) > 0:
+                raise VirtualDeviceError(f'{name} must be positive')
+        for name in ('approach', 'depth', 'hold_time', 'rest_time'):
+            if not getattr(self, name) >= 0:
+                raise VirtualDeviceError(f'{name} must be >= 0')
+        object.__setattr__(self, 'direction', tuple(c / norm for c in self.direction))
+
+    @property
+    def period(self) -> float:
+        """s, one cycle."""
+        return self.press_time + self.hold_time + self.release_time + self.rest_time
+
+    def setpoint(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(position (3,) m, velocity (3,) m/s, quaternion (4,) x y z w) at t s from the start."""
+        start, travel = -self.approach, self.approach + self.depth
+        if t < 0 or (self.cycles and t >= self.cycles * self.period):
+            s, ds = start, 0.0
+        else:
+            u = t % self.period
+            if u < self.press_time:
+                s, ds = _half_cosine(u / self.press_time, start, travel, self.press_time)
+            elif u < self.press_time + self.hold_time:
+                s, ds = start + travel, 0.0
+            elif u < self.press_time + self.hold_time + self.release_time:
+                s, ds = _half_cosine((u - self.press_time - self.hold_time) / self.release_time,
+                                     start + travel, -travel, self.release_time)
+            else:
+                s, ds = start, 0.0
+        d = np.array(self.direction)
+        return np.array(self.target) + s * d, ds * d, IDENTITY
+
+
+class TrajectoryPattern:
+    """A TRAJ.csv trajectory played as stylus poses in the device frame.
+
+    The file's x, y, z (m, or mm when read so) and orientation are taken as device-frame poses;
+    time runs from the file's first row. After the last row the pose is held, or with ``loop`` the
+    trajectory starts again (it should then end where it starts: the jump is not smoothed here).
+    """
+
+    def __init__(self, trajectory: Trajectory, loop: bool = False) -> None:
+        self.trajectory = trajectory
+        self.loop = loop and trajectory.end > trajectory.start
+        times, positions = trajectory.times, trajectory.positions
+        # (k - 1, 3) m/s: the velocity of the linear interpolation on each segment
+        self._slopes = np.diff(positions, axis=0) / np.diff(times)[:, None]
+
+    def setpoint(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(position (3,) m, velocity (3,) m/s, quaternion (4,) x y z w) at t s from the start."""
+        traj = self.trajectory
+        if self.loop:
+            t = t % (traj.end - traj.start)
+        t = traj.start + max(t, 0.0)
+        pose = traj.pose(t)
+        k = int(np.searchsorted(traj.times, t, side='right')) - 1
+        velocity = self._slopes[k] if 0 <= k < len(self._slopes) else np.zeros(3)
+        return pose.position, velocity, pose.orientation
+
+
+def _half_cosine(u: float, start: float, travel: float, duration: float) -> tuple[float, float]:
+    """Position and speed at fraction u in [0, 1) of a half-cosine move of ``travel``."""
+    return (start + travel * (1 - math.cos(math.pi * u)) / 2,
+            travel * math.pi * math.sin(math.pi * u) / (2 * duration))
+
+
+class HandModel:
+    """A hand holding the stylus: m x'' = k (x_set - x) + c (v_set - v) + F_device.
+
+    mass : kg; stiffness : N/m; damping : N s/m (all > 0). Integrated by semi-implicit Euler
+    (velocity, then position), stable for dt well under 2 sqrt(m / k) (0.045 s at the defaults).
+    """
+
+    def __init__(self, mass: float, stiffness: float, damping: float,
+                 position: np.ndarray) -> None:
+        if not (mass > 0 and stiffness > 0 and damping >= 0):
+            raise VirtualDeviceError(f'hand model needs mass > 0, stiffness > 0, damping >= 0, '
+                                     f'got {mass}, {stiffness}, {damping}')
+        self.mass, self.stiffness, self.damping = float(mass), float(stiffness), float(damping)
+        self.position = np.array(position, dtype=float)    # (3,) m, device frame
+        self.velocity = np.zeros(3)                         # (3,) m/s
+
+    def step(self, setpoint: np.ndarray, setpoint_velocity: np.ndarray, force: np.ndarray,
+             dt: float) -> np.ndarray:
+        """Advance by dt (s) under the device force (3,) N; returns the new position (3,) m."""
+        accel = (self.stiffness * (setpoint - self.position)
+                 + self.damping * (setpoint_velocity - self.velocity) + force) / self.mass
+        self.velocity = self.velocity + accel * dt
+        self.position = self.position + self.velocity * dt
+        return self.position
+
+    def reset(self, position: np.ndarray) -> None:
+        """Put the stylus at rest at ``position`` (3,) m."""
+        self.position = np.array(position, dtype=float)
+        self.velocity = np.zeros(3)
+
+
+class VirtualDevice(Node):
+    """Publishes stylus poses along a probing pattern, optionally through a hand model."""
+
+    pattern: ProbingPattern | TrajectoryPattern
+    hand: HandModel | None
+    device_frame: str
+    published: int                  # poses published
+    answered: int                   # servo_cf replies that matched a published pose
+    resets: int                     # hand model resets (diverged or strayed)
+
+    def __init__(self, **node_options) -> None:
+        """node_options : passed to rclpy's Node (e.g. context, parameter_overrides)."""
+        super().__init__('virtual_device', **node_options)
+        self.device_frame = declare(self, 'device_frame', 'device',
+                                    'frame id of the published poses')
+        rate = declare(self, 'rate', 1000.0, 'pose publishing and hand integration rate',
+                       low=1.0, high=5000.0, unit='Hz')
+        self.pattern = ProbingPattern(
+            target=tuple(declare_vector(self, 'target', (0.0, 0.0, 0.0),
+                                        'point pressed onto, device frame', unit='m')),
+            direction=tuple(declare_vector(self, 'press_direction', (0.0, 0.0, -1.0),
+                                           'press direction, device frame')),
+            approach=declare(self, 'approach', 0.02, 'rest distance before the target',
+                             low=0.0, high=1.0, unit='m'),
+            depth=declare(self, 'depth', 0.01, 'press depth beyond the target',
+                          low=0.0, high=0.5, unit='m'),
+            press_time=declare(self, 'press_time', 1.0, 'duration of the press',
+                               low=1e-3, high=600.0, unit='s'),
+            hold_time=declare(self, 'hold_time', 1.0, 'duration of the hold',
+                              low=0.0, high=600.0, unit='s'),
+            release_time=declare(self, 'release_time', 1.0, 'duration of the release',
+                                 low=1e-3, high=600.0, unit='s'),
+            rest_time=declare(self, 'rest_time', 0.5, 'rest between cycles',
+                              low=0.0, high=600.0, unit='s'),
+            cycles=declare(self, 'cycles', 0, 'cycles to run (0: forever)', low=0,
+                           high=1_000_000))
+        trajectory = declare(self, 'trajectory', '',
+                             'TRAJ.csv file of device-frame poses (t,x,y,z[,qx,qy,qz,qw]) played '
+                             'instead of the probing pattern; empty: the pattern')
+        units = declare(self, 'trajectory_units', 'm', 'unit of x, y, z in the trajectory: '
+                        + ' or '.join(sorted(UNITS)))
+        loop = declare(self, 'loop', False, 'repeat the trajectory when it ends')
+        if trajectory:
+            self.pattern = TrajectoryPattern(read_trajectory(trajectory, units), loop)
+        use_hand = declare(self, 'hand_model', True,
+                           'close the loop through a mass-spring-damper hand')
+        mass = declare(self, 'hand_mass', 0.1, 'hand and stylus mass', low=1e-3, high=10.0,
+                       unit='kg')
+        stiffness = declare(self, 'hand_stiffness', 200.0, 'hand grip stiffness',
+                            low=1.0, high=1e5, unit='N/m')
+        damping = declare(self, 'hand_damping', 6.0, 'hand grip damping', low=0.0, high=1e4,
+                          unit='N s/m')
+        self._max_deviation = declare(self, 'max_deviation', 0.05,
+                                      'hand reset beyond this distance from the set-point',
+                                      low=1e-4, high=1.0, unit='m')
+        self._force_limit = declare(self, 'force_limit', 20.0,
+                                    'device wrenches are clamped to this before the hand feels '
+                                    'them', low=0.0, high=1000.0, unit='N')
+        self._force_timeout = declare(self, 'force_timeout', 0.1,
+                                      'an older device wrench counts as zero', low=1e-3,
+                                      high=10.0, unit='s')
+        self._dt = 1.0 / rate
+        start = self.pattern.setpoint(0.0)[0]
+        self.hand = HandModel(mass, stiffness, damping, start) if use_hand else None
+        self.published = self.answered = self.resets = 0
+        self._force = np.zeros(3)                    # N, device frame, last valid device wrench
+        self._t_force = -math.inf                    # monotonic s of its arrival
+        self._sent: dict[int, None] = {}             # stamps (ns) of recent poses, oldest first
+        self._latency = np.zeros(LATENCY_SAMPLES)    # s, ring buffer of round trips
+        self._t0: float | None = None
+        self._pose_pub = self.create_publisher(PoseStamped, 'measured_cp', STREAM_QOS)
+        self.create_subscription(WrenchStamped, 'servo_cf', self._on_wrench, STREAM_QOS)
+        self.create_timer(self._dt, self._on_tick)
+        source = (f'trajectory {trajectory}' if trajectory else
+                  f'probing {self.pattern.target} along {self.pattern.direction}')
+        self.get_logger().info(f'{source} in {self.device_frame!r} at {rate:.0f} Hz, hand model '
+                               f'{"on" if use_hand else "off"}')
+
+    def _on_tick(self) -> None:
+        now = time.monotonic()
+        if self._t0 is None:
+            self._t0 = now
+        setpoint, velocity, orientation = self.pattern.setpoint(now - self._t0)
+        position = setpoint
+        if self.hand is not None:
+            force = self._force if now - self._t_force <= self._force_timeout else np.zeros(3)
+            position = self.hand.step(setpoint, velocity, force, self._dt)
+            deviation = position - setpoint
+            if not (np.isfinite(position).all()
+                    and float(deviation @ deviation) <= self._max_deviation ** 2):
+                self.resets += 1
+                self.get_logger().warning(
+                    f'hand model strayed {np.linalg.norm(deviation):.3g} m from the set-point: '
+                    f'reset onto it', throttle_duration_sec=WARN_PERIOD_S)
+                self.hand.reset(setpoint)
+                position = setpoint
+        stamp = time.time_ns()
+        self._pose_pub.publish(pose_stamped(position, orientation, stamp, self.device_frame))
+        self.published += 1
+        self._sent[stamp] = None
+        if len(self._sent) > 1000:                   # replies older than a second are lost
+            del self._sent[next(iter(self._sent))]
+
+    def _on_wrench(self, msg: WrenchStamped) -> None:
+        received = time.time_ns()
+        force, _, stamp, frame = wrench_stamped_from_msg(msg)
+        if stamp in self._sent:
+            del self._sent[stamp]
+            self._latency[self.answered % LATENCY_SAMPLES] = (received - stamp) * 1e-9
+            self.answered += 1
+        if frame not in (self.device_frame, ''):
+            self.get_logger().warning(f'device wrench in frame {frame!r}, expected '
+                                      f'{self.device_frame!r}: ignored',
+                                      throttle_duration_sec=WARN_PERIOD_S)
+            return
+        if not np.isfinite(force).all():
+            self.get_logger().warning('device wrench with NaN/Inf: ignored',
+                                      throttle_duration_sec=WARN_PERIOD_S)
+            return
+        magnitude = float(np.sqrt(force @ force))
+        if magnitude > self._force_limit:
+            force = force * (self._force_limit / magnitude)
+        self._force, self._t_force = force, time.monotonic()
+
+    def latency_summary(self) -> dict[str, float]:
+        """published, answered, answered_fraction, p50_ms, p99_ms (of the pose -> wrench trip)."""
+        samples = self._latency[:min(self.answered, LATENCY_SAMPLES)]
+        p50, p99 = (np.percentile(samples, (50, 99)) * 1e3) if len(samples) else (math.nan,) * 2
+        return {'published': self.published, 'answered': self.answered,
+                'answered_fraction': self.answered / self.published if self.published else 0.0,
+                'p50_ms': float(p50), 'p99_ms': float(p99)}
+
+    def before_shutdown(self) -> None:
+        """Called by :func:`msgs_util.nodes.run_node`: log the round-trip figures."""
+        s = self.latency_summary()
+        self.get_logger().info(
+            f'{s["published"]} poses, {s["answered_fraction"]:.1%} answered, pose -> wrench '
+            f'p50 {s["p50_ms"]:.3f} ms, p99 {s["p99_ms"]:.3f} ms, hand resets {self.resets}')
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node(VirtualDevice, argv, description=__doc__.splitlines()[0])
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

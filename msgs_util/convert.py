@@ -1,0 +1,283 @@
+"""numpy <-> ROS 2 messages of the workstation: poses, wrenches, particle clouds, organ surfaces.
+
+Every function takes and returns numpy arrays in SI units (metres, newtons, newton-metres);
+quaternions are (x, y, z, w); stamps are integer nanoseconds (``builtin_interfaces/Time`` inside
+messages); frames are named by the caller.
+
+Costs (``bench/convert.py``, 5000 points, this 2-core machine, noisy): a PointCloud2 about
+35 us to build and 15 us to serialise. For the organ surfaces, ``geometry_msgs/Point`` objects
+are the bottleneck: 4.2 ms to build a 5000-point marker, 1.4 ms even when the Points are cached
+and updated, plus 2.4 ms for rclpy to serialise them at publish. :class:`MarkerArrayEncoder`
+instead writes the CDR bytes of the whole MarkerArray with numpy (about 50 us, nothing left to
+serialise), which ``Publisher.publish(bytes)`` sends as they are and every ROS 2 reader (rclpy,
+RViz2, Foxglove, rosbag2) decodes as a ``visualization_msgs/MarkerArray``.
+"""
+from __future__ import annotations
+
+import struct
+from typing import Sequence
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import Point, PoseStamped, Wrench, WrenchStamped
+from rclpy.serialization import serialize_message
+from sensor_msgs.msg import PointCloud2, PointField
+from std_msgs.msg import ColorRGBA, Float64MultiArray, MultiArrayDimension
+from visualization_msgs.msg import Marker, MarkerArray
+
+NS_PER_S = 1_000_000_000
+
+
+def time_msg(stamp_ns: int) -> Time:
+    """builtin_interfaces/Time of ``stamp_ns`` (int, nanoseconds since the clock's epoch)."""
+    sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def stamp_ns(stamp: Time) -> int:
+    """Nanoseconds (int) of a builtin_interfaces/Time."""
+    return stamp.sec * NS_PER_S + stamp.nanosec
+
+
+# --- poses ---------------------------------------------------------------------------------------
+
+def pose_stamped(position: np.ndarray, quaternion: np.ndarray, stamp: int,
+                 frame_id: str) -> PoseStamped:
+    """PoseStamped of a pose.
+
+    position : (3,) float, m, in ``frame_id``
+    quaternion : (4,) float, x y z w (not normalised here)
+    stamp : int, ns
+    """
+    msg = PoseStamped()
+    msg.header.stamp = time_msg(stamp)
+    msg.header.frame_id = frame_id
+    p, q = msg.pose.position, msg.pose.orientation
+    p.x, p.y, p.z = (float(v) for v in position)
+    q.x, q.y, q.z, q.w = (float(v) for v in quaternion)
+    return msg
+
+
+def pose_from_msg(msg: PoseStamped) -> tuple[np.ndarray, np.ndarray, int, str]:
+    """(position (3,) m, quaternion (4,) x y z w, stamp ns, frame id) of a PoseStamped."""
+    p, q = msg.pose.position, msg.pose.orientation
+    return (np.array((p.x, p.y, p.z)), np.array((q.x, q.y, q.z, q.w)),
+            stamp_ns(msg.header.stamp), msg.header.frame_id)
+
+
+# --- wrenches ------------------------------------------------------------------------------------
+
+def wrench(force: np.ndarray, torque: np.ndarray) -> Wrench:
+    """geometry_msgs/Wrench of force (3,) N and torque (3,) N m."""
+    msg = Wrench()
+    f, t = msg.force, msg.torque
+    f.x, f.y, f.z = (float(v) for v in force)
+    t.x, t.y, t.z = (float(v) for v in torque)
+    return msg
+
+
+def wrench_stamped(force: np.ndarray, torque: np.ndarray, stamp: int,
+                   frame_id: str) -> WrenchStamped:
+    """WrenchStamped of force (3,) N and torque (3,) N m in ``frame_id``; stamp : int, ns."""
+    msg = WrenchStamped()
+    msg.header.stamp = time_msg(stamp)
+    msg.header.frame_id = frame_id
+    msg.wrench = wrench(force, torque)
+    return msg
+
+
+def wrench_from_msg(msg: Wrench) -> tuple[np.ndarray, np.ndarray]:
+    """(force (3,) N, torque (3,) N m) of a geometry_msgs/Wrench."""
+    f, t = msg.force, msg.torque
+    return np.array((f.x, f.y, f.z)), np.array((t.x, t.y, t.z))
+
+
+def wrench_stamped_from_msg(msg: WrenchStamped) -> tuple[np.ndarray, np.ndarray, int, str]:
+    """(force (3,) N, torque (3,) N m, stamp ns, frame id) of a WrenchStamped."""
+    force, torque = wrench_from_msg(msg.wrench)
+    return force, torque, stamp_ns(msg.header.stamp), msg.header.frame_id
+
+
+def wrench_array(force: np.ndarray, torque: np.ndarray | None = None) -> Float64MultiArray:
+    """Float64MultiArray [fx fy fz] (N), or [fx fy fz tx ty tz] (N, N m) when torque is given.
+
+    The layout for effort-command controllers of ros2_control (e.g. Force Dimension devices):
+    one dimension labelled ``wrench`` of size 3 or 6.
+    """
+    values = [float(v) for v in force]
+    if torque is not None:
+        values += [float(v) for v in torque]
+    msg = Float64MultiArray(data=values)
+    msg.layout.dim = [MultiArrayDimension(label='wrench', size=len(values), stride=len(values))]
+    return msg
+
+
+# --- particle clouds -----------------------------------------------------------------------------
+
+#: PointCloud2 layout of the particle cloud: float32 x y z (m), uint32 organ_id; 16 bytes a point.
+CLOUD_FIELDS = (
+    PointField(name='x', offset=0, datatype=PointField.FLOAT32, count=1),
+    PointField(name='y', offset=4, datatype=PointField.FLOAT32, count=1),
+    PointField(name='z', offset=8, datatype=PointField.FLOAT32, count=1),
+    PointField(name='organ_id', offset=12, datatype=PointField.UINT32, count=1),
+)
+_CLOUD_STEP = 16
+
+_FIELD_DTYPES = {PointField.INT8: 'i1', PointField.UINT8: 'u1', PointField.INT16: 'i2',
+                 PointField.UINT16: 'u2', PointField.INT32: 'i4', PointField.UINT32: 'u4',
+                 PointField.FLOAT32: 'f4', PointField.FLOAT64: 'f8'}
+
+
+def point_cloud(positions: np.ndarray, organ_ids: np.ndarray, stamp: int,
+                frame_id: str) -> PointCloud2:
+    """PointCloud2 (one row, :data:`CLOUD_FIELDS`) of the particles.
+
+    positions : (n, 3) float, m, in ``frame_id`` (sent as float32)
+    organ_ids : (n,) int >= 0, organ index of each particle
+    stamp : int, ns
+    """
+    positions = np.asarray(positions)
+    n = len(positions)
+    buffer = np.empty((n, 4), dtype='<f4')
+    buffer[:, :3] = positions
+    buffer.view('<u4')[:, 3] = organ_ids
+    msg = PointCloud2(height=1, width=n, fields=list(CLOUD_FIELDS), is_bigendian=False,
+                      point_step=_CLOUD_STEP, row_step=_CLOUD_STEP * n,
+                      is_dense=bool(np.isfinite(positions.sum())))  # a sum is finite iff all are
+    msg.header.stamp = time_msg(stamp)
+    msg.header.frame_id = frame_id
+    msg.data = buffer.tobytes()  # bytes, not a memoryview: ~250x faster (MEASURED.md)
+    return msg
+
+
+def point_cloud_fields(msg: PointCloud2) -> np.ndarray:
+    """Structured (height * width,) array of any PointCloud2, one numpy field per PointField.
+
+    Reads the message's own field table (names, offsets, types, byte order), so it reads clouds of
+    other publishers as well as those of :func:`point_cloud`.
+    """
+    order = '>' if msg.is_bigendian else '<'
+    dtype = np.dtype({'names': [f.name for f in msg.fields],
+                      'formats': [(order + _FIELD_DTYPES[f.datatype], (f.count,))
+                                  if f.count > 1 else order + _FIELD_DTYPES[f.datatype]
+                                  for f in msg.fields],
+                      'offsets': [f.offset for f in msg.fields], 'itemsize': msg.point_step})
+    rows = np.frombuffer(bytes(msg.data), dtype=np.uint8).reshape(msg.height, msg.row_step)
+    return rows[:, :msg.width * msg.point_step].copy().view(dtype).reshape(-1)
+
+
+def point_cloud_arrays(msg: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
+    """(positions (n, 3) float64 m, organ_ids (n,) int64) of a particle cloud."""
+    fields = point_cloud_fields(msg)
+    positions = np.stack([fields['x'], fields['y'], fields['z']], axis=1).astype(np.float64)
+    return positions, fields['organ_id'].astype(np.int64)
+
+
+# --- organ surfaces ------------------------------------------------------------------------------
+
+class MarkerArrayEncoder:
+    """The deformed organ surfaces as a ``visualization_msgs/MarkerArray``, serialised with numpy.
+
+    One TRIANGLE_LIST marker per organ (namespace = organ name, id = organ index, its colour,
+    scale 1, identity pose); its points are the organ's surface triangle corners, three per
+    triangle. The topology is fixed at construction; :meth:`encode` fills in the positions.
+
+    The bytes are the CDR of the message (what rclpy would serialise): rclpy serialises a template
+    message once, and :meth:`encode` replaces each marker's stamp, point count and points in it.
+    Every point is 24 bytes, a multiple of the 8-byte CDR alignment, so no field after a point list
+    moves out of alignment when the number of points changes.
+    """
+
+    _SENTINEL_SEC = 0x5A5A5A5A
+    _SENTINEL_NSEC = 0x35A5A5A5
+
+    def __init__(self, triangles: np.ndarray, triangle_offsets: np.ndarray,
+                 colors: np.ndarray, names: Sequence[str], frame_id: str) -> None:
+        """
+        triangles : (t, 3) int, particle indices (into the positions given to :meth:`encode`)
+        triangle_offsets : (k + 1,) int, organ o owns triangles[offsets[o]:offsets[o + 1]]
+        colors : (k, 3) or (k, 4) float in [0, 1], RGB(A) per organ (alpha 1 if absent)
+        names : k organ names (marker namespaces)
+        frame_id : frame of the positions
+        """
+        triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+        offsets = np.asarray(triangle_offsets, dtype=np.int64)
+        colors = np.asarray(colors, dtype=np.float64)
+        k = len(offsets) - 1
+        if len(names) != k or colors.shape[0] != k or colors.shape[1] not in (3, 4):
+            raise ValueError(f'{k} organs need {k} names and a ({k}, 3|4) colour array, got '
+                             f'{len(names)} names and colours of shape {colors.shape}')
+        if k and (offsets[0] != 0 or offsets[-1] != len(triangles) or np.any(np.diff(offsets) < 0)):
+            raise ValueError(f'triangle_offsets {offsets.tolist()} do not split '
+                             f'{len(triangles)} triangles')
+        self._index = triangles.reshape(-1)                   # (3 t,) corners, organ by organ
+        self._max_index = int(self._index.max()) if len(self._index) else -1
+        self._bounds = (3 * 24 * offsets).tolist()            # byte offsets of each organ's points
+        self._counts = [struct.pack('<I', 3 * int(c)) for c in np.diff(offsets)]
+        one, two = (serialize_message(self._template(colors, names, frame_id, points))
+                    for points in (1, 2))
+        self._segments = self._split(one, two, k)
+
+    def _template(self, colors: np.ndarray, names: Sequence[str], frame_id: str,
+                  points: int) -> MarkerArray:
+        markers = []
+        for organ, (name, color) in enumerate(zip(names, colors)):
+            marker = Marker(ns=str(name), id=organ, type=Marker.TRIANGLE_LIST,
+                            action=Marker.ADD)
+            marker.header.frame_id = frame_id
+            marker.header.stamp = Time(sec=self._SENTINEL_SEC, nanosec=self._SENTINEL_NSEC)
+            marker.pose.orientation.w = 1.0
+            marker.scale.x = marker.scale.y = marker.scale.z = 1.0
+            rgba = [float(c) for c in color] + [1.0] * (4 - len(color))
+            marker.color = ColorRGBA(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
+            marker.points = [self._sentinel_point(organ)] * points
+            markers.append(marker)
+        return MarkerArray(markers=markers)
+
+    @staticmethod
+    def _sentinel_point(organ: int) -> Point:
+        return Point(x=1.0e-300 * (organ + 1), y=-2.0e-300, z=3.0e-300)
+
+    def _split(self, one: bytes, two: bytes, k: int) -> list[bytes]:
+        """Constant template bytes between the holes (stamp, point count, points) of each marker."""
+        stamp = struct.pack('<iI', self._SENTINEL_SEC, self._SENTINEL_NSEC)
+        segments, start = [], 0
+        for organ in range(k):
+            p = self._sentinel_point(organ)
+            point = struct.pack('<3d', p.x, p.y, p.z)
+            at_stamp = one.index(stamp, start)
+            at_points = one.index(point, at_stamp + len(stamp))
+            # The count precedes the points directly or across 4 bytes of alignment padding; the
+            # 2-point template (shifted by 24 bytes per earlier marker) tells which.
+            shift = 24 * organ
+            at_count = next(c for c in (at_points - 4, at_points - 8)
+                            if one[c:c + 4] == struct.pack('<I', 1)
+                            and two[c + shift:c + shift + 4] == struct.pack('<I', 2))
+            segments += [one[start:at_stamp], one[at_stamp + 8:at_count],
+                         one[at_count + 4:at_points]]
+            start = at_points + 24
+        segments.append(one[start:])
+        return segments
+
+    def encode(self, positions: np.ndarray, stamp: int) -> bytes:
+        """CDR bytes of the MarkerArray at these particle positions.
+
+        positions : (n, 3) float, m, in the encoder's frame; n > every triangle index
+        stamp : int, ns (every marker's header stamp)
+        Publish with ``publisher.publish(data)`` on a MarkerArray publisher; decode with
+        ``rclpy.serialization.deserialize_message(data, MarkerArray)``.
+        """
+        positions = np.asarray(positions)
+        if positions.ndim != 2 or positions.shape[1] != 3 or len(positions) <= self._max_index:
+            raise ValueError(f'positions must be (n > {self._max_index}, 3), got {positions.shape}')
+        corners = np.ascontiguousarray(positions[self._index], dtype='<f8')
+        data = memoryview(corners).cast('B')
+        sec, nanosec = divmod(int(stamp), NS_PER_S)
+        stamp_bytes = struct.pack('<iI', sec, nanosec)
+        seg, bounds = self._segments, self._bounds
+        parts = []
+        for organ, count in enumerate(self._counts):
+            parts += [seg[3 * organ], stamp_bytes, seg[3 * organ + 1], count,
+                      seg[3 * organ + 2], data[bounds[organ]:bounds[organ + 1]]]
+        parts.append(seg[-1])
+        return b''.join(parts)

@@ -1,0 +1,162 @@
+"""What every node of the workstation shares: QoS profiles, parameters, the spin loop, main().
+
+Measured with the rclpy wheels of this project (MEASURED.md): the EventsExecutor driven by
+``spin_once()`` in a loop is the fastest executor (pose -> wrench round trip p50 0.34 ms); its
+``spin()`` hangs in this build and must never be called; the SingleThreadedExecutor is about 2x
+slower and the MultiThreadedExecutor collapses. :func:`run_node` is the one main() of every node:
+
+    def main(argv=None):
+        return run_node(MyNode, argv, description='what the node does')
+
+Shutdown: rclpy's own signal handler invalidates the context before Python sees the
+KeyboardInterrupt, after which nothing can be published. :func:`run_node` therefore installs plain
+Python handlers (SIGINT and SIGTERM end the spin loop) and calls the node's ``before_shutdown()``,
+if it has one, while the context is still valid: that is where the bridge sends its last zero
+wrench.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import threading
+import time
+from typing import Any, Callable, Sequence
+
+import rclpy
+import rclpy.exceptions
+import rclpy.utilities
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+from soft_tissue_sim.errors import InputError
+
+#: Streams at haptic rate (device pose, tool pose, wrenches, particles): newest sample only.
+#: A best-effort subscription also matches reliable publishers.
+STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                        reliability=ReliabilityPolicy.BEST_EFFORT,
+                        durability=DurabilityPolicy.VOLATILE)
+
+#: Static data published once (rest topology, workspace): late joiners still receive it.
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+#: Events that must not be lost but may come late (diagnostics).
+EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+
+#: How long spin_once() waits: also the longest delay before a signal is acted on.
+SPIN_TIMEOUT_S = 0.05
+
+
+class ParameterError(InputError):
+    """A node parameter that cannot be used; the message names the node and the parameter."""
+
+
+def declare(node: Node, name: str, default: Any, description: str, *,
+            low: float | None = None, high: float | None = None, step: int = 0,
+            unit: str = '') -> Any:
+    """Declare a read-only parameter with its description (and range for numbers); return its value.
+
+    default : bool, int, float, str, or a list of floats (use :func:`declare_vector` for those)
+    low, high : inclusive range of an int or float parameter; rclpy refuses an override outside it
+    step : for an int range, the allowed values are low + k * step (0: any)
+    unit : appended to the description, e.g. 'm', 'N/s'
+    """
+    text = f'{description} [{unit}]' if unit else description
+    descriptor = ParameterDescriptor(name=name, description=text, read_only=True)
+    if isinstance(default, bool) or (low is None and high is None):
+        pass
+    elif isinstance(default, int):
+        descriptor.integer_range = [
+            IntegerRange(from_value=int(low), to_value=int(high), step=step)]
+    elif isinstance(default, float):
+        descriptor.floating_point_range = [
+            FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)]
+    return node.declare_parameter(name, default, descriptor).value
+
+
+def declare_vector(node: Node, name: str, default: Sequence[float], description: str, *,
+                   size: int = 3, unit: str = '') -> list[float]:
+    """Declare a read-only float-array parameter of ``size`` finite entries; return it as a list.
+
+    Raises ParameterError naming the parameter if the override has the wrong length or a
+    non-finite entry.
+    """
+    value = declare(node, name, [float(v) for v in default], description, unit=unit)
+    values = [float(v) for v in value]
+    if len(values) != size or not all(math.isfinite(v) for v in values):
+        raise ParameterError(f'{node.get_name()}: parameter {name!r} must be {size} finite '
+                             f'numbers, got {list(value)!r}')
+    return values
+
+
+def spin_until(executor: EventsExecutor, done: Callable[[], bool], timeout_s: float) -> bool:
+    """Spin ``executor`` with ``spin_once()`` until ``done()`` is true or ``timeout_s`` passes.
+
+    Returns done(). Never calls ``EventsExecutor.spin()`` (it hangs in this build).
+    """
+    deadline = time.monotonic() + timeout_s
+    while not done():
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return done()
+        executor.spin_once(timeout_sec=min(SPIN_TIMEOUT_S, remaining))
+    return True
+
+
+def run_node(make_node: Callable[[], Node], argv: Sequence[str] | None = None, *,
+             description: str = '') -> int:
+    """The main() of a workstation node: init, spin until SIGINT/SIGTERM, clean shutdown.
+
+    make_node : builds the node after rclpy.init (parameters come from ``--ros-args``)
+    argv : full argument list including the program name (default: sys.argv)
+    description : shown by ``--help``; the node takes no arguments of its own besides ROS ones
+
+    Returns the exit status: 0 after a signal or external shutdown, 2 if the node refused its
+    parameters (the message is printed, no traceback).
+    """
+    args = list(sys.argv if argv is None else argv)
+    parser = argparse.ArgumentParser(prog=args[0].rsplit('/', 1)[-1] if args else None,
+                                     description=description,
+                                     epilog='ROS arguments follow --ros-args, e.g. '
+                                            '--ros-args --params-file config/bridge.yaml')
+    parser.parse_args(rclpy.utilities.remove_ros_args(args)[1:])
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    # The handler only sets a flag: an exception raised inside a callback would be swallowed by
+    # the executor. The loop sees the flag within SPIN_TIMEOUT_S.
+    signalled = threading.Event()
+    previous = {sig: signal.signal(sig, lambda signum, frame: signalled.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    node = None
+    try:
+        node = make_node()
+        executor = EventsExecutor()
+        executor.add_node(node)
+        while rclpy.ok() and not signalled.is_set():
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+        return 0
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    except (InputError, rclpy.exceptions.InvalidParameterValueException,
+            rclpy.exceptions.InvalidParameterTypeException) as exc:
+        print(f'{parser.prog}: error: {exc}', file=sys.stderr)
+        return 2
+    finally:
+        for sig in previous:  # a second signal must not cut the last messages short
+            signal.signal(sig, signal.SIG_IGN)
+        if node is not None:
+            before_shutdown = getattr(node, 'before_shutdown', None)
+            if before_shutdown is not None and rclpy.ok():
+                before_shutdown()
+            node.destroy_node()
+        rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

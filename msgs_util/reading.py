@@ -1,0 +1,449 @@
+"""Reading session recordings (MCAP, rosbag2 layout) strictly for use, or leniently for recovery.
+
+:func:`read_summary` opens a complete file through its summary and refuses anything else with a
+:class:`RecordingFileError` that names the file and says what is wrong (not MCAP, not a ROS 2
+recording, truncated, corrupt summary). :func:`iter_messages` then gives its messages in log-time
+order, chunk by chunk, skipping (and reporting) a chunk that does not decode. :func:`scan` walks a
+file that may be truncated or damaged record by record, for ``haptic-anatomy recover``: each
+readable chunk, each lost one, and where the readable part ends.
+
+Chunk contents are parsed with :mod:`struct` (grading reads millions of messages); the other
+records are decoded by the ``mcap`` library's record classes.
+"""
+from __future__ import annotations
+
+import heapq
+import io
+import itertools
+import mmap
+import os
+import struct
+import zlib
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Iterator, NamedTuple
+
+import lz4.frame
+import yaml
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, Footer, Header,
+                          McapRecord, MessageIndex, Metadata, MetadataIndex, Schema, Statistics)
+
+from soft_tissue_sim.errors import InputError
+
+from .recording import MAGIC, PROFILE, WORKSTATION_TOPICS
+
+_RECORD_HEADER = struct.Struct('<BQ')
+_MESSAGE_FIELDS = struct.Struct('<HIQQ')
+_FOOTER_SIZE = 1 + 8 + 20
+_KNOWN_OPCODES = frozenset(int(op) for op in Opcode)
+_DECODERS = {
+    Opcode.HEADER: Header.read, Opcode.FOOTER: Footer.read, Opcode.SCHEMA: Schema.read,
+    Opcode.CHANNEL: Channel.read, Opcode.CHUNK: Chunk.read, Opcode.MESSAGE_INDEX: MessageIndex.read,
+    Opcode.CHUNK_INDEX: ChunkIndex.read, Opcode.ATTACHMENT: Attachment.read,
+    Opcode.ATTACHMENT_INDEX: AttachmentIndex.read, Opcode.STATISTICS: Statistics.read,
+    Opcode.METADATA: Metadata.read, Opcode.METADATA_INDEX: MetadataIndex.read,
+}
+#: A chunk record starts this many bytes before its compression string (opcode, length, times,
+#: uncompressed size, crc).
+_CHUNK_TO_COMPRESSION = 1 + 8 + 8 + 8 + 8 + 4
+_COMPRESSION_MARKS = (b'\x04\x00\x00\x00zstd', b'\x03\x00\x00\x00lz4')
+
+
+class RecordingFileError(InputError):
+    """A recording that cannot be used as it is; the message names the file and the problem."""
+
+
+class Message(NamedTuple):
+    """One recorded message: channel id, log (receive) and publish (source) times in int ns,
+    the publisher's sequence number and the CDR bytes."""
+    channel_id: int
+    log_time: int
+    publish_time: int
+    sequence: int
+    data: bytes
+
+
+class _Damaged(Exception):
+    """Bytes that do not decode as the record they should be."""
+
+
+@contextmanager
+def _mapped(path: Path) -> Iterator[mmap.mmap | bytes]:
+    try:
+        with open(path, 'rb') as f:
+            size = os.fstat(f.fileno()).st_size
+            if size == 0:
+                yield b''
+                return
+            with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+                yield buf
+    except FileNotFoundError:
+        raise RecordingFileError(f'{path}: no such file') from None
+    except IsADirectoryError:
+        raise RecordingFileError(f'{path}: is a directory, not an MCAP file') from None
+    except PermissionError:
+        raise RecordingFileError(f'{path}: permission denied') from None
+
+
+def _frame(buf, position: int, end: int) -> tuple[int, int, int]:
+    """(opcode, body start, body end) of the record at ``position``; _Damaged if it overruns."""
+    if position + 9 > end:
+        raise _Damaged(f'record header at byte {position} is cut off')
+    opcode, length = _RECORD_HEADER.unpack_from(buf, position)
+    if position + 9 + length > end:
+        raise _Damaged(f'record at byte {position} ({length} bytes) runs past the end')
+    return opcode, position + 9, position + 9 + length
+
+
+def _decode(opcode: int, body: bytes) -> McapRecord:
+    try:
+        return _DECODERS[opcode](ReadDataStream(io.BytesIO(body)))
+    except (McapError, struct.error, UnicodeDecodeError, ValueError) as exc:
+        raise _Damaged(f'{Opcode(opcode).name.lower()} record does not decode ({exc})') from None
+
+
+def chunk_content(chunk: Chunk) -> tuple[list[McapRecord], list[Message]]:
+    """(schema and channel records, messages) inside a chunk; _Damaged if it does not decode or
+    its CRC (when set) does not match."""
+    try:
+        if chunk.compression == 'zstd':
+            content = zstandard.ZstdDecompressor().decompress(
+                chunk.data, max_output_size=chunk.uncompressed_size)
+        elif chunk.compression == 'lz4':
+            content = lz4.frame.decompress(chunk.data)
+        elif chunk.compression == '':
+            content = chunk.data
+        else:
+            raise _Damaged(f'unknown compression {chunk.compression!r}')
+    except (zstandard.ZstdError, RuntimeError) as exc:
+        raise _Damaged(f'{chunk.compression} data does not decompress ({exc})') from None
+    if len(content) != chunk.uncompressed_size:
+        raise _Damaged(f'decompressed to {len(content)} bytes, not {chunk.uncompressed_size}')
+    if chunk.uncompressed_crc and zlib.crc32(content) != chunk.uncompressed_crc:
+        raise _Damaged('CRC mismatch')
+    records: list[McapRecord] = []
+    messages: list[Message] = []
+    position, end = 0, len(content)
+    unpack_message = _MESSAGE_FIELDS.unpack_from
+    while position < end:
+        opcode, start, stop = _frame(content, position, end)
+        if opcode == Opcode.MESSAGE:
+            if stop - start < _MESSAGE_FIELDS.size:
+                raise _Damaged(f'message record at byte {position} of the chunk is too short')
+            channel_id, sequence, log_time, publish_time = unpack_message(content, start)
+            messages.append(Message(channel_id, log_time, publish_time, sequence,
+                                    content[start + _MESSAGE_FIELDS.size:stop]))
+        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+            records.append(_decode(opcode, content[start:stop]))
+        position = stop
+    return records, messages
+
+
+# --- complete files ------------------------------------------------------------------------------
+
+@dataclass
+class Summary:
+    """What the summary section of a complete recording says.
+
+    schemas, channels : by id; statistics : message counts and time range (ns);
+    chunk_indexes, attachment_indexes : where chunks and attachments are;
+    metadata : name -> key/value strings of each metadata record (the last one of a name);
+    problems : readable-but-damaged parts (a metadata record that does not decode)
+    """
+    path: Path
+    profile: str
+    library: str
+    schemas: dict[int, Schema]
+    channels: dict[int, Channel]
+    statistics: Statistics | None
+    chunk_indexes: list[ChunkIndex]
+    attachment_indexes: list[AttachmentIndex]
+    metadata: dict[str, dict[str, str]]
+    problems: list[str] = field(default_factory=list)
+
+    def type_name(self, channel_id: int) -> str:
+        """'pkg/msg/Type' of a channel ('' if it has no schema)."""
+        schema = self.schemas.get(self.channels[channel_id].schema_id)
+        return schema.name if schema else ''
+
+    def message_counts(self) -> dict[str, int]:
+        """topic -> number of messages (from the statistics)."""
+        counts = self.statistics.channel_message_counts if self.statistics else {}
+        return {c.topic: counts.get(cid, 0) for cid, c in self.channels.items()}
+
+
+def _refuse_foreign(path: Path, buf, size: int) -> Header:
+    if size < len(MAGIC) or buf[:len(MAGIC)] != MAGIC:
+        raise RecordingFileError(f'{path}: not an MCAP file (it does not start with the MCAP '
+                                 'magic bytes)')
+    try:
+        opcode, start, stop = _frame(buf, len(MAGIC), size)
+        if opcode != Opcode.HEADER:
+            raise _Damaged('the first record is not a header')
+        header = _decode(opcode, buf[start:stop])
+    except _Damaged as exc:
+        raise RecordingFileError(f'{path}: damaged MCAP header: {exc}') from None
+    if header.profile != PROFILE:
+        raise RecordingFileError(f'{path}: an MCAP file of profile {header.profile!r}, not a ROS 2 '
+                                 f'recording (profile {PROFILE!r})')
+    return header
+
+
+def read_summary(path: str | os.PathLike) -> Summary:
+    """Summary of a complete recording; RecordingFileError for a file that is not one."""
+    path = Path(path)
+    with _mapped(path) as buf:
+        size = len(buf)
+        header = _refuse_foreign(path, buf, size)
+        footer_at = size - len(MAGIC) - _FOOTER_SIZE
+        recover_hint = (f'; `haptic-anatomy recover {path}` rewrites what is readable as a '
+                        'complete file')
+        if (footer_at < len(MAGIC) or buf[size - len(MAGIC):] != MAGIC
+                or buf[footer_at] != Opcode.FOOTER):
+            raise RecordingFileError(f'{path}: truncated (no footer at the end: the recording was '
+                                     f'not closed, e.g. the recorder was killed){recover_hint}')
+        footer = _decode(Opcode.FOOTER, buf[footer_at + 9:footer_at + _FOOTER_SIZE])
+        if footer.summary_start == 0:
+            raise RecordingFileError(f'{path}: has no summary section{recover_hint}')
+        if not len(MAGIC) < footer.summary_start <= footer_at:
+            raise RecordingFileError(f'{path}: damaged footer (summary offset '
+                                     f'{footer.summary_start} outside the file){recover_hint}')
+        if footer.summary_crc and footer.summary_crc != zlib.crc32(
+                buf[footer.summary_start:footer_at + 1 + 8 + 16]):
+            raise RecordingFileError(f'{path}: damaged summary (CRC mismatch){recover_hint}')
+        summary = Summary(path, header.profile, header.library, {}, {}, None, [], [], {})
+        metadata_indexes = []
+        position = footer.summary_start
+        try:
+            while position < footer_at:
+                opcode, start, stop = _frame(buf, position, footer_at)
+                if opcode in _DECODERS:
+                    record = _decode(opcode, buf[start:stop])
+                    if isinstance(record, Schema):
+                        summary.schemas[record.id] = record
+                    elif isinstance(record, Channel):
+                        summary.channels[record.id] = record
+                    elif isinstance(record, Statistics):
+                        summary.statistics = record
+                    elif isinstance(record, ChunkIndex):
+                        summary.chunk_indexes.append(record)
+                    elif isinstance(record, AttachmentIndex):
+                        summary.attachment_indexes.append(record)
+                    elif isinstance(record, MetadataIndex):
+                        metadata_indexes.append(record)
+                position = stop
+        except _Damaged as exc:
+            raise RecordingFileError(f'{path}: damaged summary: {exc}{recover_hint}') from None
+        for index in metadata_indexes:
+            try:
+                opcode, start, stop = _frame(buf, index.offset, size)
+                if opcode != Opcode.METADATA:
+                    raise _Damaged(f'no metadata record at byte {index.offset}')
+                record = _decode(opcode, buf[start:stop])
+                summary.metadata[record.name] = record.metadata
+            except _Damaged as exc:
+                summary.problems.append(f'metadata {index.name!r}: {exc}')
+    return summary
+
+
+def read_attachment(summary: Summary, index: AttachmentIndex) -> Attachment:
+    """An attachment of a complete recording; RecordingFileError if it does not decode."""
+    with _mapped(summary.path) as buf:
+        try:
+            opcode, start, stop = _frame(buf, index.offset, len(buf))
+            if opcode != Opcode.ATTACHMENT:
+                raise _Damaged(f'no attachment record at byte {index.offset}')
+            return _decode(opcode, buf[start:stop])
+        except _Damaged as exc:
+            raise RecordingFileError(f'{summary.path}: attachment {index.name!r}: {exc}') from None
+
+
+def offered_qos(summary: Summary, channel: Channel) -> list[dict]:
+    """The publishers' QoS profiles recorded with a channel (rosbag2 ``offered_qos_profiles``)."""
+    text = channel.metadata.get('offered_qos_profiles', '')
+    try:
+        profiles = yaml.safe_load(text) if text else []
+    except yaml.YAMLError as exc:
+        raise RecordingFileError(f'{summary.path}: topic {channel.topic}: offered_qos_profiles is '
+                                 f'not YAML ({exc})') from None
+    if not isinstance(profiles, list) or not all(isinstance(p, dict) for p in profiles):
+        raise RecordingFileError(f'{summary.path}: topic {channel.topic}: offered_qos_profiles is '
+                                 'not a list of QoS profiles')
+    return profiles
+
+
+def select_channels(summary: Summary, topics: Iterable[str] | None = None) -> dict[int, Channel]:
+    """Channels to play: those of ``topics`` (all must be in the file), or, by default, all of a
+    file that holds at least one of the workstation's topics (:data:`WORKSTATION_TOPICS`, matched
+    by their last name component). RecordingFileError otherwise."""
+    by_topic = {c.topic: c for c in summary.channels.values()}
+    if topics is not None:
+        topics = list(topics)
+        missing = [t for t in topics if t not in by_topic]
+        if missing:
+            raise RecordingFileError(f'{summary.path}: no topic {", ".join(missing)} in the '
+                                     f'recording (it has {", ".join(sorted(by_topic)) or "none"})')
+        return {by_topic[t].id: by_topic[t] for t in topics}
+    names = {t.rsplit('/', 1)[-1] for t in WORKSTATION_TOPICS}
+    if not any(t.rsplit('/', 1)[-1] in names for t in by_topic):
+        raise RecordingFileError(f'{summary.path}: none of the workstation\'s topics '
+                                 f'({", ".join(WORKSTATION_TOPICS)}) is in the recording (it has '
+                                 f'{", ".join(sorted(by_topic)) or "no topics"})')
+    return dict(summary.channels)
+
+
+def iter_messages(summary: Summary, channel_ids: Iterable[int] | None = None,
+                  on_problem: Callable[[str], None] | None = None) -> Iterator[Message]:
+    """Messages of a complete recording in log-time order (file order among equal times).
+
+    channel_ids : only these channels (default: all)
+    on_problem : called with a message for each chunk that does not decode; its messages are
+        skipped and the others still come (default: raise RecordingFileError)
+    """
+    wanted = set(summary.channels if channel_ids is None else channel_ids)
+    chunks = sorted((c for c in summary.chunk_indexes
+                     if not c.message_index_offsets or wanted & set(c.message_index_offsets)),
+                    key=lambda c: (c.message_start_time, c.chunk_start_offset))
+    order = itertools.count()
+    heap: list[tuple[int, int, Message]] = []
+    with _mapped(summary.path) as buf:
+        next_chunk = 0
+        while next_chunk < len(chunks) or heap:
+            while next_chunk < len(chunks) and (
+                    not heap or chunks[next_chunk].message_start_time <= heap[0][0]):
+                index = chunks[next_chunk]
+                next_chunk += 1
+                try:
+                    opcode, start, stop = _frame(buf, index.chunk_start_offset, len(buf))
+                    if opcode != Opcode.CHUNK:
+                        raise _Damaged('no chunk record there')
+                    _, messages = chunk_content(_decode(opcode, buf[start:stop]))
+                except _Damaged as exc:
+                    problem = (f'{summary.path}: chunk at byte {index.chunk_start_offset} '
+                               f'(log times {index.message_start_time}..{index.message_end_time}'
+                               f' ns) is unreadable ({exc}); its messages are skipped')
+                    if on_problem is None:
+                        raise RecordingFileError(problem) from None
+                    on_problem(problem)
+                    continue
+                for message in messages:
+                    if message.channel_id in wanted:
+                        heapq.heappush(heap, (message.log_time, next(order), message))
+            if heap:
+                yield heapq.heappop(heap)[2]
+
+
+# --- damaged files -------------------------------------------------------------------------------
+
+@dataclass
+class ChunkContent:
+    """A chunk that decodes: its schema/channel records and messages, in file order."""
+    offset: int
+    records: list[McapRecord]
+    messages: list[Message]
+
+
+@dataclass
+class LostChunk:
+    """A chunk (or a stretch of bytes) that does not decode; ``messages``: how many its message
+    indexes list (0 if they are gone too)."""
+    offset: int
+    length: int
+    reason: str
+    messages: int = 0
+
+
+@dataclass
+class ScanEnd:
+    """Where the readable data section ends: at ``offset``; ``complete`` if at a DataEnd or
+    footer record, else ``reason`` says why (truncated, damaged) and ``discarded`` bytes follow."""
+    offset: int
+    complete: bool
+    reason: str
+    discarded: int
+
+
+def _next_chunk_start(buf, after: int, size: int) -> int | None:
+    """Offset of the next plausible chunk record after ``after`` (by its compression string)."""
+    candidates = []
+    for mark in _COMPRESSION_MARKS:
+        found = buf.find(mark, after + _CHUNK_TO_COMPRESSION + 1)
+        while found != -1:
+            start = found - _CHUNK_TO_COMPRESSION
+            if buf[start] == Opcode.CHUNK:
+                try:
+                    _frame(buf, start, size)
+                    candidates.append(start)
+                    break
+                except _Damaged:
+                    pass
+            found = buf.find(mark, found + 1)
+    return min(candidates) if candidates else None
+
+
+def scan(path: str | os.PathLike) -> Iterator[McapRecord | ChunkContent | LostChunk | ScanEnd]:
+    """Walk a recording record by record, as far as it is readable, without its summary.
+
+    Yields the Header first, then in file order Schema, Channel, Metadata and Attachment records,
+    a ChunkContent per readable chunk (top-level messages come as one-message ChunkContents), a
+    LostChunk per chunk or stretch that is not, and a ScanEnd last. After damage it resumes at
+    the next chunk it can find, so a corrupt chunk costs only itself. RecordingFileError if the
+    file is not a ROS 2 MCAP file at all.
+    """
+    path = Path(path)
+    with _mapped(path) as buf:
+        size = len(buf)
+        header = _refuse_foreign(path, buf, size)
+        yield header
+        _, _, position = _frame(buf, len(MAGIC), size)
+        lost: LostChunk | None = None
+        while True:
+            try:
+                opcode, start, stop = _frame(buf, position, size)
+                if opcode not in _KNOWN_OPCODES and opcode < 0x80:
+                    raise _Damaged(f'unknown record type 0x{opcode:02x} at byte {position}')
+            except _Damaged as exc:
+                resume = _next_chunk_start(buf, position, size)
+                if lost is not None:
+                    yield lost
+                    lost = None
+                if resume is None:
+                    yield ScanEnd(position, False, str(exc), size - position)
+                    return
+                yield LostChunk(position, resume - position, str(exc))
+                position = resume
+                continue
+            if opcode == Opcode.MESSAGE_INDEX and lost is not None:
+                try:
+                    lost.messages += len(_decode(opcode, buf[start:stop]).records)
+                except _Damaged:
+                    pass
+                position = stop
+                continue
+            if lost is not None:
+                yield lost
+                lost = None
+            if opcode in (Opcode.DATA_END, Opcode.FOOTER):
+                yield ScanEnd(position, True, 'end of the data section', 0)
+                return
+            try:
+                if opcode == Opcode.CHUNK:
+                    records, messages = chunk_content(_decode(opcode, buf[start:stop]))
+                    yield ChunkContent(position, records, messages)
+                elif opcode == Opcode.MESSAGE:
+                    channel_id, sequence, log_time, publish_time = _MESSAGE_FIELDS.unpack_from(
+                        buf, start)
+                    yield ChunkContent(position, [], [Message(
+                        channel_id, log_time, publish_time, sequence,
+                        buf[start + _MESSAGE_FIELDS.size:stop])])
+                elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA,
+                                Opcode.ATTACHMENT):
+                    yield _decode(opcode, buf[start:stop])
+            except (_Damaged, struct.error) as exc:
+                lost = LostChunk(position, stop - position, str(exc))
+            position = stop

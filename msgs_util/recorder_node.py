@@ -1,0 +1,335 @@
+"""``session_recorder``: records the workstation's topics into one MCAP session file.
+
+The file is laid out as rosbag2 records it (:mod:`.recording`); ``ros2 bag info/play``, Foxglove
+and ``rosbags`` read it. Each topic of ``topics`` is subscribed as soon as a publisher appears
+(topics that appear later are picked up; the type comes from the graph), with the QoS rosbag2
+would request (reliable if every publisher offers it, transient local likewise). Messages are taken
+raw, never re-serialised: log time = the middleware's receive time, publish time = the source
+time, sequence = the publisher's sequence number. ``rate_limits`` thin a topic (the particles) by
+dropping messages.
+
+How messages are taken: the EventsExecutor of these rclpy wheels cannot deliver the message info
+(a subscription callback taking it fails with "SystemError: null argument to internal routine"),
+and the SingleThreadedExecutor costs tens of microseconds a message. So the subscriptions live on a
+second node, ``<name>_io``, that no executor spins; a timer of this node drains them every
+``poll_period`` (10 ms) with ``take_message`` and writes the batch in receive-time order. Nothing
+is late for it: the times come from the middleware, not from when the batch is taken; the reader
+history (``history_depth``) holds what arrives in between.
+
+Each file starts with a ``haptic_anatomy_session`` metadata record (session id, scene path and
+hash, model hash, every parameter, software version) and the scene file as an attachment.
+SIGINT/SIGTERM close the file properly; after SIGKILL or power loss everything up to the last chunk
+(``chunk_period``, 1 s) is on disk and ``haptic-anatomy recover`` completes it. A failed write (disk
+full, file-size limit) stops the recording with an error in the log, leaves a valid file and ends
+the node with exit status 1.
+
+``session_recorder --ros-args --params-file config/recorder.yaml [-p scene_path:=...]``
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import rclpy
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+from rclpy.subscription import Subscription
+
+from soft_tissue_sim import __version__
+
+from .nodes import ParameterError, declare, run_node
+from .recording import (COMPRESSIONS, SESSION_METADATA, WORKSTATION_TOPICS, DefinitionError,
+                        RecordingStopped, SessionWriter, message_class, qos_profiles_yaml)
+
+NS_PER_S = 1_000_000_000
+
+
+def qos_dict(qos: QoSProfile) -> dict[str, Any]:
+    """A QoS profile in the form :func:`.recording.qos_profiles_yaml` writes (rmw policy names,
+    durations as (sec, nsec))."""
+    def duration(d: Duration) -> tuple[int, int]:
+        return divmod(d.nanoseconds, NS_PER_S)
+    return {'history': qos.history.name.lower(), 'depth': qos.depth,
+            'reliability': qos.reliability.name.lower(),
+            'durability': qos.durability.name.lower(), 'deadline': duration(qos.deadline),
+            'lifespan': duration(qos.lifespan), 'liveliness': qos.liveliness.name.lower(),
+            'liveliness_lease_duration': duration(qos.liveliness_lease_duration),
+            'avoid_ros_namespace_conventions': qos.avoid_ros_namespace_conventions}
+
+
+@dataclass
+class _Tap:
+    """One recorded topic."""
+    topic: str
+    msg_type: type
+    channel_id: int
+    subscription: Subscription
+    period_ns: int          # keep at most one message per period (0: every message)
+    next_ns: int = 0
+    taken: int = 0
+    kept: int = 0
+
+
+def _parse_rate_limits(node: Node, entries: Sequence[str]) -> dict[str, float]:
+    limits = {}
+    for entry in entries:
+        topic, sep, rate = entry.partition('=')
+        try:
+            hz = float(rate)
+        except ValueError:
+            hz = float('nan')
+        if not sep or not topic.strip() or not hz > 0:
+            raise ParameterError(f'{node.get_name()}: rate_limits entry {entry!r} is not '
+                                 "'topic=rate' with a rate > 0 Hz (e.g. 'particles=10.0')")
+        limits[topic.strip()] = hz
+    return limits
+
+
+class SessionRecorder(Node):
+    """The recorder node; see the module docstring. ``exit_status``: 1 once a write failed."""
+
+    def __init__(self, name: str = 'session_recorder'):
+        super().__init__(name)
+        self.exit_status = 0
+        self._values: dict[str, Any] = {}
+        p = self._param
+        topics = p('topics', list(WORKSTATION_TOPICS), 'topics to record (relative names resolve '
+                   'in the node namespace); each is subscribed when a publisher appears')
+        rate_limits = p('rate_limits', ['particles=10.0'],
+                        "'topic=Hz': keep at most this many messages a second (drop the rest)")
+        output = p('output', '', 'session file to write (empty: '
+                   '<output_dir>/session_<session_id>.mcap); an existing file is refused')
+        output_dir = p('output_dir', '.', 'folder of session files when output is empty')
+        session_id = p('session_id', '', 'session id (empty: UTC date and time + random suffix)')
+        scene_path = p('scene_path', '', 'scene YAML of the session, attached to the file '
+                       '(empty: none)')
+        model_hash = p('model_hash', '', 'content hash of the simulated model')
+        chunk_period = p('chunk_period', 1.0, 'a chunk is written (and fsynced) this long after '
+                         'its first message: the most a crash can lose', low=0.01, high=60.0,
+                         unit='s')
+        chunk_max_bytes = p('chunk_max_bytes', 4 * 2 ** 20, 'a chunk is also written once this '
+                            'large (uncompressed)', low=4096, high=2 ** 30, unit='bytes')
+        compression = p('compression', 'zstd', f'chunk compression: {", ".join(COMPRESSIONS)}')
+        compression_level = p('compression_level', 1, 'zstd level (1 fast ... 19 small)',
+                              low=-7, high=22)
+        fsync = p('fsync', True, 'fsync every chunk (survives power loss, not only a crash)')
+        history_depth = p('history_depth', 500, 'reader history of each subscription: holds '
+                          'what arrives between two polls', low=1, high=100000)
+        poll_period = p('poll_period', 0.01, 'how often the subscriptions are drained',
+                        low=0.001, high=1.0, unit='s')
+        discovery_period = p('discovery_period', 0.5, 'how often missing topics are looked for',
+                             low=0.05, high=60.0, unit='s')
+        if compression not in COMPRESSIONS:
+            raise ParameterError(f'{name}: parameter compression must be one of '
+                                 f'{", ".join(COMPRESSIONS)}, not {compression!r}')
+        self._topics = [self._resolve(t, 'topics') for t in topics]
+        limits = {self._resolve(t, 'rate_limits'): hz
+                  for t, hz in _parse_rate_limits(self, rate_limits).items()}
+        unknown = sorted(set(limits) - set(self._topics))
+        if unknown:
+            raise ParameterError(f'{name}: rate_limits name topics that are not recorded: '
+                                 f'{", ".join(unknown)}')
+        self._period_ns = {t: int(NS_PER_S / hz) for t, hz in limits.items()}
+        self._history_depth = history_depth
+        self.session_id = session_id or (time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())
+                                         + '-' + uuid.uuid4().hex[:6])
+        scene = self._read_scene(scene_path)
+        path = Path(output) if output else Path(output_dir) / f'session_{self.session_id}.mcap'
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.writer = SessionWriter(path, chunk_period_s=chunk_period,
+                                        chunk_max_bytes=chunk_max_bytes, compression=compression,
+                                        compression_level=compression_level, fsync=fsync)
+        except OSError as exc:
+            raise ParameterError(f'{name}: cannot create the session file {path}: '
+                                 f'{exc.strerror or exc}') from None
+        self.path = path
+        self._taps: list[_Tap] = []
+        self._failed_topics: set[str] = set()
+        self._io = rclpy.create_node(f'{name}_io', namespace=self.get_namespace(),
+                                     context=self.context, use_global_arguments=False,
+                                     start_parameter_services=False)
+        try:
+            self._write_session_header(scene, model_hash)
+        except RecordingStopped as exc:
+            raise ParameterError(f'{name}: {exc}') from None
+        self._discover()
+        self._poll_timer = self.create_timer(poll_period, self._poll)
+        self._discovery_timer = self.create_timer(discovery_period, self._discover)
+        self.get_logger().info(f'recording session {self.session_id} to {path} '
+                               f'(topics: {", ".join(self._topics)})')
+
+    # -- setup ----------------------------------------------------------------------------------
+
+    def _param(self, name: str, default: Any, description: str, **kwargs: Any) -> Any:
+        value = declare(self, name, default, description, **kwargs)
+        self._values[name] = list(value) if isinstance(value, (list, tuple)) else value
+        return value
+
+    def _resolve(self, topic: str, parameter: str) -> str:
+        try:
+            return self.resolve_topic_name(topic)
+        except Exception as exc:  # rclpy raises several types for an invalid name
+            raise ParameterError(f'{self.get_name()}: parameter {parameter}: {topic!r} is not a '
+                                 f'valid topic name ({exc})') from None
+
+    def _read_scene(self, scene_path: str) -> tuple[Path, bytes] | None:
+        if not scene_path:
+            return None
+        path = Path(scene_path).expanduser().resolve()
+        try:
+            return path, path.read_bytes()
+        except OSError as exc:
+            raise ParameterError(f'{self.get_name()}: parameter scene_path: cannot read '
+                                 f'{scene_path}: {exc.strerror or exc}') from None
+
+    def _write_session_header(self, scene: tuple[Path, bytes] | None, model_hash: str) -> None:
+        now = time.time_ns()
+        self._values['use_sim_time'] = self.get_parameter('use_sim_time').value
+        info = {'session_id': self.session_id, 'software_version': __version__,
+                'model_hash': model_hash, 'scene_path': str(scene[0]) if scene else '',
+                'scene_attachment': scene[0].name if scene else '',
+                'scene_sha256': hashlib.sha256(scene[1]).hexdigest() if scene else '',
+                'started_at_ns': str(now), 'node': self.get_fully_qualified_name(),
+                'ros_distro': os.environ.get('ROS_DISTRO', 'jazzy'),
+                'parameters': json.dumps(self._values, sort_keys=True)}
+        self.writer.add_metadata(SESSION_METADATA, info)
+        if scene:
+            self.writer.add_attachment(scene[0].name, 'application/yaml', scene[1],
+                                       log_time=now, create_time=scene[0].stat().st_mtime_ns)
+
+    # -- topics ---------------------------------------------------------------------------------
+
+    def _discover(self) -> None:
+        """Subscribe each configured topic that has publishers and is not recorded yet."""
+        if self.writer.closed:
+            return
+        recorded = {tap.topic for tap in self._taps}
+        for topic in self._topics:
+            if topic in recorded or topic in self._failed_topics:
+                continue
+            infos = self.get_publishers_info_by_topic(topic)
+            if not infos:
+                continue
+            types = sorted({info.topic_type for info in infos})
+            if len(types) > 1:
+                self._failed_topics.add(topic)
+                self.get_logger().error(f'not recording {topic}: its publishers disagree on the '
+                                        f'type ({", ".join(types)})')
+                continue
+            try:
+                msg_type = message_class(types[0])
+                type_hash = str(infos[0].topic_type_hash)
+                channel_id = self.writer.add_topic(
+                    topic, types[0], qos_profiles_yaml([qos_dict(i.qos_profile) for i in infos]),
+                    '' if type_hash == 'INVALID' else type_hash)
+            except DefinitionError as exc:
+                self._failed_topics.add(topic)
+                self.get_logger().error(f'not recording {topic}: {exc}')
+                continue
+            except RecordingStopped as exc:
+                self._stop(exc)
+                return
+            reliable = all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
+            latched = all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                          for i in infos)
+            qos = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=self._history_depth,
+                reliability=ReliabilityPolicy.RELIABLE if reliable
+                else ReliabilityPolicy.BEST_EFFORT,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL if latched
+                else DurabilityPolicy.VOLATILE)
+            # taken by _poll, never by an executor: the callback is not called
+            subscription = self._io.create_subscription(msg_type, topic, lambda _msg: None, qos,
+                                                        raw=True)
+            self._taps.append(_Tap(topic, msg_type, channel_id, subscription,
+                                   self._period_ns.get(topic, 0)))
+            self.get_logger().info(f'recording {topic} ({types[0]}, {len(infos)} publisher(s), '
+                                   f'{qos.reliability.name.lower()})')
+
+    # -- recording ------------------------------------------------------------------------------
+
+    def _poll(self) -> None:
+        """Take every waiting message, write them in receive-time order, close a due chunk."""
+        batch = []
+        for tap in self._taps:
+            handle = tap.subscription.handle
+            with handle:
+                for _ in range(2 * self._history_depth):
+                    taken = handle.take_message(tap.msg_type, True)
+                    if taken is None:
+                        break
+                    data, info = taken
+                    received = info['received_timestamp'] or time.time_ns()
+                    tap.taken += 1
+                    if tap.period_ns:
+                        if received < tap.next_ns:
+                            continue
+                        tap.next_ns = max(tap.next_ns + tap.period_ns, received)
+                    tap.kept += 1
+                    batch.append((received, info['source_timestamp'], tap.channel_id, data,
+                                  info.get('publication_sequence_number') or 0))
+        batch.sort(key=lambda item: item[0])
+        try:
+            for received, sent, channel_id, data, sequence in batch:
+                self.writer.add_message(channel_id, received, sent, data, sequence)
+            self.writer.flush_if_due()
+        except RecordingStopped as exc:
+            self._stop(exc)
+
+    def _stop(self, exc: RecordingStopped) -> None:
+        """A write failed: the writer has closed the file; stop and end the node (status 1)."""
+        self.get_logger().error(str(exc))
+        self.exit_status = 1
+        for timer in (getattr(self, '_poll_timer', None), getattr(self, '_discovery_timer', None)):
+            if timer is not None:
+                timer.cancel()
+        self.context.try_shutdown()
+
+    def destroy_node(self) -> None:
+        """Close the session file (whatever ended the node), then the nodes."""
+        writer = getattr(self, 'writer', None)
+        if writer is not None and not writer.closed:
+            try:
+                if self.context.ok():
+                    self._poll()  # what arrived since the last poll
+                writer.close()
+            except RecordingStopped as exc:
+                self.get_logger().error(str(exc))
+                self.exit_status = 1
+        if writer is not None and self.exit_status == 0:
+            counts = ', '.join(f'{t.topic} {t.kept}' + (f' of {t.taken}' if t.period_ns else '')
+                               for t in self._taps) or 'no topics'
+            self.get_logger().info(f'closed {self.path}: {writer.message_count} messages '
+                                   f'({counts})')
+        io = getattr(self, '_io', None)
+        if io is not None:
+            io.destroy_node()
+        super().destroy_node()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``session_recorder`` (``ros2 run haptic_anatomy session_recorder``)."""
+    # a file-size limit must end the recording with an error, not kill the process
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    nodes: list[SessionRecorder] = []
+
+    def make() -> SessionRecorder:
+        nodes.append(SessionRecorder())
+        return nodes[-1]
+
+    status = run_node(make, argv, description='Record the workstation topics to an MCAP session '
+                      'file (rosbag2 layout).')
+    return status or (nodes[0].exit_status if nodes else 0)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,286 @@
+"""Time integrators of the simulation loop (MODEL.md section 5, steps 8-9).
+
+Each integrator advances the particles that are not held (held: fixed to hard tissue, or contact
+particles that the tool has already set on its surface, patent step 4) by one step dt, from the
+forces that the engine computed at the current state (patent steps 6-7).
+
+``explicit`` -- the patent's literal scheme: positions, then velocities::
+
+    x(t + dt) = x + dt v + dt^2 f / m,      v(t + dt) = (x(t + dt) - x) / dt
+
+which is the semi-implicit (symplectic) Euler method, v' = v + dt f / m, x' = x + dt v'. It
+conserves a modified energy (its energy error stays bounded, of order dt) but is only
+conditionally stable: dt must stay below about 2 / omega_max of the mesh (MODEL.md: 0.83 ms at
+E = 10 kPa and 0.26 ms at E = 100 kPa on a 5k-particle liver mesh); per-spring damping lowers the
+limit further.
+
+``implicit`` (the default) -- backward Euler linearised once per step with the
+constraint-filtered conjugate gradient of Baraff and Witkin (1998), matrix-free::
+
+    (M + dt C + dt^2 K) dv = dt (f + dt (-K) v),   v' = v + dv,   x' = x + dt v'
+
+with K the positive semidefinite spring stiffness (geometric term of compressed springs dropped,
+bending linearised), C the damping along the springs, held particles filtered out of the solve
+(their dv is 0), a 3x3 block-Jacobi preconditioner, the previous step's dv as a warm start and a
+relative residual tolerance with an iteration cap. Backward Euler is unconditionally stable for
+any stiffness and damping and only damps (it never adds energy): the stability matrix of
+test/test_integrators.py runs it at dt = 1 ms for E from 1 kPa to 1 MPa and zeta from 0 to 1.
+
+Why this default, measured on this 2-core machine (one thread; 5k-particle block, 35k springs;
+figures also in bench/physics.py):
+
+- Liu et al. 2013 (local/global with a prefactored global matrix): MEASURED.md reports 17 ms per
+  step at 5k particles (SuperLU, 5 iterations), 17x over the 1 ms budget; its constant matrix also
+  has to be refactorised whenever the set of held contact particles changes (every few steps while
+  the tool moves) or a contact-only interface spring switches. Rejected.
+- XPBD: unconditionally stable too, but Gauss-Seidel constraint projection is a sequential,
+  non-vectorisable sweep (XPBD_MEASUREMENT below), and a stiff material needs many sweeps per
+  step, otherwise it comes out softer than its E, which would bias the feedback force; its
+  forces are Lagrange multipliers, not the spring forces of MODEL.md that the feedback force is
+  defined by. Rejected.
+- Implicit Euler: one force pass plus a few matrix-vector products per step, each a vectorised
+  pass over the springs like the force pass; on soft tissue at dt = 1 ms the system is well
+  conditioned (dt^2 k / m is small) and CG converges in a few iterations; stiff materials take
+  more iterations, never blow up. Chosen.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from .forces import (ForceField, SpringNetwork, gather_springs, spring_differences,
+                     spring_stiffness)
+
+_JIT = dict(cache=True, error_model='numpy', nogil=True)
+
+
+@numba.njit(**_JIT)
+def _symplectic_euler(x, v, f, inverse_mass, free, dt):
+    for p in range(len(x)):
+        if free[p]:
+            for a in range(3):
+                v[p, a] += dt * f[p, a] * inverse_mass[p]
+                x[p, a] += dt * v[p, a]
+
+
+class SymplecticEuler:
+    """The patent's explicit scheme, positions then velocities (see the module docstring)."""
+
+    name = 'explicit'
+    #: the forces passed to :meth:`advance` include the damping term
+    damped_forces = True
+
+    def __init__(self, network: SpringNetwork, masses: np.ndarray, dt: float) -> None:
+        self.dt = float(dt)
+        self.inverse_mass = np.ascontiguousarray(1.0 / masses)
+
+    def reset(self) -> None:
+        """Forget the state carried from step to step (none for this scheme)."""
+
+    def advance(self, field: ForceField, positions: np.ndarray, velocities: np.ndarray,
+                forces: np.ndarray, held: np.ndarray) -> None:
+        """Advance the particles that are not held by one step, in place.
+
+        field : the force field that computed ``forces`` at this state
+        positions : (n, 3) float, m; velocities : (n, 3) float, m/s
+        forces : (n, 3) float, N, total (internal + external) force at this state
+        held : (n,) bool, particles that keep their position and velocity
+        """
+        _symplectic_euler(positions, velocities, forces, self.inverse_mass, ~held, self.dt)
+
+
+@numba.njit(**_JIT)
+def _coefficients(r, per_spring, k, c, kb, l0, dt, coef):
+    """Per spring, from r = x_j - x_i (3, S) and the active flag per_spring[3]: coef rows 0-2 the
+    unit direction d, row 3 dt c + dt^2 (k_along - k_across), row 4 dt^2 k_across, row 5 dt c,
+    so that (dt C_e + dt^2 K_e) u = row3 (d . u) d + row4 u for a relative vector u."""
+    for e in range(r.shape[1]):
+        rx = r[0, e]
+        ry = r[1, e]
+        rz = r[2, e]
+        length = np.sqrt(rx * rx + ry * ry + rz * rz)
+        inv = 1.0 / length if length > 0.0 else 0.0
+        on = per_spring[3, e]
+        along, across = spring_stiffness(length, k[e], kb[e], l0[e], on)
+        damp = dt * c[e] * on
+        coef[0, e] = rx * inv
+        coef[1, e] = ry * inv
+        coef[2, e] = rz * inv
+        coef[3, e] = damp + dt * dt * (along - across)
+        coef[4, e] = dt * dt * across
+        coef[5, e] = damp
+
+
+@numba.njit(**_JIT)
+def _spring_products(u, coef, out):
+    """out[:, e] = (dt C_e + dt^2 K_e) u[:, e] for every spring."""
+    for e in range(u.shape[1]):
+        dx = coef[0, e]
+        dy = coef[1, e]
+        dz = coef[2, e]
+        s = coef[3, e] * (dx * u[0, e] + dy * u[1, e] + dz * u[2, e])
+        b = coef[4, e]
+        out[0, e] = s * dx + b * u[0, e]
+        out[1, e] = s * dy + b * u[1, e]
+        out[2, e] = s * dz + b * u[2, e]
+
+
+@numba.njit(**_JIT)
+def _apply(p, masses, free, coef, first, second, start, middle, spring, u, g, out):
+    """out = S (M + dt C + dt^2 K) p, S zeroing the rows of held particles."""
+    spring_differences(p, first, second, u)
+    _spring_products(u, coef, g)
+    gather_springs(start, middle, spring, g, out)
+    for i in range(len(p)):
+        for a in range(3):
+            out[i, a] = (masses[i] * p[i, a] - out[i, a]) * free[i]
+
+
+@numba.njit(**_JIT)
+def _held_drag(v, held, free, first, second, start, spring, coef, rhs):
+    """rhs[o] += dt c ((v_h . d) d) for each free particle o joined to a moving held particle h:
+    the damping drag of the particles the tool moves (their velocity is not solved for)."""
+    for h in range(len(v)):
+        if not held[h] or (v[h, 0] == 0.0 and v[h, 1] == 0.0 and v[h, 2] == 0.0):
+            continue
+        for q in range(start[h], start[h + 1]):
+            e = spring[q]
+            o = second[e] if first[e] == h else first[e]
+            if free[o] == 0.0:
+                continue
+            s = coef[5, e] * (coef[0, e] * v[h, 0] + coef[1, e] * v[h, 1] + coef[2, e] * v[h, 2])
+            rhs[o, 0] += s * coef[0, e]
+            rhs[o, 1] += s * coef[1, e]
+            rhs[o, 2] += s * coef[2, e]
+
+
+@numba.njit(**_JIT)
+def _dot(a, b):
+    s = 0.0
+    for i in range(a.shape[0]):
+        s += a[i, 0] * b[i, 0] + a[i, 1] * b[i, 1] + a[i, 2] * b[i, 2]
+    return s
+
+
+@numba.njit(**_JIT)
+def _implicit_step(x, v, f, masses, held, free, inverse_diagonal, first, second, k, c, kb, l0,
+                   start, middle, spring, r, per_spring, dt, tolerance, floor, max_iterations,
+                   coef, u, g, w, rhs, res, z, p, ap):
+    """One linearised backward-Euler step for the new velocity w = v(t + dt) of the free
+    particles, (M + dt C + dt^2 K) w = M v + dt f (f without damping), by preconditioned CG
+    from w = v, until r . P^-1 r <= max(tolerance^2 rhs . P^-1 rhs, floor); returns the
+    number of CG iterations."""
+    n = len(x)
+    _coefficients(r, per_spring, k, c, kb, l0, dt, coef)
+    for i in range(n):
+        for a in range(3):
+            rhs[i, a] = (masses[i] * v[i, a] + dt * f[i, a]) * free[i]
+            w[i, a] = v[i, a] * free[i]
+    _held_drag(v, held, free, first, second, start, spring, coef, rhs)
+    _apply(w, masses, free, coef, first, second, start, middle, spring, u, g, ap)
+    for i in range(n):
+        for a in range(3):
+            res[i, a] = rhs[i, a] - ap[i, a]
+            z[i, a] = res[i, a] * inverse_diagonal[i]
+            p[i, a] = z[i, a]
+    scale = 0.0
+    for i in range(n):
+        for a in range(3):
+            scale += rhs[i, a] * rhs[i, a] * inverse_diagonal[i]
+    rz = _dot(res, z)
+    target = max(tolerance * tolerance * scale, floor)
+    iterations = 0
+    while iterations < max_iterations and rz > target:
+        _apply(p, masses, free, coef, first, second, start, middle, spring, u, g, ap)
+        pap = _dot(p, ap)
+        if pap <= 0.0:
+            break
+        alpha = rz / pap
+        for i in range(n):
+            for a in range(3):
+                w[i, a] += alpha * p[i, a]
+                res[i, a] -= alpha * ap[i, a]
+                z[i, a] = res[i, a] * inverse_diagonal[i]
+        rz_new = _dot(res, z)
+        beta = rz_new / rz
+        rz = rz_new
+        for i in range(n):
+            for a in range(3):
+                p[i, a] = z[i, a] + beta * p[i, a]
+        iterations += 1
+    for i in range(n):
+        if free[i] != 0.0:
+            for a in range(3):
+                v[i, a] = w[i, a]
+                x[i, a] += dt * w[i, a]
+    return iterations
+
+
+class ImplicitEuler:
+    """Backward Euler with constraint-filtered, preconditioned CG (see the module docstring).
+
+    tolerance : relative residual of the linear solve (preconditioned norm)
+    velocity_tolerance : m/s; the solve also stops when the mass-weighted RMS velocity correction
+        it would still make is below this (a model at rest needs no iterations)
+    max_iterations : CG iteration cap per step
+    After :meth:`advance`, ``iterations`` is the number of CG iterations of that step.
+    """
+
+    name = 'implicit'
+    #: the forces passed to :meth:`advance` leave the damping term out: it is solved implicitly
+    damped_forces = False
+
+    def __init__(self, network: SpringNetwork, masses: np.ndarray, dt: float,
+                 tolerance: float = 1e-3, velocity_tolerance: float = 1e-6,
+                 max_iterations: int = 30) -> None:
+        self.network = network
+        self.dt = float(dt)
+        self.tolerance = float(tolerance)
+        self.floor = float(np.sum(masses)) * float(velocity_tolerance) ** 2
+        self.max_iterations = int(max_iterations)
+        self.masses = np.ascontiguousarray(masses, np.float64)
+        n, s = network.n_particles, network.n_springs
+        # the per-spring coefficients and differences of the solve in single precision (the
+        # solve is memory-bound; measured 20% faster per iteration), sums in double precision
+        self.coef = np.zeros((6, s), np.float32)
+        self.u = np.zeros((3, s), np.float32)
+        self.g = np.zeros((3, s))
+        self.buffers = [np.zeros((n, 3)) for _ in range(6)]
+        self.free = np.zeros(n)
+        self.inverse_diagonal = 1.0 / self._rest_diagonal()
+        self.iterations = 0
+
+    def _rest_diagonal(self) -> np.ndarray:
+        """Mean diagonal entry of M + dt C + dt^2 K per particle at rest (Jacobi preconditioner):
+        m_i + sum over its springs of (dt c + dt^2 k) / 3 + dt^2 k_b / l0."""
+        net, dt = self.network, self.dt
+        inv_l0 = np.divide(1.0, net.rest_length, out=np.zeros(net.n_springs),
+                           where=net.rest_length > 0)
+        per_spring = (dt * net.damping + dt * dt * net.stiffness) / 3.0 \
+            + dt * dt * net.bending * inv_l0
+        ends = np.concatenate([net.first, net.second])
+        return self.masses + np.bincount(ends, weights=np.tile(per_spring, 2),
+                                         minlength=net.n_particles)
+
+    def reset(self) -> None:
+        """Forget any state carried from step to step."""
+        self.iterations = 0
+
+    def advance(self, field: ForceField, positions: np.ndarray, velocities: np.ndarray,
+                forces: np.ndarray, held: np.ndarray) -> None:
+        """Advance the particles that are not held by one step, in place (arguments as
+        :meth:`SymplecticEuler.advance`; ``forces`` without the damping term)."""
+        net = self.network
+        np.logical_not(held, out=self.free, casting='unsafe')
+        w, rhs, res, z, p, ap = self.buffers
+        self.iterations = _implicit_step(
+            positions, velocities, forces, self.masses, held, self.free, self.inverse_diagonal,
+            net.first, net.second, net.stiffness, net.damping, net.bending, net.rest_length,
+            net.adjacency_start, net.adjacency_middle, net.adjacency_spring,
+            field.relative_position, field.per_spring, self.dt, self.tolerance, self.floor,
+            self.max_iterations, self.coef, self.u, self.g, w, rhs, res, z, p, ap)
+
+
+#: Integrators by name; the first is the default.
+INTEGRATORS = {'implicit': ImplicitEuler, 'explicit': SymplecticEuler}
+DEFAULT_INTEGRATOR = 'implicit'

@@ -1,0 +1,465 @@
+"""haptic_bridge over real DDS: in one process (bridge and probe in one executor) and across
+processes (the bridge, or a stand-in simulator, as a child process that is stopped by a signal)."""
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+import rclpy.exceptions
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseStamped, Wrench, WrenchStamped
+from rclpy.context import Context
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Joy
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+
+from haptic_bridge.bridge_node import HapticBridge
+from haptic_bridge.mapping import DeviceMapping, quaternion_from_rpy
+from msgs_util.convert import (pose_from_msg, pose_stamped, wrench_stamped,
+                               wrench_stamped_from_msg)
+from msgs_util.nodes import STREAM_QOS, ParameterError, spin_until
+
+REPO = Path(__file__).resolve().parents[1]
+IDENTITY = (0.0, 0.0, 0.0, 1.0)
+YAW_90 = [0.0, 0.0, math.pi / 2]     # device x -> scene y, device y -> scene -x
+#: Generous bounds for a loaded 2-core machine (s).
+CONNECT_TIMEOUT, REPLY_TIMEOUT, SLACK = 20.0, 1.0, 0.15
+
+#: Fast response for tests that are not about the rate limit or the continuous limit.
+FAST = {'continuous_force': 0.0, 'max_force_rate': 1e5, 'diagnostics_rate': 0.0}
+
+
+@dataclass
+class Reply:
+    received: float          # monotonic s
+    force: np.ndarray        # N, device frame
+    torque: np.ndarray
+    stamp: int               # ns, of the pose answered
+    frame: str
+
+
+class Probe(Node):
+    """Stands in for the device driver (poses out, wrenches in) and the simulator (feedback out)."""
+
+    def __init__(self, context: Context) -> None:
+        super().__init__('probe', context=context)
+        self.pose_pub = self.create_publisher(PoseStamped, 'measured_cp', STREAM_QOS)
+        self.feedback_pub = self.create_publisher(WrenchStamped, 'feedback_wrench', STREAM_QOS)
+        self.joy_pub = self.create_publisher(Joy, 'joy', 10)
+        self.replies: list[Reply] = []
+        self.by_stamp: dict[int, Reply] = {}
+        self.sent_at: dict[int, float] = {}          # pose stamp -> monotonic s it was sent
+        self.tool: dict[int, tuple[np.ndarray, np.ndarray, str]] = {}
+        self.feedback_seen: list[float] = []
+        self.adapters: dict[str, list] = {'wrench': [], 'array': []}
+        self.create_subscription(WrenchStamped, 'servo_cf', self._on_reply, STREAM_QOS)
+        self.create_subscription(PoseStamped, 'tool_pose', self._on_tool, STREAM_QOS)
+        self.create_subscription(WrenchStamped, 'feedback_wrench',
+                                 lambda m: self.feedback_seen.append(time.monotonic()), STREAM_QOS)
+        self.create_subscription(Wrench, 'servo_cf_wrench',
+                                 lambda m: self.adapters['wrench'].append(m), STREAM_QOS)
+        self.create_subscription(Float64MultiArray, 'servo_cf_array',
+                                 lambda m: self.adapters['array'].append(m), STREAM_QOS)
+        self._stamp = 1_000_000_000
+
+    def _on_reply(self, msg: WrenchStamped) -> None:
+        force, torque, stamp, frame = wrench_stamped_from_msg(msg)
+        reply = Reply(time.monotonic(), force, torque, stamp, frame)
+        self.replies.append(reply)
+        self.by_stamp[stamp] = reply
+
+    def _on_tool(self, msg: PoseStamped) -> None:
+        p, q, stamp, frame = pose_from_msg(msg)
+        self.tool[stamp] = (p, q, frame)
+
+    def send_pose(self, position, quaternion=IDENTITY, frame='device', stamp=None) -> int:
+        self._stamp += 1_000_000
+        stamp = self._stamp if stamp is None else stamp
+        self.sent_at[stamp] = time.monotonic()
+        self.pose_pub.publish(pose_stamped(np.asarray(position, float),
+                                           np.asarray(quaternion, float), stamp, frame))
+        return stamp
+
+    def send_feedback(self, force, torque=(0.0, 0.0, 0.0), frame='scene') -> None:
+        self.feedback_pub.publish(wrench_stamped(np.asarray(force, float),
+                                                 np.asarray(torque, float), time.time_ns(),
+                                                 frame))
+
+
+def exchange(executor, probe: Probe, position, feedback=None, **pose) -> Reply | None:
+    """Send feedback (if given) and one device pose; spin until the pose's reply arrives."""
+    if feedback is not None:
+        probe.send_feedback(feedback)
+    stamp = probe.send_pose(position, **pose)
+    spin_until(executor, lambda: stamp in probe.by_stamp, REPLY_TIMEOUT)
+    return probe.by_stamp.get(stamp)
+
+
+def run_for(executor, probe, seconds, position=(0.0, 0.0, 0.0), feedback=None) -> list[Reply]:
+    """Lock-step exchanges for ``seconds``; returns the replies received meanwhile."""
+    start = len(probe.replies)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        exchange(executor, probe, position, feedback)
+    return probe.replies[start:]
+
+
+def connect(executor, probe: Probe, subscribers: int = 1) -> None:
+    """Wait until the bridge answers poses and hears feedback."""
+    def ready():
+        if probe.feedback_pub.get_subscription_count() < subscribers + 1:   # + the probe
+            return False
+        return exchange(executor, probe, (0.0, 0.0, 0.0)) is not None
+    deadline = time.monotonic() + CONNECT_TIMEOUT
+    while not ready():
+        assert time.monotonic() < deadline, 'the bridge did not connect'
+        spin_until(executor, lambda: False, 0.05)
+
+
+@pytest.fixture
+def graph():
+    """start(**parameters) -> (executor, bridge, probe) in a private rclpy context."""
+    context = Context()
+    rclpy.init(context=context)
+    executor = EventsExecutor(context=context)
+    nodes = []
+
+    def start(**parameters):
+        bridge = HapticBridge(context=context, parameter_overrides=[
+            Parameter(name, value=value) for name, value in parameters.items()])
+        probe = Probe(context)
+        for node in (bridge, probe):
+            executor.add_node(node)
+            nodes.append(node)
+        connect(executor, probe)
+        return executor, bridge, probe
+
+    yield start
+    for node in nodes:
+        executor.remove_node(node)
+        node.destroy_node()
+    executor.shutdown()
+    rclpy.shutdown(context=context)
+
+
+@pytest.fixture
+def processes():
+    """Child processes started by a test; stopped with SIGINT (then SIGKILL) at teardown."""
+    children: list[subprocess.Popen] = []
+    yield children
+    for child in children:
+        if child.poll() is None:
+            child.send_signal(signal.SIGINT)
+    for child in children:
+        try:
+            child.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+
+
+def _norm(v) -> float:
+    return float(np.linalg.norm(v))
+
+
+# --- in one process ------------------------------------------------------------------------------
+
+def test_pose_in_gives_tool_pose_in_scene_and_rotated_wrench_in_device_frame(graph):
+    params = dict(FAST, scale=2.0, rotation_rpy=YAW_90, offset=[0.1, 0.0, 0.0],
+                  wrench_adapter=True, array_adapter=6)
+    executor, bridge, probe = graph(**params)
+    device_p = np.array([0.01, 0.02, 0.03])
+    device_q = quaternion_from_rpy(0.1, 0.0, 0.0)
+    replies = [exchange(executor, probe, device_p, feedback=(0.0, 1.5, 0.0), quaternion=device_q)
+               for _ in range(30)]
+    last = replies[-1]
+    # the scene force +y (anterior: pushes the hand up in the scene) is device +x under yaw 90
+    assert last.frame == 'device'
+    np.testing.assert_allclose(last.force, [1.5, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_array_equal(last.torque, [0.0, 0.0, 0.0])
+    # the tool pose: scale * R p + offset, in the scene frame, stamped like the device pose
+    tool_p, tool_q, frame = probe.tool[last.stamp]
+    assert frame == 'scene'
+    np.testing.assert_allclose(tool_p, [0.1 - 0.04, 0.02, 0.06], atol=1e-12)
+    # and it maps back onto the device pose (the frame mapping round-trips over DDS)
+    mapping = DeviceMapping(scale=2.0, rotation=quaternion_from_rpy(*YAW_90),
+                            offset=(0.1, 0.0, 0.0))
+    back_p, back_q = mapping.unmap_pose(tool_p, tool_q)
+    np.testing.assert_allclose(back_p, device_p, atol=1e-12)
+    np.testing.assert_allclose(abs(back_q @ device_q), 1.0, atol=1e-12)
+    # every pose was answered; the adapters carry the same wrench
+    assert all(r is not None for r in replies)
+    spin_until(executor, lambda: probe.adapters['wrench'] and probe.adapters['array'], 1.0)
+    assert probe.adapters['wrench'][-1].force.x == pytest.approx(1.5)
+    np.testing.assert_allclose(probe.adapters['array'][-1].data, [1.5, 0, 0, 0, 0, 0], atol=1e-12)
+
+
+def test_force_clamp_and_rate_limit_hold(graph):
+    executor, bridge, probe = graph(peak_force=2.0, continuous_force=0.0, max_force_rate=50.0,
+                                    diagnostics_rate=0.0)
+    sent, replies = [], []
+    start = time.monotonic()
+    while time.monotonic() < start + 0.3:
+        t = time.monotonic()
+        reply = exchange(executor, probe, (0.0, 0.0, 0.0), feedback=(0.0, 0.0, 10.0))
+        if reply is not None:
+            sent.append(t)
+            replies.append(reply)
+    force = np.array([r.force for r in replies])
+    received = np.array([r.received for r in replies])
+    magnitude = np.linalg.norm(force, axis=1)
+    assert magnitude.max() <= 2.0 + 1e-9                       # the peak clamp
+    # the rate limit: two successive replies differ by at most 50 N/s times the time between
+    # them (the bridge computed them after the first pose was sent and before the second reply
+    # arrived), and at most 50 N/s times the 10 ms of max_output_interval
+    steps = np.linalg.norm(np.diff(force, axis=0), axis=1)
+    assert np.all(steps <= 50.0 * np.minimum(received[1:] - np.array(sent[:-1]), 0.01) + 1e-9)
+    assert magnitude[0] <= 50.0 * 0.01 + 1e-9
+    reached = received[np.argmax(magnitude >= 2.0 - 1e-9)]
+    assert reached - start >= (2.0 - 50.0 * 0.01) / 50.0     # a ramp of at least 30 ms
+    np.testing.assert_allclose(force[-1], [0.0, 0.0, 2.0])    # reached, direction kept
+
+
+def test_bad_poses_and_feedback_change_nothing(graph):
+    executor, bridge, probe = graph(**FAST)
+    steady = run_for(executor, probe, 0.1, feedback=(0.0, 0.5, 0.0))[-1]
+    np.testing.assert_allclose(steady.force, [0.0, 0.5, 0.0])
+    refused, accepted = [], []
+    for pose in ({'position': (math.nan, 0.0, 0.0)},
+                 {'position': (0.0, math.inf, 0.0)},
+                 {'position': (0.0, 0.0, 0.0), 'quaternion': (0.0, 0.0, 0.0, 0.0)},
+                 {'position': (0.0, 0.0, 0.0), 'frame': 'world'},
+                 {'position': (0.0, 0.0, 0.0), 'stamp': 5}):              # time went back
+        reply = exchange(executor, probe, feedback=(0.0, 0.5, 0.0), **pose)
+        assert reply is not None, f'{pose} was not answered'
+        np.testing.assert_allclose(reply.force, steady.force)            # the last safe wrench
+        refused.append(reply.stamp)
+    # NaN feedback, and feedback in another frame, are refused: the force stays
+    for feedback in ({'force': (math.nan, 0.0, 0.0)}, {'force': (0.0, 3.0, 0.0), 'frame': 'x'}):
+        probe.send_feedback(**feedback)
+        reply = exchange(executor, probe, (0.0, 0.0, 0.0))
+        np.testing.assert_allclose(reply.force, steady.force)
+        accepted.append(reply.stamp)
+    # a valid pose (empty frame id: taken as the device frame) gets its tool pose; none came
+    # for the refused ones
+    accepted.append(exchange(executor, probe, (0.0, 0.0, 0.0), frame='').stamp)
+    spin_until(executor, lambda: set(accepted) <= set(probe.tool), REPLY_TIMEOUT)
+    assert set(accepted) <= set(probe.tool)
+    assert not set(refused) & set(probe.tool)
+    assert bridge.refused_poses == 5 and bridge.refused_feedback == 2
+    # after poses were stale for pose_timeout, an earlier stamp starts a new timeline (a driver
+    # that restarted): accepted
+    spin_until(executor, lambda: False, 0.1)
+    restarted = exchange(executor, probe, (0.0, 0.0, 0.0), stamp=7).stamp
+    assert spin_until(executor, lambda: restarted in probe.tool, REPLY_TIMEOUT)
+    assert bridge.refused_poses == 5
+
+
+def test_workspace_clamp_and_jump_limit_over_dds(graph):
+    executor, bridge, probe = graph(**FAST, workspace_min=[-0.1, -0.1, -0.1],
+                                    workspace_max=[0.1, 0.1, 0.1], max_step=0.02)
+    exchange(executor, probe, (0.0, 0.0, 0.0))
+    stamps = [exchange(executor, probe, (0.0, 0.0, 5.0)).stamp for _ in range(8)]
+    spin_until(executor, lambda: stamps[-1] in probe.tool, REPLY_TIMEOUT)
+    z = [probe.tool[s][0][2] for s in stamps if s in probe.tool]
+    assert len(z) >= 6
+    assert np.all(np.diff([0.0] + z) <= 0.02 + 1e-12)        # the jump is slowed to 2 cm a sample
+    assert z[-1] == pytest.approx(0.1)                       # and ends clamped on the box
+    assert bridge.jumps >= 4 and bridge.clamped_poses >= 8
+
+
+def test_watchdog_ramps_to_zero_when_device_poses_stop(graph):
+    executor, bridge, probe = graph(**dict(FAST, max_force_rate=20.0), pose_timeout=0.05,
+                                    stale_ramp_time=0.02)
+    steady = run_for(executor, probe, 0.2, feedback=(0.0, 0.0, 1.0))[-1]
+    np.testing.assert_allclose(steady.force, [0.0, 0.0, 1.0])
+    last_pose = time.monotonic()
+    count = len(probe.replies)
+
+    sent = [last_pose]
+
+    def keep_feedback_until_zero():         # at 1 kHz, as a simulator would
+        if time.monotonic() - sent[-1] >= 0.001:
+            probe.send_feedback((0.0, 0.0, 1.0))
+            sent.append(time.monotonic())
+        return len(probe.replies) > count and not probe.replies[-1].force.any()
+    assert spin_until(executor, keep_feedback_until_zero, 2.0)
+    assert probe.replies[-1].received <= last_pose + 0.05 + 0.02 + SLACK
+    assert len(probe.replies) - count >= 2              # a ramp, not one jump to zero
+
+
+def test_clutch_holds_the_tool_and_releases_it_without_a_jump(graph):
+    executor, bridge, probe = graph(**FAST, clutch_button=1)
+    assert spin_until(executor, lambda: probe.joy_pub.get_subscription_count() > 0, 5.0)
+
+    def clutch(pressed):
+        probe.joy_pub.publish(Joy(buttons=[0, int(pressed)]))
+        assert spin_until(executor, lambda: bridge.clutch == pressed, REPLY_TIMEOUT)
+
+    def tool_at(position):
+        reply = exchange(executor, probe, position, feedback=(0.0, 0.0, 0.3))
+        spin_until(executor, lambda: reply.stamp in probe.tool, REPLY_TIMEOUT)
+        return probe.tool[reply.stamp][0], reply.force
+
+    before, force = tool_at((0.01, 0.0, 0.0))
+    np.testing.assert_allclose(force, [0.0, 0.0, 0.3])
+    clutch(True)
+    for x in (0.02, 0.04, 0.06):
+        held, force = tool_at((x, 0.01, 0.0))
+        np.testing.assert_allclose(held, before, atol=1e-12)
+    assert not force.any()                        # disengaged: the force went to zero
+    clutch(False)
+    after, _ = tool_at((0.06, 0.01, 0.0))
+    np.testing.assert_allclose(after, before, atol=1e-12)
+    moved, _ = tool_at((0.07, 0.01, 0.0))
+    np.testing.assert_allclose(moved - before, [0.01, 0.0, 0.0], atol=1e-12)
+
+
+def test_diagnostics_report_state(graph):
+    executor, bridge, probe = graph(**dict(FAST, diagnostics_rate=50.0))
+    statuses = []
+    probe.create_subscription(DiagnosticArray, '/diagnostics',
+                              lambda m: statuses.extend(m.status), 10)
+    run_for(executor, probe, 0.1, feedback=(0.0, 0.2, 0.0))
+    assert spin_until(executor, lambda: statuses, 2.0)
+    ok = statuses[-1]
+    values = {v.key: v.value for v in ok.values}
+    assert ok.level == DiagnosticStatus.OK and ok.hardware_id == 'device'
+    assert int(values['device_poses']) > 10 and values['emergency_stop'] == 'False'
+    spin_until(executor, lambda: False, 0.1)                      # no poses, no feedback now
+    statuses.clear()
+    assert spin_until(executor, lambda: statuses, 2.0)
+    assert statuses[-1].level == DiagnosticStatus.WARN
+
+
+def test_parameters_out_of_range_are_refused():
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        for name, value in (('scale', 0.0), ('peak_force', 500.0), ('array_adapter', 4)):
+            with pytest.raises(rclpy.exceptions.InvalidParameterValueException):
+                HapticBridge(context=context, parameter_overrides=[Parameter(name, value=value)])
+        with pytest.raises(ParameterError, match='offset'):
+            HapticBridge(context=context, parameter_overrides=[Parameter('offset', value=[1.0])])
+    finally:
+        rclpy.shutdown(context=context)
+
+
+# --- across processes ----------------------------------------------------------------------------
+
+FAKE_SIMULATOR = r'''
+import sys, time
+import rclpy
+from geometry_msgs.msg import WrenchStamped
+from msgs_util.convert import wrench_stamped
+from msgs_util.nodes import STREAM_QOS
+rclpy.init()
+node = rclpy.create_node('fake_simulator')
+pub = node.create_publisher(WrenchStamped, 'feedback_wrench', STREAM_QOS)
+force = [float(v) for v in sys.argv[1:4]]
+try:
+    while rclpy.ok():
+        pub.publish(wrench_stamped(force, [0.0, 0.0, 0.0], time.time_ns(), 'scene'))
+        time.sleep(0.001)
+except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+    pass
+finally:
+    rclpy.try_shutdown()
+'''
+
+
+def _spawn(processes, args, log: Path) -> subprocess.Popen:
+    child = subprocess.Popen([sys.executable, *args], cwd=REPO, stdout=log.open('w'),
+                             stderr=subprocess.STDOUT)
+    processes.append(child)
+    return child
+
+
+def test_watchdog_zeroes_force_when_the_simulator_process_dies(graph, processes, tmp_path):
+    executor, bridge, probe = graph(**FAST, rotation_rpy=YAW_90, feedback_timeout=0.05,
+                                    stale_ramp_time=0.02)
+    simulator = _spawn(processes, ['-c', FAKE_SIMULATOR, '0.0', '2.0', '0.0'],
+                       tmp_path / 'simulator.log')
+    connect(executor, probe, subscribers=1)
+    assert spin_until(executor, lambda: bool(probe.feedback_seen), CONNECT_TIMEOUT), \
+        (tmp_path / 'simulator.log').read_text()
+
+    def answering_with_force():
+        reply = exchange(executor, probe, (0.0, 0.0, 0.0))
+        return reply is not None and np.allclose(reply.force, [2.0, 0.0, 0.0])
+    assert spin_until(executor, answering_with_force, CONNECT_TIMEOUT)  # scene +y = device +x
+    count = len(probe.replies)
+    simulator.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + 10.0
+    while simulator.poll() is None and time.monotonic() < deadline:
+        exchange(executor, probe, (0.0, 0.0, 0.0))
+    run_for(executor, probe, 0.3)
+    assert simulator.poll() is not None
+    # A reply is computed after its pose was sent: every pose sent later than the last feedback
+    # plus timeout plus ramp (plus slack for the two receptions of the feedback) gets zero.
+    cutoff = probe.feedback_seen[-1] + 0.05 + 0.02 + SLACK
+    after = [r for r in probe.replies[count:] if probe.sent_at[r.stamp] > cutoff]
+    assert len(after) >= 5
+    assert all(not r.force.any() for r in after), [r.force for r in after if r.force.any()]
+    assert not probe.replies[-1].force.any()
+
+
+def test_bridge_process_emergency_stop_and_zero_wrench_on_shutdown(processes, tmp_path):
+    context = Context()
+    rclpy.init(context=context)
+    executor = EventsExecutor(context=context)
+    probe = Probe(context)
+    executor.add_node(probe)
+    try:
+        bridge = _spawn(processes, ['-m', 'haptic_bridge.bridge_node', '--ros-args',
+                                    '--params-file', str(REPO / 'config' / 'bridge.yaml'),
+                                    '-p', 'max_force_rate:=1000.0', '-p', 'diagnostics_rate:=0.0'],
+                        tmp_path / 'bridge.log')
+
+        def log():
+            return (tmp_path / 'bridge.log').read_text()
+        connect(executor, probe)
+        # config/bridge.yaml: identity rotation, a 3.3 N peak
+        replies = run_for(executor, probe, 0.3, feedback=(0.0, 5.0, 0.0))
+        np.testing.assert_allclose(replies[-1].force, [0.0, 3.3, 0.0], err_msg=log())
+
+        client = probe.create_client(Trigger, '/haptic_bridge/emergency_stop')
+        reset = probe.create_client(Trigger, '/haptic_bridge/reset')
+        assert client.wait_for_service(timeout_sec=10.0) and reset.wait_for_service(10.0)
+        future = client.call_async(Trigger.Request())
+        assert spin_until(executor, future.done, 5.0) and future.result().success
+        stopped = run_for(executor, probe, 0.1, feedback=(0.0, 5.0, 0.0))
+        assert stopped and all(not r.force.any() for r in stopped)
+        future = reset.call_async(Trigger.Request())
+        assert spin_until(executor, future.done, 5.0) and future.result().success
+        replies = run_for(executor, probe, 0.2, feedback=(0.0, 5.0, 0.0))
+        np.testing.assert_allclose(replies[-1].force, [0.0, 3.3, 0.0])
+
+        # SIGINT while force is rendered: the last wrench the bridge sends is zero
+        bridge.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + 10.0
+        while bridge.poll() is None and time.monotonic() < deadline:
+            probe.send_feedback((0.0, 5.0, 0.0))
+            probe.send_pose((0.0, 0.0, 0.0))
+            spin_until(executor, lambda: False, 0.002)
+        assert bridge.poll() == 0, log()
+        spin_until(executor, lambda: False, 0.3)
+        assert probe.replies[-1].frame == 'device'
+        assert not probe.replies[-1].force.any(), log()
+        assert any(r.force.any() for r in probe.replies[-50:-1])
+    finally:
+        executor.remove_node(probe)
+        probe.destroy_node()
+        executor.shutdown()
+        rclpy.shutdown(context=context)

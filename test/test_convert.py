@@ -1,0 +1,176 @@
+"""numpy <-> ROS messages, checked through rclpy's own serialisation (what goes on the wire)."""
+import numpy as np
+import pytest
+import rclpy
+from geometry_msgs.msg import Point, PoseStamped, WrenchStamped
+from rclpy.context import Context
+from rclpy.experimental import EventsExecutor
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import PointCloud2
+from visualization_msgs.msg import Marker, MarkerArray
+
+from msgs_util.convert import (MarkerArrayEncoder, point_cloud, point_cloud_arrays,
+                               point_cloud_fields, pose_from_msg, pose_stamped, stamp_ns,
+                               time_msg, wrench, wrench_array, wrench_from_msg, wrench_stamped,
+                               wrench_stamped_from_msg)
+from msgs_util.nodes import LATCHED_QOS, spin_until
+from soft_tissue_sim.creation import block_model
+from soft_tissue_sim.model import Material
+
+
+def _wire(msg):
+    """The message as a subscriber receives it."""
+    return deserialize_message(serialize_message(msg), type(msg))
+
+
+def test_stamps_round_trip_in_nanoseconds():
+    for ns in (0, 1, 999_999_999, 1_000_000_000, 1_797_144_518_758_248_143):
+        assert stamp_ns(time_msg(ns)) == ns
+    assert time_msg(1_500_000_001).sec == 1 and time_msg(1_500_000_001).nanosec == 500_000_001
+
+
+def test_pose_round_trip():
+    p, q = np.array([0.1, -0.2, 0.3]), np.array([0.0, 0.6, 0.0, 0.8])
+    msg = _wire(pose_stamped(p, q, 12_345_678_901, 'device'))
+    assert isinstance(msg, PoseStamped)
+    p2, q2, stamp, frame = pose_from_msg(msg)
+    np.testing.assert_array_equal(p2, p)
+    np.testing.assert_array_equal(q2, q)
+    assert (stamp, frame) == (12_345_678_901, 'device')
+
+
+def test_wrench_messages():
+    f, t = np.array([1.0, -2.0, 3.5]), np.array([0.01, 0.02, -0.03])
+    msg = _wire(wrench_stamped(f, t, 7, 'scene'))
+    assert isinstance(msg, WrenchStamped)
+    f2, t2, stamp, frame = wrench_stamped_from_msg(msg)
+    np.testing.assert_array_equal(f2, f)
+    np.testing.assert_array_equal(t2, t)
+    assert (stamp, frame) == (7, 'scene')
+    f3, t3 = wrench_from_msg(_wire(wrench(f, t)))
+    np.testing.assert_array_equal(np.concatenate([f3, t3]), np.concatenate([f, t]))
+    array = _wire(wrench_array(f))
+    assert list(array.data) == [1.0, -2.0, 3.5] and array.layout.dim[0].size == 3
+    array = _wire(wrench_array(f, t))
+    np.testing.assert_array_equal(array.data, np.concatenate([f, t]))
+    assert array.layout.dim[0].size == 6 and array.layout.dim[0].label == 'wrench'
+
+
+def test_point_cloud_round_trip_and_layout():
+    rng = np.random.default_rng(0)
+    positions = rng.normal(size=(5000, 3)) * 0.1
+    ids = rng.integers(0, 4, size=5000)
+    msg = point_cloud(positions, ids, 5_000_000_123, 'scene')
+    wire = _wire(msg)
+    assert isinstance(wire, PointCloud2)
+    assert (wire.height, wire.width, wire.point_step, wire.row_step) == (1, 5000, 16, 80000)
+    assert [f.name for f in wire.fields] == ['x', 'y', 'z', 'organ_id']
+    assert wire.is_dense and stamp_ns(wire.header.stamp) == 5_000_000_123
+    p2, ids2 = point_cloud_arrays(wire)
+    np.testing.assert_allclose(p2, positions, atol=1e-7)     # float32 on the wire
+    np.testing.assert_array_equal(ids2, ids)
+    # an independent reading of the bytes: little-endian float32 x y z, uint32 id, 16 bytes a point
+    raw = np.frombuffer(bytes(wire.data), dtype=np.dtype([('xyz', '<f4', 3), ('id', '<u4')]))
+    np.testing.assert_array_equal(raw['xyz'], positions.astype(np.float32))
+    np.testing.assert_array_equal(raw['id'], ids)
+
+
+def test_point_cloud_with_nan_is_not_dense():
+    positions = np.zeros((3, 3))
+    positions[1, 2] = np.nan
+    assert not point_cloud(positions, np.zeros(3, int), 0, 'scene').is_dense
+
+
+def test_point_cloud_fields_reads_foreign_layouts():
+    msg = point_cloud(np.arange(6.0).reshape(2, 3), np.array([3, 4]), 0, 'scene')
+    msg.is_bigendian = True                       # reinterpret: the reader must honour the flag
+    msg.data = np.frombuffer(bytes(msg.data), '<u4').astype('>u4').tobytes()
+    fields = point_cloud_fields(msg)
+    np.testing.assert_array_equal(fields['x'], [0.0, 3.0])
+    np.testing.assert_array_equal(fields['organ_id'], [3, 4])
+
+
+def _naive_marker_array(positions, triangles, offsets, colors, names, frame, stamp):
+    """The same MarkerArray built message by message, as rclpy users usually do."""
+    markers = []
+    for organ, name in enumerate(names):
+        marker = Marker(ns=name, id=organ, type=Marker.TRIANGLE_LIST, action=Marker.ADD)
+        marker.header.frame_id = frame
+        marker.header.stamp = time_msg(stamp)
+        marker.pose.orientation.w = 1.0
+        marker.scale.x = marker.scale.y = marker.scale.z = 1.0
+        rgba = list(colors[organ]) + [1.0] * (4 - len(colors[organ]))
+        marker.color.r, marker.color.g, marker.color.b, marker.color.a = map(float, rgba)
+        corners = positions[triangles[offsets[organ]:offsets[organ + 1]].reshape(-1)]
+        marker.points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in corners]
+        markers.append(marker)
+    return MarkerArray(markers=markers)
+
+
+@pytest.mark.parametrize('names,frame,offsets', [
+    (['liver'], 'scene', [0, 40]),
+    (['liver', 'gallbladder', 'kidney'], 'scene', [0, 17, 17, 40]),     # an organ with none
+    (['a', 'bb', 'ccc', 'dddd', 'eeeee'], 'x', [0, 1, 9, 20, 31, 40]),  # every string alignment
+    (['spleen_x', 'gb'], 'frame_with_odd_len', [0, 0, 40]),
+])
+def test_marker_array_decodes_as_the_message_built_naively(names, frame, offsets):
+    rng = np.random.default_rng(len(names))
+    positions = rng.normal(size=(60, 3))
+    triangles = rng.integers(0, 60, size=(40, 3))
+    colors = rng.random((len(names), 4 if len(names) % 2 else 3))
+    encoder = MarkerArrayEncoder(triangles, offsets, colors, names, frame)
+    for stamp in (0, 1_797_144_518_758_248_143):
+        data = encoder.encode(positions, stamp)
+        expected = _wire(_naive_marker_array(positions, triangles, offsets, colors.tolist(),
+                                             names, frame, stamp))
+        # (not byte for byte: the CDR padding bytes are left uninitialised by the serialiser)
+        decoded = deserialize_message(data, MarkerArray)
+        assert decoded == expected
+        assert len(data) == len(serialize_message(expected))
+    moved = positions + 0.01
+    decoded = deserialize_message(encoder.encode(moved, 5), MarkerArray)
+    corners = np.array([[p.x, p.y, p.z] for p in decoded.markers[-1].points])
+    np.testing.assert_array_equal(
+        corners, moved[triangles[offsets[-2]:offsets[-1]].reshape(-1)].reshape(-1, 3))
+
+
+def test_marker_array_encoder_refuses_bad_input():
+    with pytest.raises(ValueError):
+        MarkerArrayEncoder(np.zeros((4, 3), int), [0, 2, 4], np.ones((3, 3)), ['a', 'b'], 'f')
+    with pytest.raises(ValueError):
+        MarkerArrayEncoder(np.zeros((4, 3), int), [0, 2, 3], np.ones((2, 3)), ['a', 'b'], 'f')
+    encoder = MarkerArrayEncoder(np.array([[0, 1, 9]]), [0, 1], np.ones((1, 3)), ['a'], 'f')
+    with pytest.raises(ValueError):
+        encoder.encode(np.zeros((5, 3)), 0)
+
+
+def test_marker_array_of_a_model_published_as_bytes_arrives_as_a_message():
+    """The encoder on a real model's surfaces, sent over DDS with publish(bytes)."""
+    model = block_model((0.04, 0.03, 0.02), 0.01, Material(5000.0, 1060.0, 0.1, 0.0))
+    encoder = MarkerArrayEncoder(model.surface_triangles, model.triangle_offsets,
+                                 np.array([o.color for o in model.organs]),
+                                 [o.name for o in model.organs], model.frame_id)
+    moved = model.rest_positions + [0.0, 0.0, 0.001]
+    context = Context()
+    rclpy.init(context=context)
+    executor = EventsExecutor(context=context)
+    node = rclpy.create_node('marker_test', context=context)
+    received = []
+    try:
+        executor.add_node(node)
+        publisher = node.create_publisher(MarkerArray, 'organ_surfaces', LATCHED_QOS)
+        publisher.publish(encoder.encode(moved, 42))
+        node.create_subscription(MarkerArray, 'organ_surfaces', received.append, LATCHED_QOS)
+        assert spin_until(executor, lambda: received, 10.0)
+    finally:
+        executor.remove_node(node)
+        node.destroy_node()
+        executor.shutdown()
+        rclpy.shutdown(context=context)
+    (marker,) = received[0].markers
+    assert (marker.ns, marker.header.frame_id, stamp_ns(marker.header.stamp)) == \
+        (model.organs[0].name, 'scene', 42)
+    corners = np.array([[p.x, p.y, p.z] for p in marker.points])
+    np.testing.assert_array_equal(corners, moved[model.surface_triangles.reshape(-1)])
+    np.testing.assert_allclose([marker.color.r, marker.color.g, marker.color.b],
+                               model.organs[0].color, atol=1e-6)

@@ -1,0 +1,132 @@
+"""Integrators: energy behaviour of the explicit scheme, dissipation, and the stability matrix."""
+import numpy as np
+import pytest
+import scipy.sparse as sps
+
+from soft_tissue_sim import forces
+from soft_tissue_sim.creation import block_model
+from soft_tissue_sim.engine import Engine
+from soft_tissue_sim.integrators import DEFAULT_INTEGRATOR, INTEGRATORS
+from soft_tissue_sim.model import Material
+from soft_tissue_sim.tools import Pose, SphereTool
+
+EXTENTS = np.array([0.03, 0.03, 0.015])     # a small block: 196 particles, 5 mm edges
+EDGE = 0.005
+FAR = Pose([1.0, 1.0, 1.0])                 # a tool pose far from the tissue
+
+
+def free_block(zeta: float, beta: float = 0.0):
+    return block_model(EXTENTS, EDGE, Material(1e4, 1000.0, zeta, beta), gravity=(0, 0, 0))
+
+
+def energies(model, integrator: str, dt: float, duration: float, **options) -> np.ndarray:
+    """Kinetic + elastic energy at every step of the free motion from a stretched, rough state."""
+    engine = Engine(model, SphereTool(0.005), integrator, dt=dt, **options)
+    rng = np.random.default_rng(1)
+    engine.positions[:] = model.rest_positions * 1.03 + rng.normal(0, 2e-4, (model.n_particles, 3))
+    values = [engine.energy()]
+    for _ in range(int(round(duration / dt))):
+        engine.step(FAR)
+        values.append(engine.energy())
+    return np.array(values)
+
+
+def test_undamped_explicit_motion_conserves_energy_to_first_order_in_dt():
+    model = free_block(zeta=0.0)
+    errors = []
+    for dt in (2e-4, 1e-4):     # the critical step of this mesh is about 1 ms
+        e = energies(model, 'explicit', dt, 0.2)
+        errors.append(np.abs(e / e[0] - 1.0).max())
+        assert abs(e[-1] / e[0] - 1.0) <= errors[-1]          # no drift beyond the oscillation
+    assert errors[1] < 0.08
+    assert 1.6 < errors[0] / errors[1] < 2.4                  # semi-implicit Euler: O(dt)
+
+
+@pytest.mark.parametrize('integrator, dt', [('explicit', 1e-4), ('implicit', 1e-3)])
+@pytest.mark.parametrize('zeta', [0.0, 0.05, 1.0])
+def test_damped_motion_loses_energy_monotonically(integrator, dt, zeta):
+    if integrator == 'explicit' and zeta == 0.0:
+        pytest.skip('undamped explicit motion conserves energy (test above)')
+    options = {'tolerance': 1e-10, 'velocity_tolerance': 0.0} if integrator == 'implicit' else {}
+    e = energies(free_block(zeta, beta=0.0), integrator, dt, 0.3, **options)
+    assert np.all(np.diff(e) <= 1e-12 * e[0])
+    assert e[-1] < 0.05 * e[0]
+
+
+def spectral_radius(model, dt: float, iterations: int = 3000) -> float:
+    """Spectral radius of one explicit step linearised at rest (scipy, independent of the
+    kernels): v' = v + dt M^-1 (-K x - C v), x' = x + dt v', fixed particles removed."""
+    net = forces.spring_network(model)
+    d = net.rest_direction.T
+    dd = np.einsum('ei,ej->eij', d, d)
+    k = net.stiffness[:, None, None] * dd + (net.bending / net.rest_length)[:, None, None] \
+        * (np.eye(3) - dd)
+    c = net.damping[:, None, None] * dd
+    rows, cols, kv, cv = [], [], [], []
+    for a, sa in ((net.first, 1.0), (net.second, -1.0)):
+        for b, sb in ((net.first, 1.0), (net.second, -1.0)):
+            rows.append(np.repeat(3 * a[:, None, None] + np.arange(3)[None, :, None], 3, 2))
+            cols.append(np.repeat(3 * b[:, None, None] + np.arange(3)[None, None, :], 3, 1))
+            kv.append(sa * sb * k)
+            cv.append(sa * sb * c)
+    index = (np.concatenate([r.ravel() for r in rows]), np.concatenate([c.ravel() for c in cols]))
+    shape = (3 * model.n_particles,) * 2
+    free = np.repeat(~model.fixed, 3)
+    K = sps.csr_matrix((np.concatenate([v.ravel() for v in kv]), index), shape)[free][:, free]
+    C = sps.csr_matrix((np.concatenate([v.ravel() for v in cv]), index), shape)[free][:, free]
+    inverse_mass = 1.0 / np.repeat(model.masses, 3)[free]
+    rng = np.random.default_rng(0)
+    x, v = rng.normal(size=K.shape[0]), rng.normal(size=K.shape[0])
+    growth = []
+    for _ in range(iterations):
+        v = v + dt * inverse_mass * (-(K @ x) - C @ v)
+        x = x + dt * v
+        norm = np.sqrt(x @ x + dt * dt * (v @ v))
+        x, v = x / norm, v / norm
+        growth.append(np.log(norm))
+    return float(np.exp(np.mean(growth[iterations // 2:])))
+
+
+def probe(t: float) -> Pose:
+    """A sphere circling over the block (0.5 Hz) while pressing 3 mm deep (1 Hz)."""
+    depth = 0.003 * (0.5 - 0.5 * np.cos(2 * np.pi * t))
+    return Pose([0.005 * np.cos(np.pi * t), 0.005 * np.sin(np.pi * t), 0.0125 - depth])
+
+
+def run_probing(model, integrator: str, duration: float = 10.0, dt: float = 1e-3):
+    """Energy every 0.1 s of a probing run; stops early, returning None, if it diverges."""
+    engine = Engine(model, SphereTool(0.005), integrator, dt=dt)
+    energy = []
+    for step in range(int(round(duration / dt))):
+        engine.step(probe(step * dt))
+        if step % 100 == 99:
+            e = engine.energy()
+            if not np.isfinite(e) or np.abs(engine.positions - model.rest_positions).max() > 0.1:
+                return None
+            energy.append(e)
+    return np.array(energy)
+
+
+# The explicit cells at E = 1 kPa with zeta = 0 or 0.1 are stable at dt = 1 ms on this mesh;
+# every stiffer or more damped cell is unstable (spectral radius > 1), except E = 10 kPa with
+# zeta = 0, which is marginal (dt omega_max close to 2: linearly stable at rest, unstable once the
+# tool compresses the tissue) and is skipped for the explicit scheme.
+@pytest.mark.parametrize('integrator', sorted(INTEGRATORS))
+@pytest.mark.parametrize('youngs_modulus', [1e3, 1e4, 1e5, 1e6])
+@pytest.mark.parametrize('zeta', [0.0, 0.1, 1.0])
+def test_stability_matrix(integrator, youngs_modulus, zeta):
+    model = block_model(EXTENTS, EDGE, Material(youngs_modulus, 1000.0, zeta, 0.1),
+                        fixed_below=-0.0074, gravity=(0.0, 0.0, -9.8))
+    energy = run_probing(model, integrator)
+    if integrator == DEFAULT_INTEGRATOR:
+        assert energy is not None, 'the default integrator diverged'
+        assert energy[50:].max() <= 1.5 * energy[:50].max()        # bounded, not growing
+        return
+    rho = spectral_radius(model, 1e-3)
+    if rho > 1.01:
+        assert energy is None, f'spectral radius {rho:.3f} > 1 but the explicit run stayed bounded'
+    elif rho < 1.0 + 1e-6 and (youngs_modulus, zeta) != (1e4, 0.0):
+        assert energy is not None, f'spectral radius {rho:.6f} <= 1 but the explicit run diverged'
+        assert energy[50:].max() <= 1.5 * energy[:50].max()
+    else:
+        pytest.skip(f'marginal cell for the explicit scheme (spectral radius {rho:.6f})')

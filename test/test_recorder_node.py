@@ -1,0 +1,268 @@
+"""The session_recorder node over real DDS: what a test node publishes is in the file, read back by
+rosbags, mcap-ros2 and rclpy; SIGKILL loses at most the last chunk and `recover` completes the
+file; a file-size limit stops it with an error and a valid file; SIGTERM closes it."""
+from __future__ import annotations
+
+import json
+import re
+import resource
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from geometry_msgs.msg import PoseStamped, WrenchStamped
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+from sensor_msgs.msg import PointCloud2
+
+from msgs_util import reading, recover as recover_mod
+from msgs_util.convert import point_cloud, pose_stamped, wrench_stamped
+from msgs_util.recording import SESSION_METADATA, share_directories
+
+REPO = Path(__file__).resolve().parents[1]
+RELIABLE = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+BEST_EFFORT = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+@pytest.fixture(scope='module')
+def node():
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    test_node = rclpy.create_node('recorder_test_publisher', context=context)
+    yield test_node
+    test_node.destroy_node()
+    rclpy.try_shutdown(context=context)
+
+
+@contextmanager
+def recorder(output: Path, *params: str, preexec_fn=None):
+    """The session_recorder process writing ``output``; SIGINT (then SIGKILL) at the end."""
+    args = [sys.executable, '-m', 'msgs_util.recorder_node', '--ros-args',
+            '-p', f'output:={output}', '-p', 'discovery_period:=0.1']
+    for param in params:
+        args += ['-p', param]
+    proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, preexec_fn=preexec_fn)
+    try:
+        deadline = time.monotonic() + 15
+        while not output.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def wait_matched(publishers, timeout: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not all(p.get_subscription_count() for p in publishers):
+        assert time.monotonic() < deadline, 'the recorder did not subscribe'
+        time.sleep(0.02)
+
+
+def stop(proc: subprocess.Popen, sig: int = signal.SIGINT) -> str:
+    proc.send_signal(sig)
+    out, _ = proc.communicate(timeout=15)
+    return out
+
+
+def test_records_what_is_published_as_rosbag2_would(node, tmp_path):
+    output = tmp_path / 'session.mcap'
+    with recorder(output, 'scene_path:=config/scenes/default.yaml', 'model_hash:=sha-xyz',
+                  'chunk_period:=0.3', 'session_id:=s-42') as proc:
+        # published after the recorder started: picked up when they appear
+        poses = node.create_publisher(PoseStamped, 'measured_cp', RELIABLE)
+        wrenches = node.create_publisher(WrenchStamped, 'servo_cf', BEST_EFFORT)
+        clouds = node.create_publisher(PointCloud2, 'particles', RELIABLE)
+        wait_matched([poses, wrenches, clouds])
+        sent_at = []
+        rng = np.random.default_rng(1)
+        start = time.monotonic()
+        for k in range(300):
+            before = time.time_ns()
+            poses.publish(pose_stamped(np.array([k * 1e-3, 0.0, 0.0]), np.array([0, 0, 0, 1.0]),
+                                       before, 'device'))
+            sent_at.append((before, time.time_ns()))
+            wrenches.publish(wrench_stamped(np.array([0.0, 0.0, k]), np.zeros(3), before, 'device'))
+            if k % 8 == 0:  # about 60 Hz
+                clouds.publish(point_cloud(rng.normal(size=(5000, 3)), np.zeros(5000, int),
+                                           before, 'scene'))
+            time.sleep(max(0.0, start + (k + 1) * 0.002 - time.monotonic()))
+        published_clouds = len(range(0, 300, 8))
+        span = time.monotonic() - start
+        time.sleep(0.3)
+        log = stop(proc)
+    assert proc.returncode == 0, log
+    for publisher in (poses, wrenches, clouds):
+        node.destroy_publisher(publisher)
+
+    with AnyReader([output]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        by_topic = {}
+        for connection, log_time, raw in reader.messages():
+            by_topic.setdefault(connection.topic, []).append(
+                (log_time, reader.deserialize(raw, connection.msgtype)))
+    assert counts['/measured_cp'] == 300  # reliable: every one
+    assert [m.pose.position.x for _, m in by_topic['/measured_cp']] == pytest.approx(
+        [k * 1e-3 for k in range(300)])
+    assert 285 <= counts['/servo_cf'] <= 300  # best effort over loopback
+    assert 1 <= counts['/particles'] <= 10.0 * span + 2 < published_clouds  # 10 Hz limit
+
+    jazzy = get_typestore(Stores.ROS2_JAZZY)
+    with open(output, 'rb') as f:
+        mcap = make_reader(f, decoder_factories=[DecoderFactory()])
+        channels = {c.topic: c for c in mcap.get_summary().channels.values()}
+        publish_times = []
+        for schema, channel, message, decoded in mcap.iter_decoded_messages():
+            cls = {'/measured_cp': PoseStamped, '/servo_cf': WrenchStamped,
+                   '/particles': PointCloud2}[channel.topic]
+            assert deserialize_message(message.data, cls).header.frame_id == decoded.header.frame_id
+            assert message.log_time >= message.publish_time  # received after it was sent
+            if channel.topic == '/measured_cp':
+                publish_times.append((message.publish_time, message.sequence))
+    # publish time = the source timestamp: inside the publish() call of each message
+    assert all(a <= t <= b for (t, _), (a, b) in zip(publish_times, sent_at))
+    assert [s for _, s in publish_times] == list(range(1, 301))
+    for topic, type_name in (('/measured_cp', 'geometry_msgs/msg/PoseStamped'),
+                             ('/servo_cf', 'geometry_msgs/msg/WrenchStamped'),
+                             ('/particles', 'sensor_msgs/msg/PointCloud2')):
+        package, _, name = type_name.split('/')
+        installed = json.loads((share_directories()[-1] / package / 'msg'
+                                / f'{name}.json').read_text())['type_hashes'][0]['hash_string']
+        assert channels[topic].metadata['topic_type_hash'] == installed \
+            == jazzy.hash_rihs01(type_name)
+    assert 'reliability: reliable' in channels['/measured_cp'].metadata['offered_qos_profiles']
+    assert 'reliability: best_effort' in channels['/servo_cf'].metadata['offered_qos_profiles']
+
+    summary = reading.read_summary(output)
+    session = summary.metadata[SESSION_METADATA]
+    assert session['session_id'] == 's-42' and session['model_hash'] == 'sha-xyz'
+    assert session['scene_attachment'] == 'default.yaml' and session['software_version']
+    parameters = json.loads(session['parameters'])
+    assert parameters['chunk_period'] == 0.3 and parameters['rate_limits'] == ['particles=10.0']
+    scene = reading.read_attachment(summary, summary.attachment_indexes[0])
+    assert scene.data == (REPO / 'config/scenes/default.yaml').read_bytes()
+    assert summary.statistics.chunk_count >= 2  # closed by age (0.3 s) during ~0.7 s
+
+
+def test_file_size_limit_stops_the_recording_with_an_error_and_a_valid_file(node, tmp_path):
+    output = tmp_path / 'full.mcap'
+    limit = 600_000
+
+    def limit_size():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    with recorder(output, 'rate_limits:=[particles=1000.0]', 'chunk_max_bytes:=200000',
+                  preexec_fn=limit_size) as proc:
+        clouds = node.create_publisher(PointCloud2, 'particles', RELIABLE)
+        wait_matched([clouds])
+        rng = np.random.default_rng(2)
+        deadline = time.monotonic() + 10
+        while proc.poll() is None and time.monotonic() < deadline:
+            clouds.publish(point_cloud(rng.normal(size=(5000, 3)), np.zeros(5000, int),
+                                       time.time_ns(), 'scene'))
+            time.sleep(1 / 30)
+        log, _ = proc.communicate(timeout=10)
+    node.destroy_publisher(clouds)
+    assert proc.returncode == 1, log  # ended by itself
+    assert re.search(r'recording to .*full\.mcap stopped: the file-size limit is reached', log)
+    assert 'Traceback' not in log
+    assert output.stat().st_size <= limit
+    with AnyReader([output]) as reader:
+        kept = sum(1 for _ in reader.messages())
+    assert kept >= 2 and f'valid with {kept} messages' in log
+
+
+def test_sigterm_closes_the_file(tmp_path):
+    output = tmp_path / 'quiet.mcap'
+    with recorder(output) as proc:
+        time.sleep(0.5)
+        log = stop(proc, signal.SIGTERM)
+    assert proc.returncode == 0, log
+    summary = reading.read_summary(output)
+    assert summary.statistics.message_count == 0 and SESSION_METADATA in summary.metadata
+    with AnyReader([output]) as reader:
+        assert reader.message_count == 0
+
+
+@pytest.mark.parametrize('param, problem', [
+    ('rate_limits:=[particles]', "rate_limits entry 'particles' is not 'topic=rate'"),
+    ('scene_path:=/nonexistent/scene.yaml', 'scene_path: cannot read /nonexistent/scene.yaml'),
+    ('compression:=brotli', 'compression must be one of zstd, lz4, none'),
+])
+def test_bad_parameters_are_refused_before_recording(tmp_path, param, problem):
+    output = tmp_path / 'never.mcap'
+    done = subprocess.run([sys.executable, '-m', 'msgs_util.recorder_node', '--ros-args',
+                           '-p', f'output:={output}', '-p', param], cwd=REPO,
+                          capture_output=True, text=True, timeout=30)
+    assert done.returncode == 2 and problem in done.stderr, done.stderr
+    assert 'Traceback' not in done.stderr and not output.exists()
+
+
+def _fastdds_segments(pid: int) -> set[str]:
+    """The Fast DDS shared-memory segments a process maps (its own, not the shared port files)."""
+    with open(f'/proc/{pid}/maps') as maps:
+        return set(re.findall(r'/dev/shm/(fastrtps_[0-9a-f]{16})\n', maps.read()))
+
+
+@pytest.fixture
+def private_node():
+    """A participant of its own: one that talked to a SIGKILLed process keeps the dead shared-memory
+    port mapped, and a new process reusing that port would never hear from it (Fast DDS)."""
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    test_node = rclpy.create_node('recorder_test_killer', context=context)
+    yield test_node
+    test_node.destroy_node()
+    rclpy.try_shutdown(context=context)
+
+
+def test_sigkill_loses_at_most_the_last_chunk_and_recover_completes_the_file(private_node,
+                                                                             tmp_path):
+    output = tmp_path / 'killed.mcap'
+    rate, chunk_period = 500.0, 0.25
+    with recorder(output, f'chunk_period:={chunk_period}') as proc:
+        poses = private_node.create_publisher(PoseStamped, 'measured_cp', RELIABLE)
+        wait_matched([poses])
+        start = time.monotonic()
+        k = 0
+        while time.monotonic() - start < 2.0:
+            poses.publish(pose_stamped(np.array([k * 1e-3, 0.0, 0.0]), np.array([0, 0, 0, 1.0]),
+                                       time.time_ns(), 'device'))
+            k += 1
+            time.sleep(max(0.0, start + k / rate - time.monotonic()))
+        segments = _fastdds_segments(proc.pid)
+        proc.kill()
+        proc.wait()
+    for segment in segments:  # what Fast DDS would have removed at a clean exit
+        for name in (segment, f'{segment}_el'):
+            Path('/dev/shm', name).unlink(missing_ok=True)
+
+    with pytest.raises(reading.RecordingFileError, match='truncated'):
+        reading.read_summary(output)
+    ends = [item for item in reading.scan(output) if isinstance(item, reading.ScanEnd)]
+    lost_chunks = [item for item in reading.scan(output) if isinstance(item, reading.LostChunk)]
+    assert not lost_chunks and len(ends) == 1
+    report = recover_mod.recover(output)
+    assert report.lost_chunks == 0
+    with AnyReader([report.output]) as reader:
+        xs = [reader.deserialize(raw, c.msgtype).pose.position.x for c, _, raw in reader.messages()]
+    # an unbroken prefix of what was published: all but the last chunk (0.25 s) and what was in
+    # flight, with a margin for the stalls of this shared machine
+    assert xs == pytest.approx([i * 1e-3 for i in range(len(xs))])
+    assert k - rate * (chunk_period + 0.75) <= len(xs) <= k

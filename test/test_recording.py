@@ -1,0 +1,390 @@
+"""Session files: rosbag2's layout read back by independent readers (rosbags, mcap-ros2, rclpy),
+recovery of cut-off and corrupt files, refusal of foreign ones, a full disk (a real file-size limit
+in a child process)."""
+from __future__ import annotations
+
+import json
+import resource
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from geometry_msgs.msg import PoseStamped, WrenchStamped
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rclpy.serialization import deserialize_message, serialize_message
+from rosbags.highlevel import AnyReader
+from rosbags.interfaces import Nodetype
+from rosbags.rosbag2.metadata import parse_qos
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from sensor_msgs.msg import PointCloud2
+
+from msgs_util import reading, recover as recover_mod
+from msgs_util.convert import point_cloud, pose_stamped, wrench_stamped
+from msgs_util.reading import RecordingFileError
+from msgs_util.recording import (DEFINITION_SEPARATOR, SESSION_METADATA, SessionWriter,
+                                 message_definition, qos_profiles_yaml, share_directories)
+from soft_tissue_sim.errors import InputError
+
+REPO = Path(__file__).resolve().parents[1]
+T0 = 1_700_000_000_000_000_000
+INFINITE = (9223372036, 854775807)
+BEST_EFFORT = {'history': 'keep_last', 'depth': 1, 'reliability': 'best_effort',
+               'durability': 'volatile', 'deadline': INFINITE, 'lifespan': INFINITE,
+               'liveliness': 'automatic', 'liveliness_lease_duration': INFINITE,
+               'avoid_ros_namespace_conventions': False}
+RELIABLE = dict(BEST_EFFORT, reliability='reliable', depth=10)
+TYPES = {'/measured_cp': 'geometry_msgs/msg/PoseStamped',
+         '/servo_cf': 'geometry_msgs/msg/WrenchStamped',
+         '/particles': 'sensor_msgs/msg/PointCloud2'}
+
+
+class FakeClock:
+    """Monotonic seconds that the test advances: chunks close by age deterministically."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def session_messages(n: int = 300) -> list[tuple[str, int, int, object, bytes]]:
+    """(topic, log ns, publish ns, message, its CDR bytes): 1 kHz pose and wrench, a cloud every
+    50 ms. Serialised once: rclpy leaves the CDR padding bytes uninitialised, so two
+    serialisations of one message may differ."""
+    rng = np.random.default_rng(5)
+    out = []
+    for k in range(n):
+        stamp = T0 + k * 1_000_000
+        out.append(('/measured_cp', stamp + 150_000, stamp, pose_stamped(
+            np.array([k * 1e-4, 0.0, 0.1]), np.array([0.0, 0.0, 0.0, 1.0]), stamp, 'device')))
+        out.append(('/servo_cf', stamp + 170_000, stamp + 20_000, wrench_stamped(
+            np.array([0.0, 0.0, -0.01 * k]), np.zeros(3), stamp, 'device')))
+        if k % 50 == 0:
+            out.append(('/particles', stamp + 400_000, stamp + 50_000, point_cloud(
+                rng.normal(size=(500, 3)), np.arange(500) % 3, stamp, 'scene')))
+    return [(topic, log, publish, msg, bytes(serialize_message(msg)))
+            for topic, log, publish, msg in out]
+
+
+def write_session(path: Path, messages, *, chunk_period_s: float = 0.1, scene: bool = True,
+                  **kwargs) -> dict[str, int]:
+    """Record ``messages`` through SessionWriter; the fake clock runs at message time."""
+    clock = FakeClock()
+    with SessionWriter(path, chunk_period_s=chunk_period_s, clock=clock, **kwargs) as writer:
+        channels = {topic: writer.add_topic(topic, type_name, qos_profiles_yaml(
+            [BEST_EFFORT if topic != '/particles' else RELIABLE]), f'RIHS01_{topic[1:]}')
+            for topic, type_name in TYPES.items()}
+        writer.add_metadata(SESSION_METADATA, {'session_id': 'test-1', 'model_hash': 'abc'})
+        if scene:
+            writer.add_attachment('default.yaml', 'application/yaml',
+                                  (REPO / 'config/scenes/default.yaml').read_bytes(), log_time=T0)
+        for k, (topic, log_time, publish_time, _, data) in enumerate(messages):
+            clock.now = (log_time - T0) * 1e-9
+            writer.flush_if_due()
+            writer.add_message(channels[topic], log_time, publish_time, data, k)
+    return channels
+
+
+@pytest.fixture(scope='module')
+def recorded(tmp_path_factory) -> tuple[Path, list]:
+    path = tmp_path_factory.mktemp('rec') / 'session.mcap'
+    messages = session_messages()
+    write_session(path, messages)
+    return path, messages
+
+
+# --- layout ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize('type_name', ['geometry_msgs/msg/PoseStamped',
+                                       'geometry_msgs/msg/WrenchStamped',
+                                       'sensor_msgs/msg/PointCloud2', 'sensor_msgs/msg/Joy',
+                                       'diagnostic_msgs/msg/DiagnosticArray'])
+def test_definition_holds_every_dependency_once_as_jazzy_defines_them(type_name):
+    text = message_definition(type_name)
+    sections = text.split(f'\n{DEFINITION_SEPARATOR}\n')
+    names = [s.split('\n', 1)[0].removeprefix('MSG: ') for s in sections[1:]]
+    assert len(names) == len(set(names)) and all('/msg/' not in n for n in names)
+    package, _, name = type_name.split('/')
+    assert sections[0] == (share_directories()[-1] / package / 'msg' / f'{name}.msg').read_text()
+    parsed = get_types_from_msg(text, type_name)
+    jazzy = get_typestore(Stores.ROS2_JAZZY)
+
+    def nested(kind, sub) -> str | None:
+        if kind == Nodetype.NAME:
+            return sub
+        return nested(*sub[0]) if kind in (Nodetype.ARRAY, Nodetype.SEQUENCE) else None
+
+    def closure(name: str, seen: set[str]) -> set[str]:
+        for _, desc in jazzy.fielddefs[name][1]:
+            inner = nested(*desc)
+            if inner and inner not in seen:
+                seen.add(inner)
+                closure(inner, seen)
+        return seen
+
+    assert set(parsed) == closure(type_name, {type_name})
+    assert all(parsed[n] == jazzy.fielddefs[n] for n in parsed)
+
+
+def test_pose_stamped_definition_appends_header_time_pose_point_quaternion():
+    text = message_definition('geometry_msgs/msg/PoseStamped')
+    headers = [line for line in text.splitlines() if line.startswith('MSG: ')]
+    # depth first, the dependencies of each type in byte-wise order (a std::set in rosbag2)
+    assert headers == ['MSG: geometry_msgs/Pose', 'MSG: geometry_msgs/Point',
+                       'MSG: geometry_msgs/Quaternion', 'MSG: std_msgs/Header',
+                       'MSG: builtin_interfaces/Time']
+    assert f'\n{DEFINITION_SEPARATOR}\nMSG: std_msgs/Header\n' in text
+
+
+def test_qos_yaml_is_byte_for_byte_rosbag2s_and_rosbags_reads_it():
+    # as `mcap list channels` shows it for a bag recorded by rosbag2 (metadata version 9)
+    rosbag2 = ('- history: keep_last\n  depth: 7\n  reliability: reliable\n  durability: volatile\n'
+               '  deadline:\n    sec: 9223372036\n    nsec: 854775807\n  lifespan:\n'
+               '    sec: 9223372036\n    nsec: 854775807\n  liveliness: automatic\n'
+               '  liveliness_lease_duration:\n    sec: 9223372036\n    nsec: 854775807\n'
+               '  avoid_ros_namespace_conventions: false')
+    assert qos_profiles_yaml([dict(RELIABLE, depth=7)]) == rosbag2
+    two = parse_qos(qos_profiles_yaml([BEST_EFFORT, RELIABLE]))
+    assert [q.reliability.name for q in two] == ['BEST_EFFORT', 'RELIABLE']
+    assert two[0].deadline.sec == INFINITE[0] and two[0].deadline.nsec == INFINITE[1]
+
+
+def test_rosbags_reads_every_message_with_its_times_and_types(recorded):
+    path, messages = recorded
+    with AnyReader([path]) as reader:
+        assert {c.topic: c.msgtype for c in reader.connections} == TYPES
+        assert {c.topic: c.msgcount for c in reader.connections} == {
+            t: sum(1 for m in messages if m[0] == t) for t in TYPES}
+        assert reader.message_count == len(messages)
+        got = [(c.topic, t, raw) for c, t, raw in reader.messages()]
+        qos = {c.topic: c.ext.offered_qos_profiles[0].reliability.name for c in reader.connections}
+    expected = sorted((topic, log, data) for topic, log, _, _, data in messages)
+    assert sorted((topic, t, bytes(raw)) for topic, t, raw in got) == expected
+    assert qos == {'/measured_cp': 'BEST_EFFORT', '/servo_cf': 'BEST_EFFORT',
+                   '/particles': 'RELIABLE'}
+
+
+def test_mcap_ros2_decodes_every_message_and_rclpy_deserialises_it(recorded):
+    path, messages = recorded
+    sent = {(topic, log): (publish, msg) for topic, log, publish, msg, _ in messages}
+    count = 0
+    with open(path, 'rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()], validate_crcs=True)
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            publish, msg = sent[(channel.topic, message.log_time)]
+            assert message.publish_time == publish
+            assert schema.name == TYPES[channel.topic] and schema.encoding == 'ros2msg'
+            assert channel.message_encoding == 'cdr'
+            cls = {'/measured_cp': PoseStamped, '/servo_cf': WrenchStamped,
+                   '/particles': PointCloud2}[channel.topic]
+            assert deserialize_message(message.data, cls) == msg
+            if channel.topic == '/measured_cp':
+                assert decoded.pose.position.x == msg.pose.position.x
+            elif channel.topic == '/particles':
+                assert bytes(decoded.data) == bytes(msg.data)
+            count += 1
+    assert count == len(messages)
+
+
+def test_summary_has_statistics_indexes_metadata_and_the_scene(recorded):
+    path, messages = recorded
+    with open(path, 'rb') as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        header = reader.get_header()
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+        attachments = list(reader.iter_attachments())
+    assert header.profile == 'ros2' and header.library.startswith('haptic_anatomy ')
+    stats = summary.statistics
+    assert stats.message_count == len(messages) and stats.chunk_count == len(summary.chunk_indexes)
+    assert stats.message_start_time == messages[0][1]
+    assert stats.message_end_time == max(m[1] for m in messages)
+    assert len(summary.chunk_indexes) >= 3  # closed by age: 0.1 s of 0.3 s
+    assert all(c.compression == 'zstd' and c.message_index_length > 0
+               and c.message_index_offsets for c in summary.chunk_indexes)
+    assert {ch.metadata['topic_type_hash'] for ch in summary.channels.values()} == {
+        'RIHS01_measured_cp', 'RIHS01_servo_cf', 'RIHS01_particles'}
+    assert metadata[SESSION_METADATA] == {'session_id': 'test-1', 'model_hash': 'abc'}
+    bag = yaml.safe_load(metadata['rosbag2']['serialized_metadata'])
+    assert bag['version'] == 9 and bag['storage_identifier'] == 'mcap'
+    assert bag['message_count'] == len(messages)
+    assert {t['topic_metadata']['name']: t['message_count']
+            for t in bag['topics_with_message_count']} == reading.read_summary(path).message_counts()
+    assert [(a.name, a.data) for a in attachments] == [
+        ('default.yaml', (REPO / 'config/scenes/default.yaml').read_bytes())]
+
+
+def test_iter_messages_gives_log_time_order(recorded):
+    path, messages = recorded
+    summary = reading.read_summary(path)
+    got = list(reading.iter_messages(summary))
+    assert [m.log_time for m in got] == sorted(m[1] for m in messages)
+    poses = [m for m in reading.iter_messages(summary, [1])]
+    assert len(poses) == 300 and all(m.channel_id == 1 for m in poses)
+
+
+# --- damage and recovery ------------------------------------------------------------------------
+
+def test_cut_off_file_is_refused_and_recover_keeps_every_complete_chunk(recorded, tmp_path):
+    path, messages = recorded
+    data = path.read_bytes()
+    chunks = sorted(reading.read_summary(path).chunk_indexes, key=lambda c: c.chunk_start_offset)
+    cut = tmp_path / 'cut.mcap'
+    cut.write_bytes(data[:chunks[2].chunk_start_offset + chunks[2].chunk_length // 2])
+    with pytest.raises(RecordingFileError, match='truncated.*recover'):
+        reading.read_summary(cut)
+    report = recover_mod.recover(cut)
+    assert report.output == tmp_path / 'cut.recovered.mcap' and not report.source_complete
+    assert report.chunks == 2 and report.lost_chunks == 0
+    with AnyReader([report.output]) as reader:
+        got = sorted((c.topic, t) for c, t, _ in reader.messages())
+        assert reader.message_count == report.messages
+    kept_until = chunks[1].message_end_time
+    assert got == sorted((m[0], m[1]) for m in messages if m[1] <= kept_until)
+    summary = reading.read_summary(report.output)
+    assert SESSION_METADATA in summary.metadata and len(summary.attachment_indexes) == 1
+
+
+def test_corrupt_chunk_in_the_middle_costs_only_that_chunk(recorded, tmp_path):
+    path, messages = recorded
+    chunks = sorted(reading.read_summary(path).chunk_indexes, key=lambda c: c.chunk_start_offset)
+    data = bytearray(path.read_bytes())
+    middle = chunks[1]
+    spot = middle.chunk_start_offset + middle.chunk_length // 2
+    data[spot:spot + 16] = bytes(16)  # overwritten by zeros
+    bad = tmp_path / 'bad.mcap'
+    bad.write_bytes(bytes(data))
+    problems = []
+    survivors = list(reading.iter_messages(reading.read_summary(bad), on_problem=problems.append))
+    in_middle = [m for m in messages if middle.message_start_time <= m[1] <= middle.message_end_time]
+    assert len(problems) == 1 and 'unreadable' in problems[0]
+    assert len(survivors) == len(messages) - len(in_middle)
+    with pytest.raises(RecordingFileError, match='unreadable'):
+        list(reading.iter_messages(reading.read_summary(bad)))
+    report = recover_mod.recover(bad, tmp_path / 'fixed.mcap')
+    assert report.source_complete and report.lost_chunks == 1
+    assert report.lost_messages == len(in_middle) and report.messages == len(survivors)
+    with AnyReader([report.output]) as reader:
+        assert reader.message_count == len(survivors)
+
+
+def test_damaged_chunk_header_is_skipped_to_the_next_chunk(recorded, tmp_path):
+    path, messages = recorded
+    chunks = sorted(reading.read_summary(path).chunk_indexes, key=lambda c: c.chunk_start_offset)
+    data = bytearray(path.read_bytes())
+    data[chunks[1].chunk_start_offset:chunks[1].chunk_start_offset + 9] = b'\xff' * 9
+    bad = tmp_path / 'bad_header.mcap'
+    bad.write_bytes(bytes(data))
+    report = recover_mod.recover(bad)
+    in_second = sum(chunks[1].message_start_time <= m[1] <= chunks[1].message_end_time
+                    for m in messages)
+    assert report.lost_chunks == 1 and report.messages == len(messages) - in_second
+
+
+@pytest.mark.parametrize('content, problem', [
+    (b'', 'not an MCAP file'),
+    (b'name: my_scene\norgans: []\n', 'not an MCAP file'),
+    (None, "profile '', not a ROS 2 recording"),
+])
+def test_foreign_files_are_refused_with_their_name(tmp_path, content, problem):
+    path = tmp_path / 'foreign.mcap'
+    if content is None:  # a valid MCAP file of another profile
+        from mcap.writer import Writer
+        with open(path, 'wb') as f:
+            writer = Writer(f)
+            writer.start()
+            writer.finish()
+    else:
+        path.write_bytes(content)
+    for call in (reading.read_summary, recover_mod.recover):
+        with pytest.raises(InputError, match=problem) as info:
+            call(path)
+        assert str(path) in str(info.value)
+    assert not (tmp_path / 'foreign.recovered.mcap').exists()
+
+
+def test_file_without_workstation_topics_is_refused(tmp_path):
+    path = tmp_path / 'other.mcap'
+    with SessionWriter(path) as writer:
+        channel = writer.add_topic('/chatter', 'geometry_msgs/msg/PoseStamped',
+                                   qos_profiles_yaml([RELIABLE]))
+        writer.add_message(channel, T0, T0, serialize_message(PoseStamped()))
+    summary = reading.read_summary(path)
+    with pytest.raises(RecordingFileError, match="none of the workstation's topics"):
+        reading.select_channels(summary)
+    with pytest.raises(RecordingFileError, match='no topic /measured_cp'):
+        reading.select_channels(summary, ['/measured_cp'])
+    assert list(reading.select_channels(summary, ['/chatter'])) == [channel]
+
+
+def test_recover_refuses_to_overwrite(recorded, tmp_path):
+    path, _ = recorded
+    existing = tmp_path / 'exists.mcap'
+    existing.write_bytes(b'keep me')
+    with pytest.raises(RecordingFileError, match='exists'):
+        recover_mod.recover(path, existing)
+    assert existing.read_bytes() == b'keep me'
+
+
+# --- a full disk ---------------------------------------------------------------------------------
+
+_FILL = textwrap.dedent('''
+    import json, signal, sys
+    from msgs_util.recording import RecordingStopped, SessionWriter, qos_profiles_yaml
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    qos = qos_profiles_yaml([json.loads(sys.argv[2])])
+    payload = bytes(range(256)) * 80  # 20 kB, the size of a small cloud
+    writer = SessionWriter(sys.argv[1], chunk_max_bytes=100_000, compression='none',
+                           clock=lambda: 0.0)
+    channel = writer.add_topic('/particles', 'sensor_msgs/msg/PointCloud2', qos)
+    k = 0
+    try:
+        while k < int(sys.argv[3]):
+            writer.add_message(channel, 1000 + k, 1000 + k, payload)
+            k += 1
+        writer.close()
+        print(json.dumps({'stopped': False, 'added': k}))
+    except RecordingStopped as exc:
+        print(json.dumps({'stopped': True, 'added': k, 'kept': exc.messages_kept,
+                          'lost': exc.messages_lost, 'closed': exc.closed, 'text': str(exc)}))
+''')
+
+
+def _fill(path: Path, limit: int | None, count: int = 1000) -> dict:
+    def limit_size():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    done = subprocess.run([sys.executable, '-c', _FILL, str(path), json.dumps(BEST_EFFORT),
+                           str(count)], cwd=REPO, capture_output=True, text=True, timeout=60,
+                          preexec_fn=limit_size if limit else None)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)
+
+
+@pytest.mark.parametrize('room_after_third_chunk', [50_000, 100])
+def test_full_disk_stops_with_a_clear_error_and_leaves_a_valid_file(tmp_path,
+                                                                    room_after_third_chunk):
+    # the same writes without a limit tell where the third chunk ends
+    free = _fill(tmp_path / 'free.mcap', None, count=20)
+    assert not free['stopped']
+    chunks = sorted(reading.read_summary(tmp_path / 'free.mcap').chunk_indexes,
+                    key=lambda c: c.chunk_start_offset)
+    third_end = chunks[2].chunk_start_offset + chunks[2].chunk_length + chunks[2].message_index_length
+    path = tmp_path / 'full.mcap'
+    result = _fill(path, third_end + room_after_third_chunk)
+    assert result['stopped'] and result['closed']
+    assert 'file-size limit' in result['text'] and str(path) in result['text']
+    # 100 bytes do not hold the summary: the third chunk is given up to make room for it;
+    # a chunk holds 5 messages (5 x 20.5 kB records pass chunk_max_bytes)
+    kept_chunks = 3 if room_after_third_chunk > 10_000 else 2
+    assert result['kept'] == 5 * kept_chunks
+    assert result['kept'] + result['lost'] == result['added'] + 1  # + the one that filled it
+    assert path.stat().st_size <= third_end + room_after_third_chunk
+    with AnyReader([path]) as reader:
+        assert reader.message_count == result['kept']
+        assert sum(1 for _ in reader.messages()) == result['kept']

@@ -1,0 +1,172 @@
+"""`haptic-anatomy replay` over real DDS: the recorded bytes come back with their timing (rate 2
+halves the span), their QoS and topic selection; `--loop` repeats; bad files exit with status 2
+and a message, never a traceback; `recover` from the command line."""
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from geometry_msgs.msg import PoseStamped, WrenchStamped
+from rclpy.experimental import EventsExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
+
+from msgs_util.convert import pose_stamped, wrench_stamped
+from msgs_util.recording import SessionWriter, qos_profiles_yaml
+
+REPO = Path(__file__).resolve().parents[1]
+T0 = 1_700_000_000_000_000_000
+INFINITE = (9223372036, 854775807)
+QOS = {'history': 'unknown', 'depth': 0, 'reliability': 'best_effort', 'durability': 'volatile',
+       'deadline': INFINITE, 'lifespan': INFINITE, 'liveliness': 'automatic',
+       'liveliness_lease_duration': INFINITE, 'avoid_ros_namespace_conventions': False}
+N = 100  # per topic, 100 Hz: a 0.99 s recording
+# The CLI as the user runs it; registers the subcommands until cli.py lists them itself.
+CLI = ('import sys; from soft_tissue_sim import cli; '
+       "cli.SUBCOMMANDS.setdefault('replay', ('msgs_util.replay', 'replay a session')); "
+       "cli.SUBCOMMANDS.setdefault('recover', ('msgs_util.recover', 'recover a session')); "
+       'sys.exit(cli.main(sys.argv[1:]))')
+
+
+def cli(*args: str, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, '-c', CLI, *map(str, args)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+@pytest.fixture(scope='module')
+def session(tmp_path_factory) -> tuple[Path, dict[str, list[bytes]]]:
+    path = tmp_path_factory.mktemp('replay') / 'session.mcap'
+    sent: dict[str, list[bytes]] = {'/measured_cp': [], '/servo_cf': []}
+    with SessionWriter(path) as writer:
+        poses = writer.add_topic('/measured_cp', 'geometry_msgs/msg/PoseStamped',
+                                 qos_profiles_yaml([QOS]))
+        wrenches = writer.add_topic('/servo_cf', 'geometry_msgs/msg/WrenchStamped',
+                                    qos_profiles_yaml([dict(QOS, reliability='reliable')]))
+        for k in range(N):
+            stamp = T0 + k * 10_000_000
+            pose = bytes(serialize_message(pose_stamped(np.array([k * 1e-3, 0, 0.0]),
+                                                        np.array([0, 0, 0, 1.0]), stamp, 'd')))
+            wrench = bytes(serialize_message(wrench_stamped(np.array([0, 0, 0.1 * k]),
+                                                            np.zeros(3), stamp, 'd')))
+            writer.add_message(poses, stamp + 100_000, stamp, pose)
+            writer.add_message(wrenches, stamp + 300_000, stamp, wrench)
+            sent['/measured_cp'].append(pose)
+            sent['/servo_cf'].append(wrench)
+    return path, sent
+
+
+@pytest.fixture(scope='module')
+def listener():
+    """A node receiving /measured_cp and /servo_cf raw, with receive times."""
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('replay_listener', context=context)
+    executor = EventsExecutor(context=context)
+    executor.add_node(node)
+    received: dict[str, list[tuple[float, bytes]]] = {'/measured_cp': [], '/servo_cf': []}
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)
+    for topic, cls in (('/measured_cp', PoseStamped), ('/servo_cf', WrenchStamped)):
+        node.create_subscription(cls, topic, lambda data, topic=topic: received[topic].append(
+            (time.monotonic(), data)), qos, raw=True)
+
+    def listen(proc: subprocess.Popen, until=None) -> tuple[dict, dict]:
+        """Spin while ``proc`` runs (or until ``until()``); returns (received, publisher QoS)."""
+        for messages in received.values():
+            messages.clear()
+        offered = {}
+        deadline = time.monotonic() + 60
+        while proc.poll() is None and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+            for topic in received:
+                infos = node.get_publishers_info_by_topic(topic) if topic not in offered else ()
+                if infos:
+                    offered[topic] = infos[0].qos_profile.reliability
+            if until is not None and until(received):
+                break
+        return {t: list(m) for t, m in received.items()}, offered
+
+    yield listen
+    executor.shutdown()
+    node.destroy_node()
+    rclpy.try_shutdown(context=context)
+
+
+def span(messages: list[tuple[float, bytes]]) -> float:
+    return messages[-1][0] - messages[0][0]
+
+
+def test_replay_publishes_the_recorded_bytes_with_their_timing_and_qos(session, listener):
+    path, sent = session
+    proc = cli('replay', path)
+    received, offered = listener(proc)
+    out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert f'replayed {2 * N} messages on 2 topics' in out
+    assert [data for _, data in received['/measured_cp']] == sent['/measured_cp']
+    assert [data for _, data in received['/servo_cf']] == sent['/servo_cf']
+    assert 0.85 < span(received['/measured_cp']) < 1.3  # recorded: 0.99 s
+    assert offered == {'/measured_cp': ReliabilityPolicy.BEST_EFFORT,
+                       '/servo_cf': ReliabilityPolicy.RELIABLE}
+
+
+def test_rate_two_halves_the_span_and_topics_select(session, listener):
+    path, sent = session
+    proc = cli('replay', path, '--rate', 2, '--topics', '/measured_cp')
+    received, _ = listener(proc)
+    out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert [data for _, data in received['/measured_cp']] == sent['/measured_cp']
+    assert received['/servo_cf'] == []
+    assert 0.40 < span(received['/measured_cp']) < 0.7  # 0.99 s / 2
+
+
+def test_loop_plays_again_until_interrupted(session, listener):
+    path, sent = session
+    proc = cli('replay', path, '--rate', 4, '--loop', '--topics', '/measured_cp')
+    try:
+        received, _ = listener(proc, until=lambda got: len(got['/measured_cp']) >= 2.5 * N)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=10)
+    assert proc.returncode == 130 and 'Traceback' not in err, err  # ended by Ctrl-C
+    poses = [data for _, data in received['/measured_cp']]
+    assert poses[:2 * N] == 2 * sent['/measured_cp']
+
+
+def _cut(path: Path, tmp_path: Path) -> Path:
+    cut = tmp_path / 'cut.mcap'
+    cut.write_bytes(path.read_bytes()[:path.stat().st_size // 2])
+    return cut
+
+
+@pytest.mark.parametrize('make, args, problem', [
+    (_cut, (), 'truncated'),
+    (lambda p, t: (t / 'scene.mcap').write_text('organs: []\n') and t / 'scene.mcap', (),
+     'not an MCAP file'),
+    (lambda p, t: t / 'missing.mcap', (), 'no such file'),
+    (lambda p, t: p, ('--topics', '/tool_pose'), 'no topic /tool_pose'),
+    (lambda p, t: p, ('--rate', '0'), '--rate must be > 0'),
+])
+def test_bad_input_exits_with_status_2_and_a_message(session, tmp_path, make, args, problem):
+    path = make(session[0], tmp_path)
+    proc = cli('replay', path, *args)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 2 and 'haptic-anatomy replay: error: ' in err and problem in err, err
+    assert 'Traceback' not in err
+
+
+def test_recover_from_the_command_line(session, tmp_path):
+    cut = _cut(session[0], tmp_path)
+    proc = cli('recover', cut, '-o', tmp_path / 'whole.mcap')
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert 'cut off' in out and f'written to {tmp_path / "whole.mcap"}' in out
+    proc = cli('recover', tmp_path / 'whole.mcap', '-o', tmp_path / 'whole.mcap')
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 2 and 'must not replace the source' in err

@@ -1,0 +1,209 @@
+"""virtual_device: the probing pattern and hand model (pure), and the closed loop over real DDS."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from geometry_msgs.msg import PoseStamped, WrenchStamped
+from rclpy.context import Context
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from haptic_bridge.bridge_node import HapticBridge
+from haptic_bridge.virtual_device import (HandModel, ProbingPattern, TrajectoryPattern,
+                                          VirtualDevice, VirtualDeviceError)
+from msgs_util.convert import pose_from_msg, wrench_stamped, wrench_stamped_from_msg
+from msgs_util.nodes import STREAM_QOS, spin_until
+from soft_tissue_sim.trajectory import TrajectoryError, read_trajectory
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_pattern_presses_holds_releases_and_rests():
+    pattern = ProbingPattern(target=(0.01, 0.02, 0.03), direction=(0.0, -2.0, 0.0),
+                             approach=0.01, depth=0.004, press_time=1.0, hold_time=0.5,
+                             release_time=0.8, rest_time=0.2, cycles=2)
+    down = np.array([0.0, -1.0, 0.0])
+    target = np.array([0.01, 0.02, 0.03])
+    p, v, q = pattern.setpoint(0.0)
+    np.testing.assert_allclose(p, target - 0.01 * down)
+    np.testing.assert_allclose(v, 0.0)
+    np.testing.assert_array_equal(q, [0.0, 0.0, 0.0, 1.0])
+    p, v, _ = pattern.setpoint(0.5)                  # half way down, at the top speed
+    np.testing.assert_allclose(p, target + (0.004 - 0.01) / 2 * down)
+    np.testing.assert_allclose(v, 0.014 * np.pi / 2 * down)
+    for t in (1.0, 1.2, 1.49):                    # holding at the deepest point
+        np.testing.assert_allclose(pattern.setpoint(t)[0], target + 0.004 * down, atol=1e-12)
+    p, v, _ = pattern.setpoint(1.5 + 0.4)         # half way up
+    np.testing.assert_allclose(p, target + (0.004 - 0.01) / 2 * down, atol=1e-12)
+    assert v @ down < 0
+    np.testing.assert_allclose(pattern.setpoint(2.4)[0], target - 0.01 * down)   # resting
+    np.testing.assert_allclose(pattern.setpoint(2.5 + 1.2)[0], pattern.setpoint(1.2)[0])
+    np.testing.assert_allclose(pattern.setpoint(10.0)[0], target - 0.01 * down)  # done
+    # the speed is the derivative of the position
+    t, h = 0.3, 1e-6
+    np.testing.assert_allclose(pattern.setpoint(t)[1],
+                               (pattern.setpoint(t + h)[0] - pattern.setpoint(t - h)[0]) / (2 * h),
+                               atol=1e-6)
+
+
+@pytest.mark.parametrize('kwargs', [{'direction': (0.0, 0.0, 0.0)}, {'press_time': 0.0},
+                                    {'depth': -0.01}])
+def test_bad_patterns_are_refused(kwargs):
+    with pytest.raises(VirtualDeviceError):
+        ProbingPattern(**kwargs)
+
+
+TRAJECTORY = '''t,x,y,z,qx,qy,qz,qw
+1.0,0,0,10,0,0,0,1
+1.5,0,0,0,0,0,0,1
+2.0,4,0,0,0,0,0.7071068,0.7071068
+'''
+
+
+def test_trajectory_pattern_interpolates_holds_and_loops(tmp_path):
+    path = tmp_path / 'traj.csv'
+    path.write_text(TRAJECTORY)
+    pattern = TrajectoryPattern(read_trajectory(path, 'mm'))
+    p, v, q = pattern.setpoint(0.0)                 # time runs from the first row
+    np.testing.assert_allclose(p, [0.0, 0.0, 0.01])
+    p, v, _ = pattern.setpoint(0.25)
+    np.testing.assert_allclose(p, [0.0, 0.0, 0.005])
+    np.testing.assert_allclose(v, [0.0, 0.0, -0.02])   # 10 mm in 0.5 s
+    p, v, q = pattern.setpoint(5.0)                 # held at the end
+    np.testing.assert_allclose(p, [0.004, 0.0, 0.0])
+    np.testing.assert_allclose(v, 0.0)
+    np.testing.assert_allclose(q, [0.0, 0.0, 0.7071068, 0.7071068], atol=1e-6)
+    looped = TrajectoryPattern(read_trajectory(path, 'mm'), loop=True)
+    np.testing.assert_allclose(looped.setpoint(1.0 + 0.25)[0], [0.0, 0.0, 0.005])
+
+
+def test_hand_model_settles_where_spring_and_device_force_balance():
+    hand = HandModel(mass=0.1, stiffness=200.0, damping=6.0, position=np.zeros(3))
+    force = np.array([0.0, 1.0, 0.0])             # N, the device pushes up
+    for _ in range(3000):                         # 3 s at 1 kHz
+        hand.step(np.zeros(3), np.zeros(3), force, 0.001)
+    np.testing.assert_allclose(hand.position, [0.0, 1.0 / 200.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(hand.velocity, 0.0, atol=1e-7)
+    with pytest.raises(VirtualDeviceError):
+        HandModel(mass=0.0, stiffness=1.0, damping=0.0, position=np.zeros(3))
+
+
+class Wall(Node):
+    """A stand-in simulator: a flat wall at scene y = 0, pushing the tool back out along +y."""
+
+    STIFFNESS = 500.0   # N/m, scene frame
+
+    def __init__(self, context: Context) -> None:
+        super().__init__('wall', context=context)
+        self.pub = self.create_publisher(WrenchStamped, 'feedback_wrench', STREAM_QOS)
+        self.stylus: list[tuple[float, float]] = []    # (monotonic s, device y m)
+        self.device_force: list[tuple[float, float]] = []
+        self.create_subscription(PoseStamped, 'tool_pose', self._on_tool, STREAM_QOS)
+        self.create_subscription(PoseStamped, 'measured_cp', self._on_stylus, STREAM_QOS)
+        self.create_subscription(WrenchStamped, 'servo_cf', self._on_device_force, STREAM_QOS)
+
+    def _on_tool(self, msg: PoseStamped) -> None:
+        p, _, stamp, _ = pose_from_msg(msg)
+        force = np.array([0.0, self.STIFFNESS * max(0.0, -p[1]), 0.0])
+        self.pub.publish(wrench_stamped(force, np.zeros(3), stamp, 'scene'))
+
+    def _on_stylus(self, msg: PoseStamped) -> None:
+        self.stylus.append((time.monotonic(), msg.pose.position.y))
+
+    def _on_device_force(self, msg: WrenchStamped) -> None:
+        self.device_force.append((time.monotonic(), wrench_stamped_from_msg(msg)[0][1]))
+
+
+def test_virtual_device_plays_a_trajectory_open_loop(tmp_path):
+    path = tmp_path / 'traj.csv'
+    path.write_text(TRAJECTORY)
+    context = Context()
+    rclpy.init(context=context)
+    executor = EventsExecutor(context=context)
+    listener = Node('listener', context=context)
+    poses = []
+    listener.create_subscription(PoseStamped, 'measured_cp',
+                                 lambda m: poses.append(pose_from_msg(m)), STREAM_QOS)
+    nodes = [listener]
+    try:
+        executor.add_node(listener)
+        with pytest.raises(TrajectoryError, match='missing.csv'):
+            VirtualDevice(context=context, parameter_overrides=[
+                Parameter('trajectory', value=str(tmp_path / 'missing.csv'))])
+        device = VirtualDevice(context=context, parameter_overrides=[
+            Parameter('trajectory', value=str(path)), Parameter('trajectory_units', value='mm'),
+            Parameter('hand_model', value=False), Parameter('device_frame', value='stylus')])
+        nodes.append(device)
+        executor.add_node(device)
+        spin_until(executor, lambda: len(poses) > 50 and poses[-1][0][0] >= 0.004, 5.0)
+    finally:
+        for node in nodes:
+            executor.remove_node(node)
+            node.destroy_node()
+        executor.shutdown()
+        rclpy.shutdown(context=context)
+    positions = np.array([p for p, _, _, _ in poses])
+    assert {frame for _, _, _, frame in poses} == {'stylus'}
+    # every pose lies on the two segments: down the z axis, then along x at z = 0
+    on_path = ((np.abs(positions[:, 0]) < 1e-12) & (positions[:, 2] <= 0.01 + 1e-12)) | \
+        (np.abs(positions[:, 2]) < 1e-12) & (positions[:, 0] <= 0.004 + 1e-12)
+    assert on_path.all() and np.all(np.abs(positions[:, 1]) < 1e-12)
+    np.testing.assert_allclose(positions[-1], [0.004, 0.0, 0.0])
+    np.testing.assert_allclose(poses[-1][1], [0.0, 0.0, 0.7071068, 0.7071068], atol=1e-6)
+
+
+def test_closed_loop_through_the_hand_settles_at_the_analytic_equilibrium():
+    """Virtual device (hand model) -> bridge (config/bridge.yaml: scale 2) -> wall -> back.
+
+    At the deepest set-point s = -5 mm (device frame), the hand spring k_h = 200 N/m pulls the
+    stylus down and the wall pushes it up with k_w = 500 N/m per scene metre, i.e. scale * k_w
+    = 1000 N/m per device metre: y = k_h s / (k_h + scale k_w) = -0.833 mm, F = 0.833 N.
+    """
+    context = Context()
+    rclpy.init(context=context, args=[
+        '--ros-args', '--params-file', str(REPO / 'config' / 'bridge.yaml'),
+        '--params-file', str(REPO / 'config' / 'virtual_device.yaml')])
+    executor = EventsExecutor(context=context)
+    overrides = {'target': [0.0, 0.0, 0.0], 'approach': 0.005, 'depth': 0.005,
+                 'press_time': 0.3, 'hold_time': 1.2, 'release_time': 0.3, 'rest_time': 0.2,
+                 'cycles': 1}
+    bridge = HapticBridge(context=context)
+    wall = Wall(context)
+    nodes = [bridge, wall]
+    try:
+        for node in nodes:
+            executor.add_node(node)
+        assert spin_until(executor, lambda: wall.pub.get_subscription_count() > 0, 10.0)
+        device = VirtualDevice(context=context, parameter_overrides=[
+            Parameter(k, value=v) for k, v in overrides.items()])
+        nodes.append(device)
+        executor.add_node(device)
+        start = time.monotonic()
+        spin_until(executor, lambda: False, 2.2)
+        summary = device.latency_summary()
+    finally:
+        for node in nodes:
+            executor.remove_node(node)
+            node.destroy_node()
+        executor.shutdown()
+        rclpy.shutdown(context=context)
+    assert bridge.mapping.scale == 2.0               # config/bridge.yaml was loaded
+    assert device.resets == 0
+    assert summary['answered_fraction'] >= 0.8, summary
+    stylus = np.array(wall.stylus)
+    force = np.array(wall.device_force)
+    hold = (stylus[:, 0] > start + 0.3 + 0.7) & (stylus[:, 0] < start + 0.3 + 1.2)
+    held_force = force[(force[:, 0] > start + 1.0) & (force[:, 0] < start + 1.5), 1]
+    assert hold.sum() > 100 and len(held_force) > 100
+    y = stylus[hold, 1]
+    assert np.mean(y) == pytest.approx(-0.005 * 200 / 1200, rel=0.1)
+    assert np.std(y) < 0.05 * 0.005 * 200 / 1200        # settled, not oscillating
+    assert np.mean(held_force) == pytest.approx(1000 * 0.005 * 200 / 1200, rel=0.1)  # pushes up
+    assert np.abs(force[:, 1]).max() <= 3.3 + 1e-9
+    # released and resting above the wall: no force
+    assert np.all(np.abs(force[force[:, 0] > start + 2.05, 1]) < 1e-9)
