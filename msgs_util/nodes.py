@@ -120,8 +120,9 @@ def run_node(make_node: Callable[[], Node], argv: Sequence[str] | None = None, *
     argv : full argument list including the program name (default: sys.argv)
     description : shown by ``--help``; the node takes no arguments of its own besides ROS ones
 
-    Returns the exit status: 0 after a signal or external shutdown, 2 if the node refused its
-    parameters (the message is printed, no traceback).
+    Returns the exit status: the node's ``exit_status`` attribute (0 if it has none) after a
+    signal or external shutdown, 2 if the node refused its parameters (the message is printed,
+    no traceback).
     """
     args = list(sys.argv if argv is None else argv)
     parser = argparse.ArgumentParser(prog=args[0].rsplit('/', 1)[-1] if args else None,
@@ -142,9 +143,9 @@ def run_node(make_node: Callable[[], Node], argv: Sequence[str] | None = None, *
         executor.add_node(node)
         while rclpy.ok() and not signalled.is_set():
             executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
-        return 0
+        return getattr(node, 'exit_status', 0)
     except (KeyboardInterrupt, ExternalShutdownException):
-        return 0
+        return getattr(node, 'exit_status', 0)
     except (InputError, rclpy.exceptions.InvalidParameterValueException,
             rclpy.exceptions.InvalidParameterTypeException) as exc:
         print(f'{parser.prog}: error: {exc}', file=sys.stderr)

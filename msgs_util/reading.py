@@ -107,7 +107,7 @@ def _decode(opcode: int, body: bytes) -> McapRecord:
         raise _Damaged(f'{Opcode(opcode).name.lower()} record does not decode ({exc})') from None
 
 
-def chunk_content(chunk: Chunk) -> tuple[list[McapRecord], list[Message]]:
+def _chunk_content(chunk: Chunk) -> tuple[list[McapRecord], list[Message]]:
     """(schema and channel records, messages) inside a chunk; _Damaged if it does not decode or
     its CRC (when set) does not match."""
     try:
@@ -120,7 +120,7 @@ def chunk_content(chunk: Chunk) -> tuple[list[McapRecord], list[Message]]:
             content = chunk.data
         else:
             raise _Damaged(f'unknown compression {chunk.compression!r}')
-    except (zstandard.ZstdError, RuntimeError) as exc:
+    except (zstandard.ZstdError, RuntimeError, MemoryError) as exc:
         raise _Damaged(f'{chunk.compression} data does not decompress ({exc})') from None
     if len(content) != chunk.uncompressed_size:
         raise _Damaged(f'decompressed to {len(content)} bytes, not {chunk.uncompressed_size}')
@@ -305,6 +305,9 @@ def iter_messages(summary: Summary, channel_ids: Iterable[int] | None = None,
     on_problem : called with a message for each chunk that does not decode; its messages are
         skipped and the others still come (default: raise RecordingFileError)
     """
+    if not summary.chunk_indexes and summary.statistics and summary.statistics.message_count:
+        raise RecordingFileError(f'{summary.path}: its messages are not in indexed chunks; '
+                                 f'`haptic-anatomy recover {summary.path}` rewrites it so')
     wanted = set(summary.channels if channel_ids is None else channel_ids)
     chunks = sorted((c for c in summary.chunk_indexes
                      if not c.message_index_offsets or wanted & set(c.message_index_offsets)),
@@ -322,7 +325,7 @@ def iter_messages(summary: Summary, channel_ids: Iterable[int] | None = None,
                     opcode, start, stop = _frame(buf, index.chunk_start_offset, len(buf))
                     if opcode != Opcode.CHUNK:
                         raise _Damaged('no chunk record there')
-                    _, messages = chunk_content(_decode(opcode, buf[start:stop]))
+                    _, messages = _chunk_content(_decode(opcode, buf[start:stop]))
                 except _Damaged as exc:
                     problem = (f'{summary.path}: chunk at byte {index.chunk_start_offset} '
                                f'(log times {index.message_start_time}..{index.message_end_time}'
@@ -386,12 +389,13 @@ def _next_chunk_start(buf, after: int, size: int) -> int | None:
     return min(candidates) if candidates else None
 
 
-def scan(path: str | os.PathLike) -> Iterator[McapRecord | ChunkContent | LostChunk | ScanEnd]:
+def scan(path: str | os.PathLike) -> Iterator[McapRecord | Message | ChunkContent | LostChunk
+                                              | ScanEnd]:
     """Walk a recording record by record, as far as it is readable, without its summary.
 
     Yields the Header first, then in file order Schema, Channel, Metadata and Attachment records,
-    a ChunkContent per readable chunk (top-level messages come as one-message ChunkContents), a
-    LostChunk per chunk or stretch that is not, and a ScanEnd last. After damage it resumes at
+    a ChunkContent per readable chunk, a Message per message outside chunks, a LostChunk per
+    chunk or stretch that is not readable, and a ScanEnd last. After damage it resumes at
     the next chunk it can find, so a corrupt chunk costs only itself. RecordingFileError if the
     file is not a ROS 2 MCAP file at all.
     """
@@ -433,14 +437,13 @@ def scan(path: str | os.PathLike) -> Iterator[McapRecord | ChunkContent | LostCh
                 return
             try:
                 if opcode == Opcode.CHUNK:
-                    records, messages = chunk_content(_decode(opcode, buf[start:stop]))
+                    records, messages = _chunk_content(_decode(opcode, buf[start:stop]))
                     yield ChunkContent(position, records, messages)
                 elif opcode == Opcode.MESSAGE:
                     channel_id, sequence, log_time, publish_time = _MESSAGE_FIELDS.unpack_from(
                         buf, start)
-                    yield ChunkContent(position, [], [Message(
-                        channel_id, log_time, publish_time, sequence,
-                        buf[start + _MESSAGE_FIELDS.size:stop])])
+                    yield Message(channel_id, log_time, publish_time, sequence,
+                                  buf[start + _MESSAGE_FIELDS.size:stop])
                 elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA,
                                 Opcode.ATTACHMENT):
                     yield _decode(opcode, buf[start:stop])

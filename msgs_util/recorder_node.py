@@ -10,11 +10,13 @@ dropping messages.
 
 How messages are taken: the EventsExecutor of these rclpy wheels cannot deliver the message info
 (a subscription callback taking it fails with "SystemError: null argument to internal routine"),
-and the SingleThreadedExecutor costs tens of microseconds a message. So the subscriptions live on a
-second node, ``<name>_io``, that no executor spins; a timer of this node drains them every
-``poll_period`` (10 ms) with ``take_message`` and writes the batch in receive-time order. Nothing
-is late for it: the times come from the middleware, not from when the batch is taken; the reader
-history (``history_depth``) holds what arrives in between.
+and the SingleThreadedExecutor that can costs about twice the CPU (MEASURED.md). So the
+subscriptions live on a second node, ``<name>_io``, that no executor spins; a timer of the recorder
+drains them every ``poll_period`` (10 ms) with ``take_message`` and writes the batch in
+receive-time order. Nothing is late for it: the times come from the middleware, not from when the
+batch is taken; the reader history (``history_depth``) holds what arrives in between. Measured
+(bench/sessions.py, 1 kHz pose + 1 kHz wrench + 60 Hz 5000-point cloud): 5-7 % of a core, of
+which 2-4.6 % is Fast DDS's receive thread and 2.5 % this Python code (about 12 us a message).
 
 Each file starts with a ``haptic_anatomy_session`` metadata record (session id, scene path and
 hash, model hash, every parameter, software version) and the scene file as an attachment.
@@ -177,9 +179,10 @@ class SessionRecorder(Node):
     def _resolve(self, topic: str, parameter: str) -> str:
         try:
             return self.resolve_topic_name(topic)
-        except Exception as exc:  # rclpy raises several types for an invalid name
+        except RuntimeError as exc:  # rclpy's RCLError
+            reason = str(exc).removeprefix('failed to resolve name: ').split(', at ')[0]
             raise ParameterError(f'{self.get_name()}: parameter {parameter}: {topic!r} is not a '
-                                 f'valid topic name ({exc})') from None
+                                 f'valid topic name ({reason})') from None
 
     def _read_scene(self, scene_path: str) -> tuple[Path, bytes] | None:
         if not scene_path:
@@ -273,7 +276,10 @@ class SessionRecorder(Node):
                     if tap.period_ns:
                         if received < tap.next_ns:
                             continue
-                        tap.next_ns = max(tap.next_ns + tap.period_ns, received)
+                        # one period after the last slot (the rate holds on average despite
+                        # jitter), or after this message if the topic was quiet for longer
+                        late = received - tap.next_ns >= tap.period_ns
+                        tap.next_ns = (received if late else tap.next_ns) + tap.period_ns
                     tap.kept += 1
                     batch.append((received, info['source_timestamp'], tap.channel_id, data,
                                   info.get('publication_sequence_number') or 0))
@@ -320,15 +326,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``session_recorder`` (``ros2 run haptic_anatomy session_recorder``)."""
     # a file-size limit must end the recording with an error, not kill the process
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-    nodes: list[SessionRecorder] = []
-
-    def make() -> SessionRecorder:
-        nodes.append(SessionRecorder())
-        return nodes[-1]
-
-    status = run_node(make, argv, description='Record the workstation topics to an MCAP session '
-                      'file (rosbag2 layout).')
-    return status or (nodes[0].exit_status if nodes else 0)
+    return run_node(SessionRecorder, argv, description='Record the workstation topics to an MCAP '
+                    'session file (rosbag2 layout).')
 
 
 if __name__ == '__main__':

@@ -1,4 +1,4 @@
-"""Writing session recordings: MCAP files laid out as rosbag2_storage_mcap (ROS 2 Jazzy) writes them.
+"""Writing session recordings: MCAP files in the layout of rosbag2_storage_mcap (ROS 2 Jazzy).
 
 What makes a file a rosbag2 MCAP file (``ros2 bag info/play``, Foxglove, ``rosbags`` read it):
 

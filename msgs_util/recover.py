@@ -11,14 +11,15 @@ from __future__ import annotations
 
 import argparse
 import os
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from mcap.records import Attachment, Channel, Metadata, Schema
 
 from . import reading
-from .reading import ChunkContent, LostChunk, RecordingFileError, ScanEnd
-from .recording import ROSBAG2_METADATA, SessionWriter
+from .reading import ChunkContent, LostChunk, Message, RecordingFileError, ScanEnd
+from .recording import ROSBAG2_METADATA, RecordingStopped, SessionWriter
 
 
 @dataclass
@@ -47,6 +48,13 @@ class _Rewriter:
         self.writer, self.report = writer, report
         self.schemas: dict[int, int] = {}
         self.channels: dict[int, int] = {}
+        self.orphans: Counter[int] = Counter()  # messages of channels whose record is lost
+
+    def report_orphans(self) -> None:
+        for channel_id, count in sorted(self.orphans.items()):
+            self.report.lost_messages += count
+            self.report.problems.append(f'{count} messages of channel {channel_id} are lost: '
+                                        'its channel record is lost')
 
     def record(self, record) -> None:
         if isinstance(record, Schema) and record.id not in self.schemas:
@@ -65,24 +73,22 @@ class _Rewriter:
             self.writer.add_attachment(record.name, record.media_type, record.data,
                                        log_time=record.log_time, create_time=record.create_time)
 
+    def message(self, message: Message) -> None:
+        channel = self.channels.get(message.channel_id)
+        if channel is None:
+            self.orphans[message.channel_id] += 1
+            return
+        self.writer.add_message(channel, message.log_time, message.publish_time, message.data,
+                                message.sequence)
+        self.report.messages += 1
+
     def chunk(self, chunk: ChunkContent) -> None:
         for record in chunk.records:
             self.record(record)
-        orphans = 0
         for message in chunk.messages:
-            channel = self.channels.get(message.channel_id)
-            if channel is None:
-                orphans += 1
-                continue
-            self.writer.add_message(channel, message.log_time, message.publish_time, message.data,
-                                    message.sequence)
+            self.message(message)
         self.writer.flush_chunk()  # keep the chunk boundaries of the source
-        self.report.messages += len(chunk.messages) - orphans
         self.report.chunks += 1
-        if orphans:
-            self.report.lost_messages += orphans
-            self.report.problems.append(f'{orphans} messages at byte {chunk.offset} belong to a '
-                                        'channel whose record is lost')
 
 
 def recover(source: str | os.PathLike, output: str | os.PathLike | None = None) -> RecoveryReport:
@@ -102,8 +108,8 @@ def recover(source: str | os.PathLike, output: str | os.PathLike | None = None) 
     items = reading.scan(source)
     next(items)  # the header: refuses a file that is not a ROS 2 MCAP file before writing
     try:
-        writer = SessionWriter(output, chunk_period_s=float('inf'), chunk_max_bytes=2 ** 62,
-                               fsync=False)
+        # chunks end where the source's chunks end; messages outside chunks are chunked by size
+        writer = SessionWriter(output, chunk_period_s=float('inf'), fsync=False)
     except OSError as exc:
         raise RecordingFileError(f'{output}: cannot create: {exc.strerror or exc}') from None
     try:
@@ -111,6 +117,8 @@ def recover(source: str | os.PathLike, output: str | os.PathLike | None = None) 
         for item in items:
             if isinstance(item, ChunkContent):
                 rewriter.chunk(item)
+            elif isinstance(item, Message):
+                rewriter.message(item)
             elif isinstance(item, LostChunk):
                 report.lost_chunks += 1
                 report.lost_messages += item.messages
@@ -127,10 +135,14 @@ def recover(source: str | os.PathLike, output: str | os.PathLike | None = None) 
                                            f'{item.discarded} bytes are dropped')
             else:
                 rewriter.record(item)
+        rewriter.report_orphans()
         if report.messages == 0 and (report.lost_chunks or not report.source_complete):
             raise RecordingFileError(f'{source}: no readable message in it ('
                                      + '; '.join(report.problems or ['no chunk']) + ')')
         writer.close()
+    except RecordingStopped as exc:  # the output's disk is full: the source is still intact
+        writer.discard()
+        raise RecordingFileError(f'{exc}; {output} removed, {source} is unchanged') from None
     except BaseException:
         writer.discard()
         raise

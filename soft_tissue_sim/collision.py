@@ -51,8 +51,9 @@ class ToolContact:
         positions : (n, 3) float, m, scene frame; not modified
         returns : indices (c,) int, ascending, of the particles the tool touches at pose_to;
             their targets on the tool surface (c, 3) m; the outward tool normals there (c, 3).
-            A particle that the tool met during the motion is carried on the face that met it,
-            so its target is on the side the tool came from, never behind the tool.
+            Particles touching the tool at pose_from slide on it without friction; a particle
+            the tool meets during the motion is carried on the face that met it, so its target
+            is on the side the tool came from, never behind the tool (:mod:`.tools`).
         """
         positions = np.ascontiguousarray(positions, dtype=np.float64)
         return self.tool.sweep(positions, self.candidates, pose_from, pose_to, self.skin)
@@ -81,136 +82,197 @@ def _grow(a):
 
 
 @numba.njit(**_JIT)
-def _pair_lists(x, particles, movable, vertices, triangles, vertex_offsets, vertex_triangles,
-                radius, slack, reach, margin):
-    """Candidate lists of the surface particles of one organ against another organ's surface.
+def _grid(x, points, lo, hi, cell):
+    """Uniform grid of ``points`` (indices into x) over the box lo..hi, at most 64 cells a side.
 
-    particles : (k,) int, surface particles of this organ; movable : (k,) bool
-    vertices : (m,) int, surface vertices of the other organ (its triangles are those around them)
-    radius : m, list the other's triangles within it of each movable particle
-    slack : m, longest triangle edge of either organ
-    returns : entry particles (e,) int, CSR offsets (e + 1,) int and triangles of the lists, and
-        the displacement allowance (k,) m of each particle: margin, or half its distance to the
-        other organ less slack and reach when that is larger
+    returns : cell size (m, at least ``cell``), dims (3,), start (cells + 1,) and the points
+        sorted by cell (counting sort: input order within a cell), so the points of cell c are
+        ``sorted[start[c]:start[c + 1]]``
     """
-    h = radius + slack  # grid cell: every vertex within radius + slack is in the 27 cells around
-    lo = np.empty(3)
-    hi = np.empty(3)
-    for d in range(3):
-        lo[d], hi[d] = math.inf, -math.inf
-        for v in vertices:
-            lo[d] = min(lo[d], x[v, d])
-            hi[d] = max(hi[d], x[v, d])
-    while True:  # at most 64 cells a side
-        dims = np.array([int((hi[d] - lo[d]) / h) + 1 for d in range(3)])
+    while True:
+        dims = np.empty(3, dtype=np.int64)
+        for d in range(3):
+            dims[d] = int((hi[d] - lo[d]) / cell) + 1
         if dims.max() <= 64:
             break
-        h *= 2.0
-    cells = dims[0] * dims[1] * dims[2]
-    cell_of = np.empty(vertices.shape[0], dtype=np.int64)
-    start = np.zeros(cells + 1, dtype=np.int64)
-    for m in range(vertices.shape[0]):
-        v = vertices[m]
-        ci = min(dims[0] - 1, int((x[v, 0] - lo[0]) / h))
-        cj = min(dims[1] - 1, int((x[v, 1] - lo[1]) / h))
-        ck = min(dims[2] - 1, int((x[v, 2] - lo[2]) / h))
-        cell_of[m] = ci + dims[0] * (cj + dims[1] * ck)
+        cell *= 2.0
+    start = np.zeros(dims[0] * dims[1] * dims[2] + 1, dtype=np.int64)
+    cell_of = np.empty(points.shape[0], dtype=np.int64)
+    for m in range(points.shape[0]):
+        p = points[m]
+        i = min(dims[0] - 1, max(0, int((x[p, 0] - lo[0]) / cell)))
+        j = min(dims[1] - 1, max(0, int((x[p, 1] - lo[1]) / cell)))
+        k = min(dims[2] - 1, max(0, int((x[p, 2] - lo[2]) / cell)))
+        cell_of[m] = i + dims[0] * (j + dims[1] * k)
         start[cell_of[m] + 1] += 1
-    for c in range(cells):
+    for c in range(start.shape[0] - 1):
         start[c + 1] += start[c]
-    # prefix[k, j, i]: vertices in the cells below (i, j, k), to count any box of cells at once
-    prefix = np.zeros((dims[2] + 1, dims[1] + 1, dims[0] + 1), dtype=np.int64)
-    for kk in range(dims[2]):
-        for jj in range(dims[1]):
-            for ii in range(dims[0]):
-                c = ii + dims[0] * (jj + dims[1] * kk)
-                prefix[kk + 1, jj + 1, ii + 1] = (
-                    start[c + 1] - start[c] + prefix[kk, jj + 1, ii + 1]
-                    + prefix[kk + 1, jj, ii + 1] + prefix[kk + 1, jj + 1, ii]
-                    - prefix[kk, jj, ii + 1] - prefix[kk, jj + 1, ii] - prefix[kk + 1, jj, ii]
-                    + prefix[kk, jj, ii])
     fill = start[:-1].copy()
-    in_cell = np.empty(vertices.shape[0], dtype=np.int64)
-    for m in range(vertices.shape[0]):  # counting sort: vertices of cell c, in input order
-        in_cell[fill[cell_of[m]]] = vertices[m]
+    ordered = np.empty(points.shape[0], dtype=np.int64)
+    for m in range(points.shape[0]):
+        ordered[fill[cell_of[m]]] = points[m]
         fill[cell_of[m]] += 1
+    return cell, dims, start, ordered
 
-    near2 = (radius + slack) ** 2
-    r2 = radius * radius
-    stamp = np.full(triangles.shape[0], -1, dtype=np.int64)
-    entry_particle = np.empty(1024, dtype=np.int64)
-    entry_offsets = np.zeros(1024, dtype=np.int64)
-    entry_triangles = np.empty(16384, dtype=np.int64)
-    entries = 0
-    count = 0
+
+@numba.njit(**_JIT)
+def _bounds(x, points):
+    lo = np.full(3, math.inf)
+    hi = np.full(3, -math.inf)
+    for p in points:
+        for d in range(3):
+            lo[d] = min(lo[d], x[p, d])
+            hi[d] = max(hi[d], x[p, d])
+    return lo, hi
+
+
+@numba.njit(**_JIT)
+def _allowances(x, particles, vertices, cell, slack, reach, margin):
+    """How far each of ``particles`` may move before the lists against the organ with surface
+    ``vertices`` must be rebuilt, m: margin, or half its distance to the other organ less slack
+    and reach if that is larger (see :class:`TissueCollision`).
+
+    The distance is bounded below by the largest empty cube of grid cells around the particle
+    (counted at once from prefix sums of the cell counts) and by the other's bounding box.
+    """
+    lo, hi = _bounds(x, vertices)
+    cell, dims, start, _ = _grid(x, vertices, lo, hi, cell)
+    prefix = np.zeros((dims[2] + 1, dims[1] + 1, dims[0] + 1), dtype=np.int64)
+    for k in range(dims[2]):
+        for j in range(dims[1]):
+            for i in range(dims[0]):
+                c = i + dims[0] * (j + dims[1] * k)
+                prefix[k + 1, j + 1, i + 1] = (
+                    start[c + 1] - start[c] + prefix[k, j + 1, i + 1] + prefix[k + 1, j, i + 1]
+                    + prefix[k + 1, j + 1, i] - prefix[k, j, i + 1] - prefix[k, j + 1, i]
+                    - prefix[k + 1, j, i] + prefix[k, j, i])
     allowance = np.empty(particles.shape[0])
-    for j in range(particles.shape[0]):
-        i = particles[j]
-        px, py, pz = x[i, 0], x[i, 1], x[i, 2]
-        ci = int(math.floor((px - lo[0]) / h))
-        cj = int(math.floor((py - lo[1]) / h))
-        ck = int(math.floor((pz - lo[2]) / h))
-        first = count
-        best2 = math.inf
-        for kk in range(max(0, ck - 1), min(dims[2], ck + 2)):
-            for jj in range(max(0, cj - 1), min(dims[1], cj + 2)):
-                for ii in range(max(0, ci - 1), min(dims[0], ci + 2)):
-                    c = ii + dims[0] * (jj + dims[1] * kk)
-                    for m in range(start[c], start[c + 1]):
-                        v = in_cell[m]
-                        d2 = (px - x[v, 0]) ** 2 + (py - x[v, 1]) ** 2 + (pz - x[v, 2]) ** 2
-                        best2 = min(best2, d2)
-                        if not movable[j] or d2 > near2:
+    for m in range(particles.shape[0]):
+        p = particles[m]
+        px, py, pz = x[p, 0], x[p, 1], x[p, 2]
+        ci = int(math.floor((px - lo[0]) / cell))
+        cj = int(math.floor((py - lo[1]) / cell))
+        ck = int(math.floor((pz - lo[2]) / cell))
+        empty = -1  # the cube of cells within ``empty`` of p's cell holds no vertex
+        full = max(dims[0], dims[1], dims[2]) + max(abs(ci), abs(cj), abs(ck)) + 1
+        while full - empty > 1:
+            r = (empty + full) // 2
+            i0, i1 = min(dims[0], max(0, ci - r)), min(dims[0], max(0, ci + r + 1))
+            j0, j1 = min(dims[1], max(0, cj - r)), min(dims[1], max(0, cj + r + 1))
+            k0, k1 = min(dims[2], max(0, ck - r)), min(dims[2], max(0, ck + r + 1))
+            inside = (prefix[k1, j1, i1] - prefix[k0, j1, i1] - prefix[k1, j0, i1]
+                      - prefix[k1, j1, i0] + prefix[k0, j0, i1] + prefix[k0, j1, i0]
+                      + prefix[k1, j0, i0] - prefix[k0, j0, i0])
+            if inside == 0:
+                empty = r
+            else:
+                full = r
+        box = math.sqrt(max(0.0, lo[0] - px, px - hi[0]) ** 2
+                        + max(0.0, lo[1] - py, py - hi[1]) ** 2
+                        + max(0.0, lo[2] - pz, pz - hi[2]) ** 2)
+        gap = max(max(empty, 0) * cell, box)
+        allowance[m] = max(margin, 0.5 * (gap - slack - reach))
+    return allowance
+
+
+@numba.njit(**_JIT)
+def _pair_lists(x, particles, triangles, first, stop, radius):
+    """For each of ``particles`` (ascending), the triangles of triangles[first:stop] within
+    ``radius`` of it: entry particles (e,) int, CSR offsets (e + 1,) int, triangles (m,) int."""
+    empty = (np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(0, np.int64))
+    # only particles within radius of the other organ's bounding box can be near its triangles
+    other_lo, other_hi = _bounds(x, triangles[first:stop].ravel())
+    keep = np.zeros(particles.shape[0], dtype=np.bool_)
+    for m in range(particles.shape[0]):
+        p = particles[m]
+        keep[m] = True
+        for d in range(3):
+            if x[p, d] < other_lo[d] - radius or x[p, d] > other_hi[d] + radius:
+                keep[m] = False
+    particles = particles[keep]
+    if particles.shape[0] == 0:
+        return empty
+    lo, hi = _bounds(x, particles)
+    cell, dims, start, ordered = _grid(x, particles, lo, hi, 2.0 * radius)
+    slot = np.empty(x.shape[0], dtype=np.int64)  # particle -> its position in ``particles``
+    for m in range(particles.shape[0]):
+        slot[particles[m]] = m
+    pair_particle = np.empty(4096, dtype=np.int64)
+    pair_triangle = np.empty(4096, dtype=np.int64)
+    pairs = 0
+    r2 = radius * radius
+    cells = np.empty((3, 2), dtype=np.int64)
+    for t in range(first, stop):
+        a, b, c = triangles[t, 0], triangles[t, 1], triangles[t, 2]
+        outside = False
+        for d in range(3):
+            low = min(x[a, d], x[b, d], x[c, d]) - radius
+            high = max(x[a, d], x[b, d], x[c, d]) + radius
+            if high < lo[d] or low > hi[d]:
+                outside = True
+                break
+            cells[d, 0] = max(0, int((low - lo[d]) / cell))
+            cells[d, 1] = min(dims[d] - 1, int((high - lo[d]) / cell))
+        if outside:
+            continue
+        # cheap rejections: the triangle's bounding sphere, and its plane
+        ox, oy, oz = ((x[a, 0] + x[b, 0] + x[c, 0]) / 3.0, (x[a, 1] + x[b, 1] + x[c, 1]) / 3.0,
+                      (x[a, 2] + x[b, 2] + x[c, 2]) / 3.0)
+        spread = 0.0
+        for v in (a, b, c):
+            spread = max(spread, (x[v, 0] - ox) ** 2 + (x[v, 1] - oy) ** 2 + (x[v, 2] - oz) ** 2)
+        reach2 = (radius + math.sqrt(spread)) ** 2
+        ux, uy, uz = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
+        wx, wy, wz = x[c, 0] - x[a, 0], x[c, 1] - x[a, 1], x[c, 2] - x[a, 2]
+        nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+        norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+        if norm > 0.0:
+            nx, ny, nz = nx / norm, ny / norm, nz / norm
+        for k in range(cells[2, 0], cells[2, 1] + 1):
+            for j in range(cells[1, 0], cells[1, 1] + 1):
+                for i in range(cells[0, 0], cells[0, 1] + 1):
+                    g = i + dims[0] * (j + dims[1] * k)
+                    for m in range(start[g], start[g + 1]):
+                        p = ordered[m]
+                        dx, dy, dz = x[p, 0] - ox, x[p, 1] - oy, x[p, 2] - oz
+                        if (dx * dx + dy * dy + dz * dz > reach2
+                                or abs(dx * nx + dy * ny + dz * nz) > radius):
                             continue
-                        for k in range(vertex_offsets[v], vertex_offsets[v + 1]):
-                            t = vertex_triangles[k]
-                            if stamp[t] == j:
-                                continue
-                            stamp[t] = j
-                            a, b, e = triangles[t, 0], triangles[t, 1], triangles[t, 2]
-                            qx, qy, qz, _ = closest_on_triangle(
-                                px, py, pz, x[a, 0], x[a, 1], x[a, 2], x[b, 0], x[b, 1],
-                                x[b, 2], x[e, 0], x[e, 1], x[e, 2])
-                            if (px - qx) ** 2 + (py - qy) ** 2 + (pz - qz) ** 2 <= r2:
-                                if count == entry_triangles.shape[0]:
-                                    entry_triangles = _grow(entry_triangles)
-                                entry_triangles[count] = t
-                                count += 1
-        if count > first:
-            if entries + 1 == entry_particle.shape[0]:
-                entry_particle = _grow(entry_particle)
-                entry_offsets = _grow(entry_offsets)
-            entry_particle[entries] = i
-            entry_offsets[entries + 1] = count
-            entries += 1
-        # distance to the other organ's nearest vertex: exact if within h (the 27 cells hold
-        # every vertex that close), else at least r h for the largest cube of 2 r + 1 cells
-        # around p that holds no vertex, and never less than the distance to its bounding box
-        if best2 <= h * h:
-            gap = math.sqrt(best2)
-        elif best2 < math.inf:
-            gap = h
-        else:
-            empty, full = 1, max(dims[0], dims[1], dims[2]) + max(abs(ci), abs(cj), abs(ck)) + 1
-            while full - empty > 1:  # the cube of radius ``empty`` holds no vertex
-                r = (empty + full) // 2
-                i0, i1 = min(dims[0], max(0, ci - r)), min(dims[0], max(0, ci + r + 1))
-                j0, j1 = min(dims[1], max(0, cj - r)), min(dims[1], max(0, cj + r + 1))
-                k0, k1 = min(dims[2], max(0, ck - r)), min(dims[2], max(0, ck + r + 1))
-                inside = (prefix[k1, j1, i1] - prefix[k0, j1, i1] - prefix[k1, j0, i1]
-                          - prefix[k1, j1, i0] + prefix[k0, j0, i1] + prefix[k0, j1, i0]
-                          + prefix[k1, j0, i0] - prefix[k0, j0, i0])
-                if inside == 0:
-                    empty = r
-                else:
-                    full = r
-            gap = empty * h
-        box2 = (max(0.0, lo[0] - px, px - hi[0]) ** 2 + max(0.0, lo[1] - py, py - hi[1]) ** 2
-                + max(0.0, lo[2] - pz, pz - hi[2]) ** 2)
-        gap = max(gap, math.sqrt(box2))
-        allowance[j] = max(margin, 0.5 * (gap - slack - reach))
-    return (entry_particle[:entries].copy(), entry_offsets[:entries + 1].copy(),
-            entry_triangles[:count].copy(), allowance)
+                        qx, qy, qz, _ = closest_on_triangle(
+                            x[p, 0], x[p, 1], x[p, 2], x[a, 0], x[a, 1], x[a, 2],
+                            x[b, 0], x[b, 1], x[b, 2], x[c, 0], x[c, 1], x[c, 2])
+                        if (x[p, 0] - qx) ** 2 + (x[p, 1] - qy) ** 2 + (x[p, 2] - qz) ** 2 > r2:
+                            continue
+                        if pairs == pair_particle.shape[0]:
+                            pair_particle = _grow(pair_particle)
+                            pair_triangle = _grow(pair_triangle)
+                        pair_particle[pairs] = slot[p]
+                        pair_triangle[pairs] = t
+                        pairs += 1
+    if pairs == 0:
+        return empty
+    counts = np.zeros(particles.shape[0] + 1, dtype=np.int64)
+    for q in range(pairs):
+        counts[pair_particle[q] + 1] += 1
+    for m in range(particles.shape[0]):
+        counts[m + 1] += counts[m]
+    fill = counts[:-1].copy()
+    listed = np.empty(pairs, dtype=np.int64)
+    for q in range(pairs):  # by particle, triangles ascending within each list
+        listed[fill[pair_particle[q]]] = pair_triangle[q]
+        fill[pair_particle[q]] += 1
+    entries = 0
+    for m in range(particles.shape[0]):
+        entries += counts[m + 1] > counts[m]
+    entry_particle = np.empty(entries, dtype=np.int64)
+    offsets = np.zeros(entries + 1, dtype=np.int64)
+    e = 0
+    for m in range(particles.shape[0]):
+        if counts[m + 1] > counts[m]:
+            entry_particle[e] = particles[m]
+            offsets[e + 1] = counts[m + 1]
+            e += 1
+    return entry_particle, offsets, listed
 
 
 @numba.njit(inline='always', **_JIT)
@@ -231,44 +293,70 @@ def _closest_in_list(x, i, tris, start, stop, triangles):
 
 @numba.njit(**_JIT)
 def _entry_depths(x, entry_particle, entry_offsets, entry_triangles, triangles, neighbours,
-                  vertex_offsets, vertex_triangles, reach):
-    """Signed distance of each entry's particle to its organ's surface (0 beyond ``reach``)."""
-    depth = np.zeros(entry_particle.shape[0])
+                  vertex_offsets, vertex_triangles):
+    """Signed distance of each entry's particle to the other organ's surface, m (exact: the
+    list holds every triangle within the list radius, and each list holds one)."""
+    depth = np.empty(entry_particle.shape[0])
     for e in range(entry_particle.shape[0]):
         i = entry_particle[e]
-        d2, t = _closest_in_list(x, i, entry_triangles, entry_offsets[e], entry_offsets[e + 1],
-                                 triangles)
-        if t >= 0 and d2 <= reach * reach:
-            depth[e] = signed_closest(x[i, 0], x[i, 1], x[i, 2], x, triangles, neighbours,
-                                      vertex_offsets, vertex_triangles, t)[0]
+        _, t = _closest_in_list(x, i, entry_triangles, entry_offsets[e], entry_offsets[e + 1],
+                                triangles)
+        depth[e] = signed_closest(x[i, 0], x[i, 1], x[i, 2], x, triangles, neighbours,
+                                  vertex_offsets, vertex_triangles, t)[0]
     return depth
 
 
 @numba.njit(**_JIT)
-def _resolve(x, v, blocked, watch, watch_reference, watch_allowance2, entry_particle,
-             entry_offsets, entry_triangles, entry_floor, triangles, neighbours, vertex_offsets,
-             vertex_triangles, reach, tolerance, moved):
+def _resolve(x, v, blocked, reference, pair_shift, pair_near_moved, shift_offsets,
+             shift_particles, watch, watch_pair, watch_allowance2, watch_near, entry_particle,
+             entry_pair, entry_offsets, entry_triangles, entry_floor, entry_clearance, triangles,
+             neighbours, vertex_offsets, vertex_triangles, reach, tolerance, moved):
     """Push penetrating particles out, in place (Gauss-Seidel: entries in order).
 
     blocked : (n,) uint8, 1 for particles not to move; used as scratch, restored on return
+    reference : (n, 3) positions at the build; pair_shift (pairs, 3), pair_near_moved (pairs,)
+        scratch: the common motion of each pair's near particles and the largest motion of one
+        of them relative to it
     returns : the number of distinct particles moved, or -1 (nothing changed) if a watched
-        particle has moved farther than its allowance since the candidate lists were built
+        particle has moved farther than its allowance, relative to its pair's common motion,
+        since the candidate lists were built
     """
+    for s in range(pair_shift.shape[0]):
+        pair_shift[s, :] = 0.0
+        pair_near_moved[s] = 0.0
+        count = shift_offsets[s + 1] - shift_offsets[s]
+        for k in range(shift_offsets[s], shift_offsets[s + 1]):
+            i = shift_particles[k]
+            for d in range(3):
+                pair_shift[s, d] += x[i, d] - reference[i, d]
+        if count > 0:
+            for d in range(3):
+                pair_shift[s, d] /= count
     for k in range(watch.shape[0]):
-        i = watch[k]
-        d2 = ((x[i, 0] - watch_reference[k, 0]) ** 2 + (x[i, 1] - watch_reference[k, 1]) ** 2
-              + (x[i, 2] - watch_reference[k, 2]) ** 2)
+        i, s = watch[k], watch_pair[k]
+        d2 = ((x[i, 0] - reference[i, 0] - pair_shift[s, 0]) ** 2
+              + (x[i, 1] - reference[i, 1] - pair_shift[s, 1]) ** 2
+              + (x[i, 2] - reference[i, 2] - pair_shift[s, 2]) ** 2)
         if d2 > watch_allowance2[k]:
             return -1
+        if watch_near[k]:
+            pair_near_moved[s] = max(pair_near_moved[s], math.sqrt(d2))
     count = 0
     for e in range(entry_particle.shape[0]):
-        i = entry_particle[e]
+        i, s = entry_particle[e], entry_pair[e]
         if blocked[i] == 1:
+            continue
+        # outside at the build by more than it and the other organ's nearby triangles can have
+        # moved relative to each other since: it cannot have crossed into it
+        moved_here = math.sqrt((x[i, 0] - reference[i, 0] - pair_shift[s, 0]) ** 2
+                               + (x[i, 1] - reference[i, 1] - pair_shift[s, 1]) ** 2
+                               + (x[i, 2] - reference[i, 2] - pair_shift[s, 2]) ** 2)
+        if entry_clearance[e] > moved_here + pair_near_moved[s]:
             continue
         d2, t = _closest_in_list(x, i, entry_triangles, entry_offsets[e], entry_offsets[e + 1],
                                  triangles)
         floor = entry_floor[e]
-        if t < 0 or d2 > reach * reach or (floor == 0.0 and d2 <= tolerance * tolerance):
+        if d2 > reach * reach or (floor == 0.0 and d2 <= tolerance * tolerance):
             continue
         sd, qx, qy, qz, nx, ny, nz = signed_closest(x[i, 0], x[i, 1], x[i, 2], x, triangles,
                                                     neighbours, vertex_offsets,
@@ -311,10 +399,14 @@ class TissueCollision:
         it also bounds the rest overlap that is recognised
     margin : m. For each pair of organs whose surfaces' bounding boxes come within
         reach + 2 margin, each surface particle gets a list of the other organ's triangles within
-        reach + 2 margin of it; the lists are rebuilt when a surface particle has moved farther
-        than its allowance since: margin near the other organ, about half its distance to it
-        farther away, so pressing an organ far from its neighbours rarely triggers a rebuild.
-        Organs far apart cost only that displacement check; a one-organ model costs nothing.
+        reach + 2 margin of it. The lists hold until a surface particle of the pair has moved,
+        relative to the mean motion of the pair's particles near each other (so two organs that
+        sag or are pushed together do not invalidate them), farther than its allowance: margin
+        near the other organ, about half its distance to it farther away; then they are rebuilt.
+        A particle that was outside the other organ at the build is skipped while its clearance
+        then exceeds its own relative motion plus the largest relative motion of the pair's near
+        particles. Organs far apart are only watched for approaching (absolute motion against
+        half their gap); a one-organ model costs nothing.
     """
 
     def __init__(self, model: TissueModel, tolerance: float = 1e-4, reach: float = 2e-3,
@@ -327,19 +419,18 @@ class TissueCollision:
         organs = range(len(model.organs))
         self._triangle_range = [model.organ_slice('triangle', o) for o in organs]
         self._surface = [np.unique(self._triangles[r]) for r in self._triangle_range]
-        self._movable = [~model.fixed[s] for s in self._surface]
+        self._movable = [s[~model.fixed[s]] for s in self._surface]
         self._blocked = np.zeros(n, dtype=np.uint8)
         #: how many times the candidate lists were built (the first at construction)
         self.builds = 0
         self._floors: dict[tuple[int, int], np.ndarray] = {}
         rest = np.ascontiguousarray(model.rest_positions, dtype=np.float64)
         self._build(rest)
-        depth = _entry_depths(rest, self._entry_particle, self._entry_offsets,
-                              self._entry_triangles, self._triangles, *self._topology,
-                              self.reach)
         for key, entries in self._pair_entries.items():
+            depth = self._entry_clearance[entries]
             floor = np.zeros(n)
-            floor[self._entry_particle[entries]] = np.minimum(depth[entries], 0.0)
+            floor[self._entry_particle[entries]] = np.where(
+                np.abs(depth) <= self.reach, np.minimum(depth, 0.0), 0.0)
             self._floors[key] = floor
         self._entry_floor = self._floor_of_entries()
 
@@ -347,42 +438,60 @@ class TissueCollision:
         """Candidate lists and displacement allowances for positions ``x`` (n, 3)."""
         radius = self.reach + 2.0 * self.margin
         organs = len(self.model.organs)
-        allowance = np.full(self.model.n_particles, np.inf)
         boxes = [(x[s].min(axis=0), x[s].max(axis=0)) if len(s) else None
                  for s in self._surface]
         edges = [_longest_edge(x, self._triangles, r.start, r.stop) for r in self._triangle_range]
-        lists = {}
+        lists, pair_of, watch, shift = {}, {}, [], []
         for a in range(organs):
             for b in range(a + 1, organs):
                 if boxes[a] is None or boxes[b] is None:
                     continue
+                pair = len(watch)
+                particles = np.concatenate([self._surface[a], self._surface[b]])
                 gap = float(np.linalg.norm(np.maximum(0.0, np.maximum(
                     boxes[a][0] - boxes[b][1], boxes[b][0] - boxes[a][1]))))
                 if gap > radius:  # neither can come within reach unless it moves that far
-                    for o in (a, b):
-                        allowance[self._surface[o]] = np.minimum(allowance[self._surface[o]],
-                                                                 0.5 * (gap - self.reach))
+                    allowance = np.full(len(particles), 0.5 * (gap - self.reach))
+                    watch.append((particles, allowance, np.zeros(len(particles), bool)))
+                    shift.append(np.zeros(0, np.int64))  # absolute motion
                     continue
+                slack = max(edges[a], edges[b])
+                allowance = np.concatenate([
+                    _allowances(x, self._surface[mine], self._surface[other], radius + slack,
+                                slack, self.reach, self.margin) for mine, other in ((a, b), (b, a))])
+                near = allowance <= self.margin
+                watch.append((particles, allowance, near))
+                shift.append(particles[near])
                 for mine, other in ((a, b), (b, a)):
-                    *lists[mine, other], allowed = _pair_lists(
-                        x, self._surface[mine], self._movable[mine], self._surface[other],
-                        self._triangles, self._topology[1], self._topology[2], radius,
-                        max(edges[a], edges[b]), self.reach, self.margin)
-                    surface = self._surface[mine]
-                    allowance[surface] = np.minimum(allowance[surface], allowed)
+                    rows = self._triangle_range[other]
+                    lists[mine, other] = _pair_lists(x, self._movable[mine], self._triangles,
+                                                     rows.start, rows.stop, radius)
+                    pair_of[mine, other] = pair
         keys = sorted(lists)
         counts = np.cumsum([0] + [len(lists[k][0]) for k in keys])
         self._pair_entries = {k: np.arange(counts[j], counts[j + 1]) for j, k in enumerate(keys)}
-        self._entry_particle = np.concatenate([np.zeros(0, np.int64)]
-                                              + [lists[k][0] for k in keys])
-        self._entry_triangles = np.concatenate([np.zeros(0, np.int64)]
-                                               + [lists[k][2] for k in keys])
-        sizes = [np.diff(lists[k][1]) for k in keys]
-        self._entry_offsets = np.concatenate([[0], np.cumsum(np.concatenate(
-            [np.zeros(0, np.int64)] + sizes))]).astype(np.int64)
-        self._watch = np.flatnonzero(np.isfinite(allowance) & ~self.model.fixed)
-        self._watch_allowance2 = allowance[self._watch] ** 2
-        self._watch_reference = np.ascontiguousarray(x[self._watch])
+
+        def cat(arrays: list[np.ndarray], dtype: type) -> np.ndarray:
+            return np.ascontiguousarray(np.concatenate([np.zeros(0, dtype)] + arrays), dtype=dtype)
+
+        self._entry_particle = cat([lists[k][0] for k in keys], np.int64)
+        self._entry_pair = cat([np.full(len(lists[k][0]), pair_of[k]) for k in keys], np.int64)
+        self._entry_triangles = cat([lists[k][2] for k in keys], np.int64)
+        sizes = cat([np.diff(lists[k][1]) for k in keys], np.int64)
+        self._entry_offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        self._entry_clearance = _entry_depths(x, self._entry_particle, self._entry_offsets,
+                                              self._entry_triangles, self._triangles,
+                                              *self._topology)
+        self._watch = cat([w[0] for w in watch], np.int64)
+        self._watch_pair = cat([np.full(len(w[0]), s) for s, w in enumerate(watch)], np.int64)
+        self._watch_allowance2 = cat([w[1] for w in watch], np.float64) ** 2
+        self._watch_near = cat([w[2] for w in watch], np.bool_)
+        self._shift_particles = cat(shift, np.int64)
+        self._shift_offsets = np.concatenate([[0], np.cumsum([len(s) for s in shift])]).astype(
+            np.int64)
+        self._reference = x.copy()
+        self._pair_shift = np.zeros((len(watch), 3))
+        self._pair_near_moved = np.zeros(len(watch))
         self._entry_floor = self._floor_of_entries()
         self.builds += 1
 
@@ -405,8 +514,8 @@ class TissueCollision:
 
         positions, velocities : (n, 3) float64, C-contiguous, m and m/s; modified in place
         skip : (k,) int, particles not to move (for example those the tool holds this step)
-        Particles that do not penetrate are left bit-identical. When a surface particle has
-        moved beyond its allowance the candidate lists are rebuilt first (see the class doc).
+        Particles that do not penetrate are left bit-identical. When surface particles have
+        moved beyond their allowance the candidate lists are rebuilt first (see the class doc).
         """
         for name, array in (('positions', positions), ('velocities', velocities)):
             if (array.dtype != np.float64 or not array.flags.c_contiguous
@@ -429,7 +538,9 @@ class TissueCollision:
 
     def _resolve(self, positions: np.ndarray, velocities: np.ndarray) -> int:
         moved = np.empty(len(self._entry_particle), dtype=np.int64)
-        return _resolve(positions, velocities, self._blocked, self._watch,
-                        self._watch_reference, self._watch_allowance2, self._entry_particle,
-                        self._entry_offsets, self._entry_triangles, self._entry_floor,
+        return _resolve(positions, velocities, self._blocked, self._reference, self._pair_shift,
+                        self._pair_near_moved, self._shift_offsets, self._shift_particles,
+                        self._watch, self._watch_pair, self._watch_allowance2, self._watch_near,
+                        self._entry_particle, self._entry_pair, self._entry_offsets,
+                        self._entry_triangles, self._entry_floor, self._entry_clearance,
                         self._triangles, *self._topology, self.reach, self.tolerance, moved)

@@ -42,7 +42,7 @@ import numpy as np
 from .collision import TissueCollision, ToolContact
 from .errors import InputError
 from .forces import (ForceField, elastic_energy, gravity_forces, kinetic_energy, spring_network,
-                     spring_stiffness)
+                     spring_jacobian)
 from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS
 from .model import TissueModel
 from .tools import Pose, Tool
@@ -120,8 +120,8 @@ def _placement(x, v, contacts, targets, dt):
 
 
 @numba.njit(**_JIT)
-def _add_contact_damping(v, contacts, first, second, damping, relative, per_spring, start,
-                         spring, f_int):
+def _add_contact_damping(v, contacts, first, second, k, damping, kb, l0, d0, one_sided, relative,
+                         per_spring, start, spring, f_int):
     """Add the damping term of their springs to the internal force of the contact particles
     (for an integrator whose force pass leaves damping to its implicit solve)."""
     for q in range(len(contacts)):
@@ -129,21 +129,20 @@ def _add_contact_damping(v, contacts, first, second, damping, relative, per_spri
         for p in range(start[i], start[i + 1]):
             e = spring[p]
             o = second[e] if first[e] == i else first[e]
-            ux, uy, uz = relative[0, e], relative[1, e], relative[2, e]
-            length = np.sqrt(ux * ux + uy * uy + uz * uz)
-            if length == 0.0:
-                continue
-            s = damping[e] * per_spring[3, e] * ((v[o, 0] - v[i, 0]) * ux + (v[o, 1] - v[i, 1])
-                                                 * uy + (v[o, 2] - v[i, 2]) * uz) \
-                / (length * length)
+            ux, uy, uz, _, _ = spring_jacobian(relative[0, e], relative[1, e], relative[2, e],
+                                               k[e], kb[e], l0[e], d0[0, e], d0[1, e], d0[2, e],
+                                               one_sided[e], per_spring[3, e])
+            s = damping[e] * per_spring[3, e] * ((v[o, 0] - v[i, 0]) * ux
+                                                 + (v[o, 1] - v[i, 1]) * uy
+                                                 + (v[o, 2] - v[i, 2]) * uz)
             f_int[i, 0] += s * ux
             f_int[i, 1] += s * uy
             f_int[i, 2] += s * uz
 
 
 @numba.njit(**_JIT)
-def _feedback(x, f_int, held_contacts, normals, reference, held, first, second, k, kb, l0,
-              relative, per_spring, start, spring, force, torque, jacobian):
+def _feedback(x, f_int, held_contacts, normals, reference, held, first, second, k, kb, l0, d0,
+              one_sided, relative, per_spring, start, spring, force, torque, jacobian):
     """Feedback force and torque of the held contact particles (in their ascending order) and
     the normal-projected contact stiffness (see :class:`LinearContactModel`)."""
     for a in range(3):
@@ -170,10 +169,10 @@ def _feedback(x, f_int, held_contacts, normals, reference, held, first, second, 
             other = second[e] if first[e] == i else first[e]
             if held[other]:
                 continue
-            ux, uy, uz = relative[0, e], relative[1, e], relative[2, e]
-            length = np.sqrt(ux * ux + uy * uy + uz * uz)
-            along, across = spring_stiffness(length, k[e], kb[e], l0[e], per_spring[3, e])
-            cos = (ux * nx + uy * ny + uz * nz) / length if length > 0.0 else 0.0
+            ux, uy, uz, along, across = spring_jacobian(
+                relative[0, e], relative[1, e], relative[2, e], k[e], kb[e], l0[e], d0[0, e],
+                d0[1, e], d0[2, e], one_sided[e], per_spring[3, e])
+            cos = ux * nx + uy * ny + uz * nz
             stiffness += along * cos * cos + across * (1.0 - cos * cos)
         jacobian[0, 0] -= stiffness * nx * nx
         jacobian[0, 1] -= stiffness * nx * ny
@@ -263,7 +262,8 @@ class Engine:
         f_int = self.field.compute(x, v, self.internal_forces, damping=damped)
         net = self.network
         if not damped:
-            _add_contact_damping(v, contacts, net.first, net.second, net.damping,
+            _add_contact_damping(v, contacts, net.first, net.second, net.stiffness, net.damping,
+                                 net.bending, net.rest_length, net.rest_direction, net.one_sided,
                                  self.field.relative_position, self.field.per_spring,
                                  net.adjacency_start, net.adjacency_spring, f_int)
         pulled = np.einsum('ij,ij->i', f_int[contacts], normals) > 0.0
@@ -276,8 +276,8 @@ class Engine:
         if self.tissue is not None:
             self.tissue.resolve(x, v, skip=held_contacts)
         _feedback(x, f_int, held_contacts, normals[~pulled], pose.position, held, net.first,
-                  net.second, net.stiffness, net.bending, net.rest_length,
-                  self.field.relative_position, self.field.per_spring, net.adjacency_start,
+                  net.second, net.stiffness, net.bending, net.rest_length, net.rest_direction,
+                  net.one_sided, self.field.relative_position, self.field.per_spring, net.adjacency_start,
                   net.adjacency_spring, self._force, self._torque, self._jacobian)
         self.time += dt
         self._pose = pose

@@ -14,9 +14,23 @@ and exactly zero at theta = 0 (MODEL.md's guard). theta = atan2(s, d . d0) uses 
 polynomial (error below 2e-9 rad) instead of ``math.atan2``, a scalar library call that keeps the
 loop from vectorising (MEASURED.md).
 
-A repulsive (interface) spring that is not ``attached`` acts only while compressed (l < l0); while
-it is stretched all three of its terms are zero (**choice**: a contact that is not touching
-transmits neither damping nor bending force, otherwise the organs would be glued together).
+A repulsive (interface) spring that is ``attached`` acts as above, both ways. One that is
+contact-only acts only while compressed, and **(choice, refining MODEL.md)** its structural and
+damping terms act along its rest direction d0 -- the contact normal of the two organs at rest --
+with the compression measured along it, s = (x_j - x_i) . d0 < l0:
+
+    F = k (s - l0) d0  +  c ((v_j - v_i) . d0) d0  -  k_b theta b
+
+A compressed spring that pushed along its current direction d would be laterally unstable (its
+geometric stiffness k (1 - l0 / l) across d is negative): measured on a gallbladder-like block
+resting on a liver-like block, it slid off sideways within 40 ms, and particles that crossed over
+(s < 0, l > l0) were released into the other organ. Along d0 the spring only ever pushes the
+organs apart, keeps pushing until a particle is back on its own side, and lets them slide
+(frictionless) over each other. While s >= l0 all three of its terms are zero (a contact that is
+not touching transmits neither damping nor bending force, otherwise the organs would be glued
+together). A contact-only spring of zero rest length (organs meshed touching) has no d0 and never
+acts; the tissue-against-tissue push-out of :mod:`.collision` covers such interfaces.
+
 Gravity m_i g is the one external force.
 
 The kernels run on one thread in a fixed order: a per-spring pass (vectorised by LLVM:
@@ -81,7 +95,8 @@ class SpringNetwork:
     first, second : (S,) int32, particles i and j
     stiffness : (S,) float, N/m; damping : (S,) float, N s/m; bending : (S,) float, N/rad
     rest_length : (S,) float, m; rest_direction : (3, S) float, unit d0 (zero where l0 = 0)
-    one_sided : (S,) bool, True for contact-only interface springs (they act only when l < l0)
+    one_sided : (S,) bool, True for contact-only interface springs (they act along d0, and only
+        while compressed along it)
     adjacency_start : (n + 1,) int64; adjacency_middle : (n,) int64; adjacency_spring : (2 S,) int32
     """
 
@@ -174,15 +189,20 @@ def gather_springs(start, middle, spring, per_spring, out):
 
 
 @numba.njit(inline='always', **_JIT)
-def spring_stiffness(length, k, kb, l0, on):
-    """Stiffness of one spring along and across its direction d, N/m: (along, across), so that
-    dF/dr = along d d^T + across (I - d d^T) -- the positive semidefinite approximation of
-    Baraff and Witkin (1998): the geometric term k (1 - l0 / l) of a compressed spring is
-    dropped and the flexural term is linearised as k_b / l across. ``on`` is 1.0 for an active
-    spring, 0.0 for an inactive contact-only one."""
+def spring_jacobian(rx, ry, rz, k, kb, l0, d0x, d0y, d0z, one_sided, on):
+    """Force derivative of one spring, dF/dr = along u u^T + across (I - u u^T), from
+    r = x_j - x_i: returns (ux, uy, uz, along, across), N/m. u is the direction of the
+    structural and damping terms (d, or d0 for a contact-only spring). This is the positive
+    semidefinite approximation of Baraff and Witkin (1998): the geometric term k (1 - l0 / l) of
+    a compressed spring is dropped and the flexural term is linearised as k_b / l across. ``on``
+    is 1.0 for an active spring, 0.0 for an inactive contact-only one."""
+    length = np.sqrt(rx * rx + ry * ry + rz * rz)
     inv = 1.0 / length if length > 0.0 else 0.0
-    stretch = 1.0 - l0 * inv
-    return k * on, (k * (stretch if stretch > 0.0 else 0.0) + kb * inv) * on
+    stretch = 0.0 if one_sided else 1.0 - l0 * inv
+    across = (k * (stretch if stretch > 0.0 else 0.0) + kb * inv) * on
+    if one_sided:
+        return d0x, d0y, d0z, k * on, across
+    return rx * inv, ry * inv, rz * inv, k * on, across
 
 
 @numba.njit(**_JIT)
@@ -197,26 +217,33 @@ def _spring_forces(r, w, k, c, kb, l0, d0, one_sided, damping, out):
         rz = r[2, e]
         length = np.sqrt(rx * rx + ry * ry + rz * rz)
         inv = 1.0 / length if length > 0.0 else 0.0
-        on = 0.0 if (one_sided[e] and length >= l0[e]) else 1.0
         dx = rx * inv
         dy = ry * inv
         dz = rz * inv
-        vd = w[0, e] * dx + w[1, e] * dy + w[2, e] * dz
         d0x = d0[0, e]
         d0y = d0[1, e]
         d0z = d0[2, e]
+        normal = one_sided[e]
+        separation = rx * d0x + ry * d0y + rz * d0z
+        on = 0.0 if (normal and separation >= l0[e]) else 1.0
+        # direction and extension of the structural and damping terms
+        ux = d0x if normal else dx
+        uy = d0y if normal else dy
+        uz = d0z if normal else dz
+        extension = (separation if normal else length) - l0[e]
+        vu = w[0, e] * ux + w[1, e] * uy + w[2, e] * uz
         cos = dx * d0x + dy * d0y + dz * d0z
         cx = dy * d0z - dz * d0y
         cy = dz * d0x - dx * d0z
         cz = dx * d0y - dy * d0x
         sin = np.sqrt(cx * cx + cy * cy + cz * cz)
         theta = _atan2_positive(sin, cos)
-        bend = kb[e] * theta / sin if sin > 1e-12 else 0.0
-        along = (k[e] * (length - l0[e]) + damping * c[e] * vd + bend * cos) * on
-        bend = bend * on
-        out[0, e] = along * dx - bend * d0x
-        out[1, e] = along * dy - bend * d0y
-        out[2, e] = along * dz - bend * d0z
+        bend = (kb[e] * theta / sin if sin > 1e-12 else 0.0) * on
+        along = (k[e] * extension + damping * c[e] * vu) * on
+        bend_d = bend * cos
+        out[0, e] = along * ux + bend_d * dx - bend * d0x
+        out[1, e] = along * uy + bend_d * dy - bend * d0y
+        out[2, e] = along * uz + bend_d * dz - bend * d0z
         out[3, e] = on
 
 
@@ -284,20 +311,23 @@ def gravity_forces(model: TissueModel) -> np.ndarray:
 
 
 def elastic_energy(network: SpringNetwork, positions: np.ndarray) -> float:
-    """Potential energy of the springs, J: sum of k (l - l0)^2 / 2 over active springs (the exact
-    potential of the structural term) plus k_b l0 theta^2 / 2 (the potential of the flexural term
-    at fixed length l = l0; the flexural force is not conservative when l varies).
+    """Potential energy of the springs, J: sum of k e^2 / 2 over the active springs, e the
+    extension of the structural term (l - l0, or s - l0 for a contact-only spring; its exact
+    potential), plus k_b l0 theta^2 / 2 (the potential of the flexural term at fixed length
+    l = l0; the flexural force is not conservative when l varies).
 
     positions : (n, 3) float, m
     """
     r = positions[network.second] - positions[network.first]
     length = np.linalg.norm(r, axis=1)
-    active = ~network.one_sided | (length < network.rest_length)
-    d = r / np.where(length > 0, length, 1.0)[:, None]
     d0 = network.rest_direction.T
+    separation = np.einsum('ij,ij->i', r, d0)
+    extension = np.where(network.one_sided, separation, length) - network.rest_length
+    active = ~network.one_sided | (extension < 0)
+    d = r / np.where(length > 0, length, 1.0)[:, None]
     theta = np.arctan2(np.linalg.norm(np.cross(d, d0), axis=1), np.einsum('ij,ij->i', d, d0))
     theta = np.where(np.linalg.norm(d0, axis=1) > 0, theta, 0.0)
-    energy = (0.5 * network.stiffness * (length - network.rest_length) ** 2
+    energy = (0.5 * network.stiffness * extension ** 2
               + 0.5 * network.bending * network.rest_length * theta ** 2)
     return float(np.sum(energy[active]))
 

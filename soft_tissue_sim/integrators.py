@@ -49,7 +49,7 @@ import numba
 import numpy as np
 
 from .forces import (ForceField, SpringNetwork, gather_springs, spring_differences,
-                     spring_stiffness)
+                     spring_jacobian)
 
 _JIT = dict(cache=True, error_model='numpy', nogil=True)
 
@@ -90,22 +90,20 @@ class SymplecticEuler:
 
 
 @numba.njit(**_JIT)
-def _coefficients(r, per_spring, k, c, kb, l0, dt, coef):
+def _coefficients(r, per_spring, k, c, kb, l0, d0, one_sided, dt, coef):
     """Per spring, from r = x_j - x_i (3, S) and the active flag per_spring[3]: coef rows 0-2 the
-    unit direction d, row 3 dt c + dt^2 (k_along - k_across), row 4 dt^2 k_across, row 5 dt c,
-    so that (dt C_e + dt^2 K_e) u = row3 (d . u) d + row4 u for a relative vector u."""
+    direction u of its structural and damping terms, row 3 dt c + dt^2 (k_along - k_across),
+    row 4 dt^2 k_across, row 5 dt c, so that (dt C_e + dt^2 K_e) w = row3 (u . w) u + row4 w for
+    a relative vector w (see :func:`~.forces.spring_jacobian`)."""
     for e in range(r.shape[1]):
-        rx = r[0, e]
-        ry = r[1, e]
-        rz = r[2, e]
-        length = np.sqrt(rx * rx + ry * ry + rz * rz)
-        inv = 1.0 / length if length > 0.0 else 0.0
         on = per_spring[3, e]
-        along, across = spring_stiffness(length, k[e], kb[e], l0[e], on)
+        ux, uy, uz, along, across = spring_jacobian(r[0, e], r[1, e], r[2, e], k[e], kb[e], l0[e],
+                                                    d0[0, e], d0[1, e], d0[2, e], one_sided[e],
+                                                    on)
         damp = dt * c[e] * on
-        coef[0, e] = rx * inv
-        coef[1, e] = ry * inv
-        coef[2, e] = rz * inv
+        coef[0, e] = ux
+        coef[1, e] = uy
+        coef[2, e] = uz
         coef[3, e] = damp + dt * dt * (along - across)
         coef[4, e] = dt * dt * across
         coef[5, e] = damp
@@ -164,14 +162,14 @@ def _dot(a, b):
 
 @numba.njit(**_JIT)
 def _implicit_step(x, v, f, masses, held, free, inverse_diagonal, first, second, k, c, kb, l0,
-                   start, middle, spring, r, per_spring, dt, tolerance, floor, max_iterations,
+                   d0, one_sided, start, middle, spring, r, per_spring, dt, tolerance, floor, max_iterations,
                    coef, u, g, w, rhs, res, z, p, ap):
     """One linearised backward-Euler step for the new velocity w = v(t + dt) of the free
     particles, (M + dt C + dt^2 K) w = M v + dt f (f without damping), by preconditioned CG
     from w = v, until r . P^-1 r <= max(tolerance^2 rhs . P^-1 rhs, floor); returns the
     number of CG iterations."""
     n = len(x)
-    _coefficients(r, per_spring, k, c, kb, l0, dt, coef)
+    _coefficients(r, per_spring, k, c, kb, l0, d0, one_sided, dt, coef)
     for i in range(n):
         for a in range(3):
             rhs[i, a] = (masses[i] * v[i, a] + dt * f[i, a]) * free[i]
@@ -276,7 +274,7 @@ class ImplicitEuler:
         self.iterations = _implicit_step(
             positions, velocities, forces, self.masses, held, self.free, self.inverse_diagonal,
             net.first, net.second, net.stiffness, net.damping, net.bending, net.rest_length,
-            net.adjacency_start, net.adjacency_middle, net.adjacency_spring,
+            net.rest_direction, net.one_sided, net.adjacency_start, net.adjacency_middle, net.adjacency_spring,
             field.relative_position, field.per_spring, self.dt, self.tolerance, self.floor,
             self.max_iterations, self.coef, self.u, self.g, w, rhs, res, z, p, ap)
 

@@ -14,11 +14,22 @@ hand. A :class:`Pose` places the tool frame in the scene frame.
   angle-weighted pseudo-normals (:mod:`.proximity`).
 
 Every tool answers :meth:`Tool.signed_distance`, :meth:`Tool.project` (the agreed contact query) and
-:meth:`Tool.sweep` (the swept query of :class:`~.collision.ToolContact`: no tunnelling). The sweep
-sub-samples the motion so that no tool point moves more than ``SUBSTEP_FRACTION`` of the tool's
-thinnest dimension per sub-step, and carries each particle the tool meets along on the surface
-that met it (its leading face), so a fast tool pushes tissue ahead of it instead of passing
-through. Units: metres; quaternions x, y, z, w (ROS order).
+:meth:`Tool.sweep`, the swept query of :class:`~.collision.ToolContact` over the tool's motion
+during one step, which cannot tunnel:
+
+- the motion is sub-sampled so that no tool point moves more than ``SUBSTEP_FRACTION`` of the
+  tool's thinnest dimension per sub-step (the tool cannot pass a particle between two
+  sub-steps), and only particles within ``bounding_radius`` of the reference point's path are
+  examined (the broad phase);
+- a particle already touching the tool at the start (a contact particle of the last step) slides
+  on the surface without friction: it is moved to the closest surface point at each sub-step;
+- a particle the tool meets during the motion is located where it met it (bisection within the
+  sub-step) and carried there, fixed to the tool frame, to the end pose: it ends on the face that
+  met it, the leading face, on the side the tool came from; a query at the end pose alone would
+  miss it or push it out behind the tool;
+- the result lists the particles touching the tool at the end pose.
+
+Units: metres; quaternions x, y, z, w (ROS order).
 """
 from __future__ import annotations
 
@@ -38,15 +49,15 @@ from .proximity import signed_closest_many, surface_topology
 from .scene import UNITS
 
 #: A sub-step of a swept query moves no tool point by more than this fraction of the tool's
-#: thinnest dimension (``min_thickness``), so a particle met by the tool is at most a quarter of
-#: the thickness deep when it is pushed out, always through the face that met it.
+#: thinnest dimension (``min_thickness``): a particle is met at most a quarter of the thickness
+#: deep, always through the face that met it.
 SUBSTEP_FRACTION = 0.25
 
 #: Bisection steps that locate where, within a sub-step, the tool met a particle.
 ENTRY_BISECTIONS = 16
 
 #: Upper bound of sub-steps per swept query. A motion longer than
-#: ``MAX_SUBSTEPS * SUBSTEP_FRACTION * min_thickness`` in one step (26 cm for a 1 mm sphere) is
+#: ``MAX_SUBSTEPS * SUBSTEP_FRACTION * min_thickness`` in one step (51 cm for a 1 mm radius) is
 #: a jump, not a stroke: it is sampled more coarsely.
 MAX_SUBSTEPS = 1024
 
@@ -230,15 +241,14 @@ def _check_points(points: np.ndarray) -> np.ndarray:
     return points
 
 
-def _positive(value: object, name: str, allow_zero: bool = False) -> float:
+def _positive(value: object, name: str) -> float:
     """A finite positive length (m); the message starts with the field's name."""
     ok = isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
     if ok:
         value = float(value)
-        ok = math.isfinite(value) and (value >= 0.0 if allow_zero else value > 0.0)
+        ok = math.isfinite(value) and value > 0.0
     if not ok:
-        kind = 'non-negative' if allow_zero else 'positive'
-        raise ToolConfigError(f'{name} must be a {kind} number of metres, got {value!r}')
+        raise ToolConfigError(f'{name} must be a positive number of metres, got {value!r}')
     return value
 
 
@@ -294,7 +304,7 @@ def _sweep_window(px, py, pz, p0, p1, reach, n):
     s_lo, s_hi = (b - root) / dd, (b + root) / dd
     if s_hi < 0.0 or s_lo > 1.0:
         return 1, 0
-    return max(0, int(math.floor(s_lo * n))), min(n, int(math.ceil(s_hi * n)))
+    return int(math.floor(max(s_lo, 0.0) * n)), int(math.ceil(min(s_hi, 1.0) * n))
 
 
 @numba.njit(**_JIT)

@@ -23,7 +23,8 @@ def two_blocks(beta: float = 0.3, attached: bool = False, gap: float = 0.001):
 
 
 def reference_forces(model, x, v):
-    """MODEL.md section 3 written out spring by spring, with math.atan2."""
+    """MODEL.md section 3 written out spring by spring, with math.atan2 (contact-only interface
+    springs as refined in soft_tissue_sim.forces)."""
     net = forces.spring_network(model)
     f = np.zeros_like(x)
     for e in range(net.n_springs):
@@ -31,11 +32,16 @@ def reference_forces(model, x, v):
         r = x[j] - x[i]
         length = np.linalg.norm(r)
         d = r / length
-        if net.one_sided[e] and length >= net.rest_length[e]:
-            continue
-        structural = net.stiffness[e] * (length - net.rest_length[e]) * d
-        damping = net.damping[e] * np.dot(v[j] - v[i], d) * d
         d0 = net.rest_direction[:, e]
+        if net.one_sided[e]:    # contact-only: along the rest normal d0, while compressed
+            separation = np.dot(r, d0)
+            if separation >= net.rest_length[e]:
+                continue
+            structural = net.stiffness[e] * (separation - net.rest_length[e]) * d0
+            damping = net.damping[e] * np.dot(v[j] - v[i], d0) * d0
+        else:
+            structural = net.stiffness[e] * (length - net.rest_length[e]) * d
+            damping = net.damping[e] * np.dot(v[j] - v[i], d) * d
         bending = np.zeros(3)
         cross = np.linalg.norm(np.cross(d, d0))
         if cross > 1e-12:

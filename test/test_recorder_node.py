@@ -44,6 +44,24 @@ def node():
     rclpy.try_shutdown(context=context)
 
 
+def _fastdds_segments(pid: int) -> set[str]:
+    """The Fast DDS shared-memory segments a process maps (its own, not the shared port files)."""
+    with open(f'/proc/{pid}/maps') as maps:
+        return set(re.findall(r'/dev/shm/(fastrtps_[0-9a-f]{16})\n', maps.read()))
+
+
+@pytest.fixture
+def private_node():
+    """A participant of its own: one that talked to a SIGKILLed process keeps the dead shared-memory
+    port mapped, and a new process reusing that port would never hear from it (Fast DDS)."""
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    test_node = rclpy.create_node('recorder_test_killer', context=context)
+    yield test_node
+    test_node.destroy_node()
+    rclpy.try_shutdown(context=context)
+
+
 @contextmanager
 def recorder(output: Path, *params: str, preexec_fn=None):
     """The session_recorder process writing ``output``; SIGINT (then SIGKILL) at the end."""
@@ -107,7 +125,7 @@ def test_records_what_is_published_as_rosbag2_would(node, tmp_path):
         span = time.monotonic() - start
         time.sleep(0.3)
         log = stop(proc)
-    assert proc.returncode == 0, log
+    assert proc.returncode == 0 and 'Traceback' not in log, log
     for publisher in (poses, wrenches, clouds):
         node.destroy_publisher(publisher)
 
@@ -121,7 +139,8 @@ def test_records_what_is_published_as_rosbag2_would(node, tmp_path):
     assert [m.pose.position.x for _, m in by_topic['/measured_cp']] == pytest.approx(
         [k * 1e-3 for k in range(300)])
     assert 285 <= counts['/servo_cf'] <= 300  # best effort over loopback
-    assert 1 <= counts['/particles'] <= 10.0 * span + 2 < published_clouds  # 10 Hz limit
+    assert abs(counts['/particles'] - 10.0 * span) <= 1.5  # kept at 10 Hz of about 60 Hz
+    assert published_clouds > 4 * counts['/particles']
 
     jazzy = get_typestore(Stores.ROS2_JAZZY)
     with open(output, 'rb') as f:
@@ -212,24 +231,6 @@ def test_bad_parameters_are_refused_before_recording(tmp_path, param, problem):
                           capture_output=True, text=True, timeout=30)
     assert done.returncode == 2 and problem in done.stderr, done.stderr
     assert 'Traceback' not in done.stderr and not output.exists()
-
-
-def _fastdds_segments(pid: int) -> set[str]:
-    """The Fast DDS shared-memory segments a process maps (its own, not the shared port files)."""
-    with open(f'/proc/{pid}/maps') as maps:
-        return set(re.findall(r'/dev/shm/(fastrtps_[0-9a-f]{16})\n', maps.read()))
-
-
-@pytest.fixture
-def private_node():
-    """A participant of its own: one that talked to a SIGKILLed process keeps the dead shared-memory
-    port mapped, and a new process reusing that port would never hear from it (Fast DDS)."""
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    test_node = rclpy.create_node('recorder_test_killer', context=context)
-    yield test_node
-    test_node.destroy_node()
-    rclpy.try_shutdown(context=context)
 
 
 def test_sigkill_loses_at_most_the_last_chunk_and_recover_completes_the_file(private_node,

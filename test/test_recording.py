@@ -15,6 +15,7 @@ import pytest
 import yaml
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from mcap.reader import make_reader
+from mcap.writer import Writer
 from mcap_ros2.decoder import DecoderFactory
 from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.highlevel import AnyReader
@@ -214,8 +215,9 @@ def test_summary_has_statistics_indexes_metadata_and_the_scene(recorded):
     bag = yaml.safe_load(metadata['rosbag2']['serialized_metadata'])
     assert bag['version'] == 9 and bag['storage_identifier'] == 'mcap'
     assert bag['message_count'] == len(messages)
+    counts = reading.read_summary(path).message_counts()
     assert {t['topic_metadata']['name']: t['message_count']
-            for t in bag['topics_with_message_count']} == reading.read_summary(path).message_counts()
+            for t in bag['topics_with_message_count']} == counts
     assert [(a.name, a.data) for a in attachments] == [
         ('default.yaml', (REPO / 'config/scenes/default.yaml').read_bytes())]
 
@@ -262,7 +264,8 @@ def test_corrupt_chunk_in_the_middle_costs_only_that_chunk(recorded, tmp_path):
     bad.write_bytes(bytes(data))
     problems = []
     survivors = list(reading.iter_messages(reading.read_summary(bad), on_problem=problems.append))
-    in_middle = [m for m in messages if middle.message_start_time <= m[1] <= middle.message_end_time]
+    in_middle = [m for m in messages
+                 if middle.message_start_time <= m[1] <= middle.message_end_time]
     assert len(problems) == 1 and 'unreadable' in problems[0]
     assert len(survivors) == len(messages) - len(in_middle)
     with pytest.raises(RecordingFileError, match='unreadable'):
@@ -287,6 +290,28 @@ def test_damaged_chunk_header_is_skipped_to_the_next_chunk(recorded, tmp_path):
     assert report.lost_chunks == 1 and report.messages == len(messages) - in_second
 
 
+def test_messages_outside_chunks_are_recovered_into_chunks(tmp_path):
+    path = tmp_path / 'unchunked.mcap'
+    messages = [m for m in session_messages(20) if m[0] == '/measured_cp']
+    with open(path, 'wb') as f:  # as rosbag2's 'fastwrite' preset writes: no chunks
+        writer = Writer(f, use_chunking=False)
+        writer.start(profile='ros2')
+        schema = writer.register_schema('geometry_msgs/msg/PoseStamped', 'ros2msg',
+                                        message_definition(TYPES['/measured_cp']).encode())
+        channel = writer.register_channel('/measured_cp', 'cdr', schema,
+                                          {'offered_qos_profiles': qos_profiles_yaml([RELIABLE])})
+        for _, log_time, publish_time, _, data in messages:
+            writer.add_message(channel, log_time, data, publish_time)
+        writer.finish()
+    with pytest.raises(RecordingFileError, match='not in indexed chunks.*recover'):
+        list(reading.iter_messages(reading.read_summary(path)))
+    report = recover_mod.recover(path)
+    assert report.messages == len(messages) and report.source_complete
+    got = list(reading.iter_messages(reading.read_summary(report.output)))
+    assert [(m.log_time, m.publish_time, m.data) for m in got] == [
+        (log_time, publish_time, data) for _, log_time, publish_time, _, data in messages]
+
+
 @pytest.mark.parametrize('content, problem', [
     (b'', 'not an MCAP file'),
     (b'name: my_scene\norgans: []\n', 'not an MCAP file'),
@@ -295,7 +320,6 @@ def test_damaged_chunk_header_is_skipped_to_the_next_chunk(recorded, tmp_path):
 def test_foreign_files_are_refused_with_their_name(tmp_path, content, problem):
     path = tmp_path / 'foreign.mcap'
     if content is None:  # a valid MCAP file of another profile
-        from mcap.writer import Writer
         with open(path, 'wb') as f:
             writer = Writer(f)
             writer.start()
@@ -374,7 +398,8 @@ def test_full_disk_stops_with_a_clear_error_and_leaves_a_valid_file(tmp_path,
     assert not free['stopped']
     chunks = sorted(reading.read_summary(tmp_path / 'free.mcap').chunk_indexes,
                     key=lambda c: c.chunk_start_offset)
-    third_end = chunks[2].chunk_start_offset + chunks[2].chunk_length + chunks[2].message_index_length
+    third = chunks[2]
+    third_end = third.chunk_start_offset + third.chunk_length + third.message_index_length
     path = tmp_path / 'full.mcap'
     result = _fill(path, third_end + room_after_third_chunk)
     assert result['stopped'] and result['closed']

@@ -27,16 +27,12 @@ QOS = {'history': 'unknown', 'depth': 0, 'reliability': 'best_effort', 'durabili
        'deadline': INFINITE, 'lifespan': INFINITE, 'liveliness': 'automatic',
        'liveliness_lease_duration': INFINITE, 'avoid_ros_namespace_conventions': False}
 N = 100  # per topic, 100 Hz: a 0.99 s recording
-# The CLI as the user runs it; registers the subcommands until cli.py lists them itself.
-CLI = ('import sys; from soft_tissue_sim import cli; '
-       "cli.SUBCOMMANDS.setdefault('replay', ('msgs_util.replay', 'replay a session')); "
-       "cli.SUBCOMMANDS.setdefault('recover', ('msgs_util.recover', 'recover a session')); "
-       'sys.exit(cli.main(sys.argv[1:]))')
 
 
 def cli(*args: str, **kwargs) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, '-c', CLI, *map(str, args)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+    """The CLI as the user runs it."""
+    return subprocess.Popen([sys.executable, '-m', 'soft_tissue_sim.cli', *map(str, args)],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
 
 
 @pytest.fixture(scope='module')
