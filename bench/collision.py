@@ -8,9 +8,10 @@ Prints one JSON object:
   max).
 - ``tissue_collision``: TissueCollision.resolve on two touching blocks and on the default scene
   (liver, gallbladder, kidney): at rest, and while a dent pushes one organ into the other at
-  5 mm/s (incremental displacement each 1 ms step, resolve every step, and every 4th step);
-  ``us`` (p50, p99, mean, max), ``rebuilds``, ``build_ms`` (one list rebuild), ``init_ms``,
-  ``moved`` (particles pushed out per call, mean).
+  5 mm/s (incremental displacement each 1 ms step, resolve every step, and every 4th step):
+  ``us`` (p50, p99, mean, max) of the calls that needed no list rebuild, ``rebuild_call_us`` of
+  those that rebuilt a pair's lists first, ``calls_with_rebuild``, ``init_ms``, ``moved_mean``
+  (particles pushed out per call).
 Timings are wall-clock on a shared 2-core machine: expect noise, read p50 rather than max.
 Run: .venv/bin/python bench/collision.py
 """
@@ -31,7 +32,7 @@ sys.path.insert(0, str(REPO))
 from soft_tissue_sim.assembly import OrganPart, assemble_model  # noqa: E402
 from soft_tissue_sim.collision import TissueCollision, ToolContact  # noqa: E402
 from soft_tissue_sim.creation import block_model, box_tetmesh  # noqa: E402
-from soft_tissue_sim.model import InterfaceInfo, Material  # noqa: E402
+from soft_tissue_sim.model import InterfaceInfo, Material, TissueModel  # noqa: E402
 from soft_tissue_sim.tools import CapsuleTool, MeshTool, Pose, SphereTool  # noqa: E402
 
 MATERIAL = Material(youngs_modulus=5000.0, density=1000.0, damping_ratio=0.1, bending_ratio=0.0)
@@ -89,8 +90,8 @@ def tool_contact(steps: int) -> dict:
     return result
 
 
-def two_blocks() -> 'TissueModel':  # noqa: F821
-    """Two stacked blocks 0.5 mm apart joined by contact-only interface springs (~4000 particles)."""
+def two_blocks() -> TissueModel:
+    """Two stacked blocks 0.5 mm apart, joined by contact-only interface springs."""
     top_x, top_t = box_tetmesh([0.08, 0.08, 0.02], 0.005, center=[0.0, 0.0, 0.01025])
     low_x, low_t = box_tetmesh([0.1, 0.1, 0.02], 0.005, center=[0.0013, 0.0021, -0.01025])
     parts = [OrganPart('upper', top_x, top_t, MATERIAL), OrganPart('lower', low_x, low_t, MATERIAL)]
@@ -122,11 +123,6 @@ def tissue_collision(model, organ: int, other: int, sigma: float, steps: int) ->
     collision = TissueCollision(model)
     init_ms = (time.perf_counter() - t0) * 1e3
     x, v = model.rest_positions.copy(), np.zeros_like(model.rest_positions)
-    t0 = time.perf_counter()
-    for _ in range(20):
-        collision._build(x)
-    build_ms = (time.perf_counter() - t0) / 20 * 1e3
-    collision = TissueCollision(model)
     collision.resolve(x, v)  # warm-up (loads the kernel)
     rest = []
     for _ in range(steps):
@@ -135,22 +131,25 @@ def tissue_collision(model, organ: int, other: int, sigma: float, steps: int) ->
         rest.append(time.perf_counter() - t0)
     result = {'particles': model.n_particles, 'organs': [o.name for o in model.organs],
               'lists': collision.candidates, 'init_ms': round(init_ms, 2),
-              'build_ms': round(build_ms, 2), 'rest_us': stats(rest)}
+              'rest_us': stats(rest)}
     field = dent_field(model, organ, other, sigma) * (0.005 * DT)  # 5 mm/s
     for every in (1, 4):
         collision = TissueCollision(model)
         x, v = model.rest_positions.copy(), np.zeros_like(model.rest_positions)
         collision.resolve(x, v)
-        times, moved = [], []
+        times, rebuilding, moved = [], [], []
         for step in range(steps):
             if step < 0.8 * steps:  # press, then hold
                 x += field
             if step % every == 0:
+                builds = collision.builds
                 t0 = time.perf_counter()
                 moved.append(collision.resolve(x, v))
-                times.append(time.perf_counter() - t0)
+                (rebuilding if collision.builds > builds else times).append(
+                    time.perf_counter() - t0)
         result[f'press_every_{every}_steps'] = {
-            'us': stats(times), 'rebuilds': collision.builds - 1,
+            'us': stats(times), 'calls_with_rebuild': len(rebuilding),
+            'rebuild_call_us': stats(rebuilding) if rebuilding else None,
             'moved_mean': round(float(np.mean(moved)), 1),
             'dent_mm': round(0.8 * steps * 0.005 * DT * 1e3, 2)}
     return result

@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numba
 import numpy as np
@@ -307,51 +308,57 @@ def _entry_depths(x, entry_particle, entry_offsets, entry_triangles, triangles, 
 
 
 @numba.njit(**_JIT)
-def _resolve(x, v, blocked, reference, pair_shift, pair_near_moved, shift_offsets,
-             shift_particles, watch, watch_pair, watch_allowance2, watch_near, entry_particle,
-             entry_pair, entry_offsets, entry_triangles, entry_floor, entry_clearance, triangles,
-             neighbours, vertex_offsets, vertex_triangles, reach, tolerance, moved):
+def _resolve(x, v, blocked, pair_shift, pair_near_moved, shift_offsets, shift_watch, watch,
+             watch_reference, watch_pair, watch_side, watch_allowance2, watch_near,
+             entry_particle, entry_watch, entry_offsets, entry_triangles, entry_floor,
+             entry_clearance, triangles, neighbours, vertex_offsets, vertex_triangles, reach,
+             tolerance, moved):
     """Push penetrating particles out, in place (Gauss-Seidel: entries in order).
 
     blocked : (n,) uint8, 1 for particles not to move; used as scratch, restored on return
-    reference : (n, 3) positions at the build; pair_shift (pairs, 3), pair_near_moved (pairs,)
-        scratch: the common motion of each pair's near particles and the largest motion of one
-        of them relative to it
-    returns : the number of distinct particles moved, or -1 (nothing changed) if a watched
-        particle has moved farther than its allowance, relative to its pair's common motion,
-        since the candidate lists were built
+    pair_shift (pairs, 3), pair_near_moved (pairs, 2) : scratch, the mean motion of each pair's
+        near particles and the largest motion relative to it of one of them on each side
+    watch_* : (w,) per watched (particle, pair): reference position at the pair's build, pair,
+        side (0: the pair's first organ, 1: its second), squared allowance, near flag;
+        shift_watch : CSR by pair of the watch rows of its near particles; entry_watch : (e,)
+        the watch row of each entry's particle
+    returns : the number of distinct particles moved, or -1 - s (nothing changed) if a particle
+        of pair s has moved farther than its allowance, relative to the pair's mean motion,
+        since the pair's lists were built
     """
     for s in range(pair_shift.shape[0]):
         pair_shift[s, :] = 0.0
-        pair_near_moved[s] = 0.0
+        pair_near_moved[s, :] = 0.0
         count = shift_offsets[s + 1] - shift_offsets[s]
         for k in range(shift_offsets[s], shift_offsets[s + 1]):
-            i = shift_particles[k]
+            w = shift_watch[k]
             for d in range(3):
-                pair_shift[s, d] += x[i, d] - reference[i, d]
+                pair_shift[s, d] += x[watch[w], d] - watch_reference[w, d]
         if count > 0:
             for d in range(3):
                 pair_shift[s, d] /= count
     for k in range(watch.shape[0]):
         i, s = watch[k], watch_pair[k]
-        d2 = ((x[i, 0] - reference[i, 0] - pair_shift[s, 0]) ** 2
-              + (x[i, 1] - reference[i, 1] - pair_shift[s, 1]) ** 2
-              + (x[i, 2] - reference[i, 2] - pair_shift[s, 2]) ** 2)
+        d2 = ((x[i, 0] - watch_reference[k, 0] - pair_shift[s, 0]) ** 2
+              + (x[i, 1] - watch_reference[k, 1] - pair_shift[s, 1]) ** 2
+              + (x[i, 2] - watch_reference[k, 2] - pair_shift[s, 2]) ** 2)
         if d2 > watch_allowance2[k]:
-            return -1
+            return -1 - s
         if watch_near[k]:
-            pair_near_moved[s] = max(pair_near_moved[s], math.sqrt(d2))
+            side = watch_side[k]
+            pair_near_moved[s, side] = max(pair_near_moved[s, side], math.sqrt(d2))
     count = 0
     for e in range(entry_particle.shape[0]):
-        i, s = entry_particle[e], entry_pair[e]
+        i, w = entry_particle[e], entry_watch[e]
+        s = watch_pair[w]
         if blocked[i] == 1:
             continue
         # outside at the build by more than it and the other organ's nearby triangles can have
         # moved relative to each other since: it cannot have crossed into it
-        moved_here = math.sqrt((x[i, 0] - reference[i, 0] - pair_shift[s, 0]) ** 2
-                               + (x[i, 1] - reference[i, 1] - pair_shift[s, 1]) ** 2
-                               + (x[i, 2] - reference[i, 2] - pair_shift[s, 2]) ** 2)
-        if entry_clearance[e] > moved_here + pair_near_moved[s]:
+        moved_here = math.sqrt((x[i, 0] - watch_reference[w, 0] - pair_shift[s, 0]) ** 2
+                               + (x[i, 1] - watch_reference[w, 1] - pair_shift[s, 1]) ** 2
+                               + (x[i, 2] - watch_reference[w, 2] - pair_shift[s, 2]) ** 2)
+        if entry_clearance[e] > moved_here + pair_near_moved[s, 1 - watch_side[w]]:
             continue
         d2, t = _closest_in_list(x, i, entry_triangles, entry_offsets[e], entry_offsets[e + 1],
                                  triangles)
@@ -381,6 +388,24 @@ def _resolve(x, v, blocked, reference, pair_shift, pair_near_moved, shift_offset
     return distinct
 
 
+@dataclass
+class _Pair:
+    """Candidate lists and watch of one pair of organs (a < b), built at positions ``reference``.
+
+    watch : (w,) particles watched (both organs' surfaces); allowance (w,) m; near (w,) bool
+    lists : for (a, b) and (b, a): entry particles, CSR offsets, triangles (see _pair_lists)
+    clearance : for (a, b) and (b, a): signed distance of each entry at the build, m
+    """
+
+    organs: tuple[int, int]
+    watch: np.ndarray
+    reference: np.ndarray
+    allowance: np.ndarray
+    near: np.ndarray
+    lists: dict
+    clearance: dict
+
+
 class TissueCollision:
     """Soft organs of ``model`` against each other (they share one particle array).
 
@@ -399,14 +424,15 @@ class TissueCollision:
         it also bounds the rest overlap that is recognised
     margin : m. For each pair of organs whose surfaces' bounding boxes come within
         reach + 2 margin, each surface particle gets a list of the other organ's triangles within
-        reach + 2 margin of it. The lists hold until a surface particle of the pair has moved,
-        relative to the mean motion of the pair's particles near each other (so two organs that
-        sag or are pushed together do not invalidate them), farther than its allowance: margin
-        near the other organ, about half its distance to it farther away; then they are rebuilt.
-        A particle that was outside the other organ at the build is skipped while its clearance
-        then exceeds its own relative motion plus the largest relative motion of the pair's near
-        particles. Organs far apart are only watched for approaching (absolute motion against
-        half their gap); a one-organ model costs nothing.
+        reach + 2 margin of it. A pair's lists hold until one of its surface particles has moved,
+        relative to the mean motion of the pair's particles near each other (two organs that
+        sag or are pushed together keep their lists), farther than its allowance: margin near
+        the other organ, about half its distance to it farther away; then that pair's lists are
+        rebuilt (about 1-2 ms for the liver and gallbladder of the default scene). A particle
+        that was outside the other organ at the build is skipped while its clearance then
+        exceeds its own relative motion plus the largest relative motion of the other organ's
+        particles near it. Organs far apart are only watched for approaching (absolute motion
+        against half their gap); a one-organ model costs nothing.
     """
 
     def __init__(self, model: TissueModel, tolerance: float = 1e-4, reach: float = 2e-3,
@@ -416,91 +442,98 @@ class TissueCollision:
         n = model.n_particles
         self._triangles = np.ascontiguousarray(model.surface_triangles, dtype=np.int64)
         self._topology = surface_topology(self._triangles, n)
-        organs = range(len(model.organs))
-        self._triangle_range = [model.organ_slice('triangle', o) for o in organs]
+        organs = len(model.organs)
+        self._triangle_range = [model.organ_slice('triangle', o) for o in range(organs)]
         self._surface = [np.unique(self._triangles[r]) for r in self._triangle_range]
         self._movable = [s[~model.fixed[s]] for s in self._surface]
         self._blocked = np.zeros(n, dtype=np.uint8)
-        #: how many times the candidate lists were built (the first at construction)
+        #: how many times the lists of a pair of organs were built (one per pair at construction)
         self.builds = 0
-        self._floors: dict[tuple[int, int], np.ndarray] = {}
         rest = np.ascontiguousarray(model.rest_positions, dtype=np.float64)
-        self._build(rest)
-        for key, entries in self._pair_entries.items():
-            depth = self._entry_clearance[entries]
-            floor = np.zeros(n)
-            floor[self._entry_particle[entries]] = np.where(
-                np.abs(depth) <= self.reach, np.minimum(depth, 0.0), 0.0)
-            self._floors[key] = floor
-        self._entry_floor = self._floor_of_entries()
+        self._pairs = [self._build_pair(rest, a, b) for a in range(organs)
+                       for b in range(a + 1, organs) if len(self._surface[a])
+                       and len(self._surface[b])]
+        # rest overlaps: the depth each particle may keep
+        self._floors: dict[tuple[int, int], np.ndarray] = {}
+        for pair in self._pairs:
+            for key, (particles, _, _) in pair.lists.items():
+                depth = pair.clearance[key]
+                floor = np.zeros(n)
+                floor[particles] = np.where(np.abs(depth) <= self.reach, np.minimum(depth, 0.0),
+                                            0.0)
+                self._floors[key] = floor
+        self._assemble()
 
-    def _build(self, x: np.ndarray) -> None:
-        """Candidate lists and displacement allowances for positions ``x`` (n, 3)."""
-        radius = self.reach + 2.0 * self.margin
-        organs = len(self.model.organs)
-        boxes = [(x[s].min(axis=0), x[s].max(axis=0)) if len(s) else None
-                 for s in self._surface]
-        edges = [_longest_edge(x, self._triangles, r.start, r.stop) for r in self._triangle_range]
-        lists, pair_of, watch, shift = {}, {}, [], []
-        for a in range(organs):
-            for b in range(a + 1, organs):
-                if boxes[a] is None or boxes[b] is None:
-                    continue
-                pair = len(watch)
-                particles = np.concatenate([self._surface[a], self._surface[b]])
-                gap = float(np.linalg.norm(np.maximum(0.0, np.maximum(
-                    boxes[a][0] - boxes[b][1], boxes[b][0] - boxes[a][1]))))
-                if gap > radius:  # neither can come within reach unless it moves that far
-                    allowance = np.full(len(particles), 0.5 * (gap - self.reach))
-                    watch.append((particles, allowance, np.zeros(len(particles), bool)))
-                    shift.append(np.zeros(0, np.int64))  # absolute motion
-                    continue
-                slack = max(edges[a], edges[b])
-                allowance = np.concatenate([
-                    _allowances(x, self._surface[mine], self._surface[other], radius + slack,
-                                slack, self.reach, self.margin) for mine, other in ((a, b), (b, a))])
-                near = allowance <= self.margin
-                watch.append((particles, allowance, near))
-                shift.append(particles[near])
-                for mine, other in ((a, b), (b, a)):
-                    rows = self._triangle_range[other]
-                    lists[mine, other] = _pair_lists(x, self._movable[mine], self._triangles,
-                                                     rows.start, rows.stop, radius)
-                    pair_of[mine, other] = pair
-        keys = sorted(lists)
-        counts = np.cumsum([0] + [len(lists[k][0]) for k in keys])
-        self._pair_entries = {k: np.arange(counts[j], counts[j + 1]) for j, k in enumerate(keys)}
-
-        def cat(arrays: list[np.ndarray], dtype: type) -> np.ndarray:
-            return np.ascontiguousarray(np.concatenate([np.zeros(0, dtype)] + arrays), dtype=dtype)
-
-        self._entry_particle = cat([lists[k][0] for k in keys], np.int64)
-        self._entry_pair = cat([np.full(len(lists[k][0]), pair_of[k]) for k in keys], np.int64)
-        self._entry_triangles = cat([lists[k][2] for k in keys], np.int64)
-        sizes = cat([np.diff(lists[k][1]) for k in keys], np.int64)
-        self._entry_offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        self._entry_clearance = _entry_depths(x, self._entry_particle, self._entry_offsets,
-                                              self._entry_triangles, self._triangles,
-                                              *self._topology)
-        self._watch = cat([w[0] for w in watch], np.int64)
-        self._watch_pair = cat([np.full(len(w[0]), s) for s, w in enumerate(watch)], np.int64)
-        self._watch_allowance2 = cat([w[1] for w in watch], np.float64) ** 2
-        self._watch_near = cat([w[2] for w in watch], np.bool_)
-        self._shift_particles = cat(shift, np.int64)
-        self._shift_offsets = np.concatenate([[0], np.cumsum([len(s) for s in shift])]).astype(
-            np.int64)
-        self._reference = x.copy()
-        self._pair_shift = np.zeros((len(watch), 3))
-        self._pair_near_moved = np.zeros(len(watch))
-        self._entry_floor = self._floor_of_entries()
+    def _build_pair(self, x: np.ndarray, a: int, b: int) -> _Pair:
+        """Lists and allowances of the pair (a, b) for positions ``x`` (n, 3)."""
         self.builds += 1
+        radius = self.reach + 2.0 * self.margin
+        watch = np.concatenate([self._surface[a], self._surface[b]])
+        lo_a, hi_a = x[self._surface[a]].min(axis=0), x[self._surface[a]].max(axis=0)
+        lo_b, hi_b = x[self._surface[b]].min(axis=0), x[self._surface[b]].max(axis=0)
+        gap = float(np.linalg.norm(np.maximum(0.0, np.maximum(lo_a - hi_b, lo_b - hi_a))))
+        if gap > radius:  # neither can come within reach unless it moves that far
+            return _Pair((a, b), watch, x[watch], np.full(len(watch), 0.5 * (gap - self.reach)),
+                         np.zeros(len(watch), bool), {}, {})
+        slack = max(_longest_edge(x, self._triangles, r.start, r.stop)
+                    for r in (self._triangle_range[a], self._triangle_range[b]))
+        allowance = np.concatenate([
+            _allowances(x, self._surface[mine], self._surface[other], radius + slack, slack,
+                        self.reach, self.margin) for mine, other in ((a, b), (b, a))])
+        lists, clearance = {}, {}
+        for mine, other in ((a, b), (b, a)):
+            rows = self._triangle_range[other]
+            lists[mine, other] = _pair_lists(x, self._movable[mine], self._triangles, rows.start,
+                                             rows.stop, radius)
+            clearance[mine, other] = _entry_depths(x, *lists[mine, other], self._triangles,
+                                                   *self._topology)
+        return _Pair((a, b), watch, x[watch], allowance, allowance <= self.margin, lists,
+                     clearance)
 
-    def _floor_of_entries(self) -> np.ndarray:
-        floor = np.zeros(len(self._entry_particle))
-        for key, entries in self._pair_entries.items():
-            if key in self._floors:
-                floor[entries] = self._floors[key][self._entry_particle[entries]]
-        return floor
+    def _assemble(self) -> None:
+        """The flat arrays of the kernel from the pairs (entries in organ order: (a, b) lists
+        before (b, a) for a < b, pairs in order)."""
+
+        def cat(arrays: list, dtype: type) -> np.ndarray:
+            return np.ascontiguousarray(np.concatenate([np.zeros(0, dtype)] + list(arrays)),
+                                        dtype=dtype)
+
+        pairs = self._pairs
+        self._watch = cat([p.watch for p in pairs], np.int64)
+        self._watch_reference = np.ascontiguousarray(
+            np.concatenate([np.zeros((0, 3))] + [p.reference for p in pairs]))
+        self._watch_pair = cat([np.full(len(p.watch), s) for s, p in enumerate(pairs)], np.int64)
+        self._watch_side = cat([np.repeat([0, 1], [len(self._surface[p.organs[0]]),
+                                                   len(self._surface[p.organs[1]])])
+                                for p in pairs], np.int64)
+        self._watch_allowance2 = cat([p.allowance for p in pairs], np.float64) ** 2
+        self._watch_near = cat([p.near for p in pairs], np.bool_)
+        starts = np.cumsum([0] + [len(p.watch) for p in pairs])
+        self._shift_watch = cat([start + np.flatnonzero(p.near)
+                                 for start, p in zip(starts, pairs)], np.int64)
+        self._shift_offsets = np.concatenate([[0], np.cumsum([p.near.sum() for p in pairs])]
+                                             ).astype(np.int64)
+        particle, watch_row, offsets, triangles, floor, clearance = [], [], [], [], [], []
+        for start, p in zip(starts, pairs):
+            for key in sorted(p.lists):
+                entries, csr, listed = p.lists[key]
+                particle.append(entries)
+                # the watch rows are organ a's then organ b's surface: ascending particles
+                watch_row.append(start + np.searchsorted(p.watch, entries))
+                offsets.append(np.diff(csr))
+                triangles.append(listed)
+                floor.append(self._floors[key][entries] if key in self._floors
+                             else np.zeros(len(entries)))
+                clearance.append(p.clearance[key])
+        self._entry_particle = cat(particle, np.int64)
+        self._entry_watch = cat(watch_row, np.int64)
+        self._entry_offsets = np.concatenate([[0], np.cumsum(cat(offsets, np.int64))]).astype(
+            np.int64)
+        self._entry_triangles = cat(triangles, np.int64)
+        self._entry_floor = cat(floor, np.float64)
+        self._entry_clearance = cat(clearance, np.float64)
+        self._pair_shift = np.zeros((len(pairs), 3))
+        self._pair_near_moved = np.zeros((len(pairs), 2))
 
     @property
     def candidates(self) -> int:
@@ -514,8 +547,8 @@ class TissueCollision:
 
         positions, velocities : (n, 3) float64, C-contiguous, m and m/s; modified in place
         skip : (k,) int, particles not to move (for example those the tool holds this step)
-        Particles that do not penetrate are left bit-identical. When surface particles have
-        moved beyond their allowance the candidate lists are rebuilt first (see the class doc).
+        Particles that do not penetrate are left bit-identical. The lists of a pair whose
+        particles have moved beyond their allowance are rebuilt first (see the class doc).
         """
         for name, array in (('positions', positions), ('velocities', velocities)):
             if (array.dtype != np.float64 or not array.flags.c_contiguous
@@ -527,20 +560,24 @@ class TissueCollision:
         if skip is not None:
             self._blocked[skip] = 1
         try:
-            count = self._resolve(positions, velocities)
-            if count < 0:
-                self._build(positions)
+            for _ in range(len(self._pairs) + 1):
                 count = self._resolve(positions, velocities)
-            return count
+                if count >= 0:
+                    return count
+                stale = -1 - count
+                self._pairs[stale] = self._build_pair(positions, *self._pairs[stale].organs)
+                self._assemble()
+            raise AssertionError('every pair was rebuilt, yet one is still stale')
         finally:
             if skip is not None:
                 self._blocked[skip] = 0
 
     def _resolve(self, positions: np.ndarray, velocities: np.ndarray) -> int:
         moved = np.empty(len(self._entry_particle), dtype=np.int64)
-        return _resolve(positions, velocities, self._blocked, self._reference, self._pair_shift,
-                        self._pair_near_moved, self._shift_offsets, self._shift_particles,
-                        self._watch, self._watch_pair, self._watch_allowance2, self._watch_near,
-                        self._entry_particle, self._entry_pair, self._entry_offsets,
+        return _resolve(positions, velocities, self._blocked, self._pair_shift,
+                        self._pair_near_moved, self._shift_offsets, self._shift_watch,
+                        self._watch, self._watch_reference, self._watch_pair,
+                        self._watch_side, self._watch_allowance2, self._watch_near,
+                        self._entry_particle, self._entry_watch, self._entry_offsets,
                         self._entry_triangles, self._entry_floor, self._entry_clearance,
                         self._triangles, *self._topology, self.reach, self.tolerance, moved)

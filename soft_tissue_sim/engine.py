@@ -45,7 +45,7 @@ from .forces import (ForceField, elastic_energy, gravity_forces, kinetic_energy,
                      spring_jacobian)
 from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS
 from .model import TissueModel
-from .tools import Pose, Tool
+from .tools import Pose, Tool, substep_count
 
 _JIT = dict(cache=True, error_model='numpy', nogil=True)
 
@@ -81,13 +81,15 @@ class LinearContactModel:
 
     position : (3,) x0, m, the tool reference point of the step
     force : (3,) F0, N; torque : (3,) N m, held constant
-    jacobian : (3, 3) K = dF/dx, N/m, symmetric negative semidefinite: minus the sum over the
-        held contact particles c of (n_c . K_e n_c) n_c n_c^T over the springs e joining c to a
-        particle that is not held (K_e the spring's stiffness, n_c the tool normal at c). Moving
-        the tool by dx moves a contact particle by (n_c . dx) n_c (frictionless contact), and
-        springs between two held particles add nothing to F. It is the stiffness along the
-        contact normals, as SOFA's LCPForceFeedback uses for frictionless contacts: a
-        conservative spring, so rendering it is passive.
+    jacobian : (3, 3) K, N/m: the passive part of dF/dx. Moving the tool by dx moves each held
+        contact particle c by (n_c . dx) n_c (n_c the tool normal there), so that
+        dF/dx = -sum over c, over the springs e joining c to a particle that is not held, of
+        K_e n_c n_c^T (K_e the spring's stiffness matrix; springs between two held particles add
+        nothing to F) -- exactly the change of the next step's force, which is evaluated before
+        the free particles move (elastic part; the damping term follows the tool's velocity and
+        stays in F0). K is the nearest symmetric negative semidefinite matrix to its symmetric
+        part: a conservative spring, so that rendering it is passive, like the contact
+        compliance that SOFA's LCPForceFeedback renders.
     :meth:`force_at` is continuous in x and never pulls the tool into the tissue: the component
     of F along F0 is not allowed below zero. Out of contact F0 and K are zero.
     """
@@ -120,31 +122,10 @@ def _placement(x, v, contacts, targets, dt):
 
 
 @numba.njit(**_JIT)
-def _add_contact_damping(v, contacts, first, second, k, damping, kb, l0, d0, one_sided, relative,
-                         per_spring, start, spring, f_int):
-    """Add the damping term of their springs to the internal force of the contact particles
-    (for an integrator whose force pass leaves damping to its implicit solve)."""
-    for q in range(len(contacts)):
-        i = contacts[q]
-        for p in range(start[i], start[i + 1]):
-            e = spring[p]
-            o = second[e] if first[e] == i else first[e]
-            ux, uy, uz, _, _ = spring_jacobian(relative[0, e], relative[1, e], relative[2, e],
-                                               k[e], kb[e], l0[e], d0[0, e], d0[1, e], d0[2, e],
-                                               one_sided[e], per_spring[3, e])
-            s = damping[e] * per_spring[3, e] * ((v[o, 0] - v[i, 0]) * ux
-                                                 + (v[o, 1] - v[i, 1]) * uy
-                                                 + (v[o, 2] - v[i, 2]) * uz)
-            f_int[i, 0] += s * ux
-            f_int[i, 1] += s * uy
-            f_int[i, 2] += s * uz
-
-
-@numba.njit(**_JIT)
 def _feedback(x, f_int, held_contacts, normals, reference, held, first, second, k, kb, l0, d0,
               one_sided, relative, per_spring, start, spring, force, torque, jacobian):
     """Feedback force and torque of the held contact particles (in their ascending order) and
-    the normal-projected contact stiffness (see :class:`LinearContactModel`)."""
+    the Jacobian dF/dx of F with respect to the tool position (see :class:`LinearContactModel`)."""
     for a in range(3):
         force[a] = 0.0
         torque[a] = 0.0
@@ -163,7 +144,10 @@ def _feedback(x, f_int, held_contacts, normals, reference, held, first, second, 
         torque[1] += rz * fx - rx * fz
         torque[2] += rx * fy - ry * fx
         nx, ny, nz = normals[q, 0], normals[q, 1], normals[q, 2]
-        stiffness = 0.0
+        # -K_e n summed over the springs to free particles (the tool moves i by (n . dx) n)
+        gx = 0.0
+        gy = 0.0
+        gz = 0.0
         for p in range(start[i], start[i + 1]):
             e = spring[p]
             other = second[e] if first[e] == i else first[e]
@@ -171,18 +155,29 @@ def _feedback(x, f_int, held_contacts, normals, reference, held, first, second, 
                 continue
             ux, uy, uz, along, across = spring_jacobian(
                 relative[0, e], relative[1, e], relative[2, e], k[e], kb[e], l0[e], d0[0, e],
-                d0[1, e], d0[2, e], one_sided[e], per_spring[3, e])
-            cos = ux * nx + uy * ny + uz * nz
-            stiffness += along * cos * cos + across * (1.0 - cos * cos)
-        jacobian[0, 0] -= stiffness * nx * nx
-        jacobian[0, 1] -= stiffness * nx * ny
-        jacobian[0, 2] -= stiffness * nx * nz
-        jacobian[1, 1] -= stiffness * ny * ny
-        jacobian[1, 2] -= stiffness * ny * nz
-        jacobian[2, 2] -= stiffness * nz * nz
-    jacobian[1, 0] = jacobian[0, 1]
-    jacobian[2, 0] = jacobian[0, 2]
-    jacobian[2, 1] = jacobian[1, 2]
+                d0[1, e], d0[2, e], one_sided[e], per_spring[3, e], False)
+            un = (along - across) * (ux * nx + uy * ny + uz * nz)
+            gx -= un * ux + across * nx
+            gy -= un * uy + across * ny
+            gz -= un * uz + across * nz
+        jacobian[0, 0] += gx * nx
+        jacobian[0, 1] += gx * ny
+        jacobian[0, 2] += gx * nz
+        jacobian[1, 0] += gy * nx
+        jacobian[1, 1] += gy * ny
+        jacobian[1, 2] += gy * nz
+        jacobian[2, 0] += gz * nx
+        jacobian[2, 1] += gz * ny
+        jacobian[2, 2] += gz * nz
+
+
+def _passive(jacobian: np.ndarray) -> np.ndarray:
+    """The nearest symmetric negative semidefinite matrix to the symmetric part of a 3x3
+    force Jacobian: a conservative spring that rendering cannot draw energy from."""
+    symmetric = 0.5 * (jacobian + jacobian.T)
+    values, vectors = np.linalg.eigh(symmetric)
+    clamped = (vectors * np.minimum(values, 0.0)) @ vectors.T
+    return 0.5 * (clamped + clamped.T)
 
 
 class Engine:
@@ -193,8 +188,15 @@ class Engine:
     integrator : a name of :data:`~.integrators.INTEGRATORS` ('implicit', the default, or
         'explicit')
     dt : s, physics time step
-    integrator_options : passed to the integrator (``tolerance``, ``max_iterations`` of the
-        implicit one)
+    skin : m, contact skin of :class:`~.collision.ToolContact`: a particle held in the last step
+        that the tool has moved away from by less than this is still held on the tool surface
+        (if the tissue pushes on the tool, see the release rule); a particle not held before
+        must be inside the tool to come into contact. Without a skin, a tool backing off by a
+        micrometre would drop every contact for a step and the force would chatter between full
+        and zero while the compressed tissue catches up with the tool; the default 0.1 mm keeps
+        the contact of a tool that backs off at up to 0.1 m/s at dt = 1 ms.
+    integrator_options : passed to the integrator (``tolerance``, ``velocity_tolerance``,
+        ``max_iterations`` of the implicit one)
 
     State (read it, do not replace the arrays): ``positions`` (n, 3) m and ``velocities`` (n, 3)
     m/s of every particle at the end of the last step, ``internal_forces`` (n, 3) N of the last
@@ -204,7 +206,7 @@ class Engine:
     """
 
     def __init__(self, model: TissueModel, tool: Tool, integrator: str = DEFAULT_INTEGRATOR,
-                 dt: float = 1e-3, **integrator_options) -> None:
+                 dt: float = 1e-3, skin: float = 1e-4, **integrator_options) -> None:
         if integrator not in INTEGRATORS:
             raise EngineConfigError(f'integrator must be one of {", ".join(INTEGRATORS)}, '
                                     f'got {integrator!r}')
@@ -217,7 +219,7 @@ class Engine:
         self.field = ForceField(self.network)
         self.integrator = INTEGRATORS[integrator](self.network, model.masses, self.dt,
                                                   **integrator_options)
-        self.contact = ToolContact(model, tool)
+        self.contact = ToolContact(model, tool, skin=float(skin))
         self.tissue = TissueCollision(model) if len(model.organs) > 1 else None
         n = model.n_particles
         self.positions = np.zeros((n, 3))
@@ -226,6 +228,7 @@ class Engine:
         self._weight = np.ascontiguousarray(gravity_forces(model))
         self._total = np.zeros((n, 3))
         self._held = np.zeros(n, dtype=np.bool_)
+        self._was_held = np.zeros(n, dtype=np.bool_)
         self._force = np.zeros(3)
         self._torque = np.zeros(3)
         self._jacobian = np.zeros((3, 3))
@@ -246,6 +249,7 @@ class Engine:
         self.internal_forces[:] = 0.0
         self.time = 0.0
         self.integrator.reset()
+        self._was_held[:] = False
         self._pose: Pose | None = None
         self._model = LinearContactModel(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros((3, 3)))
 
@@ -255,34 +259,52 @@ class Engine:
         x, v, dt = self.positions, self.velocities, self.dt
         start = self._pose if self._pose is not None else pose
         contacts, targets, normals = self.contact.update(x, start, pose)
-        contacts = np.ascontiguousarray(contacts, dtype=np.int64)
-        normals = np.ascontiguousarray(normals, dtype=np.float64)
-        _placement(x, v, contacts, np.ascontiguousarray(targets, dtype=np.float64), dt)
-        damped = self.integrator.damped_forces
-        f_int = self.field.compute(x, v, self.internal_forces, damping=damped)
-        net = self.network
-        if not damped:
-            _add_contact_damping(v, contacts, net.first, net.second, net.stiffness, net.damping,
-                                 net.bending, net.rest_length, net.rest_direction, net.one_sided,
-                                 self.field.relative_position, self.field.per_spring,
-                                 net.adjacency_start, net.adjacency_spring, f_int)
-        pulled = np.einsum('ij,ij->i', f_int[contacts], normals) > 0.0
+        contacts = np.asarray(contacts, dtype=np.int64)
+        before = x[contacts]
+        if len(contacts) and substep_count(start.position, start.orientation, pose.position,
+                                           pose.orientation, self.tool.bounding_radius,
+                                           self.tool.min_thickness) == 1:
+            # a short motion: frictionless contact, each particle slides to the closest point
+            inside, surface, normal = self.tool.project(pose, before)
+            targets = np.where(inside[:, None], surface, targets)
+            normals = np.where(inside[:, None], normal, normals)
+        # a particle outside the tool (within the skin) stays in contact only if it was held
+        pushed = np.einsum('ij,ij->i', targets - before, normals) > 0.0
+        keep = pushed | self._was_held[contacts]
+        contacts, before, pushed = contacts[keep], before[keep], pushed[keep]
+        targets = np.ascontiguousarray(targets[keep], dtype=np.float64)
+        normals = np.ascontiguousarray(normals[keep], dtype=np.float64)
+        velocity_before = v[contacts]
+        _placement(x, v, contacts, targets, dt)
+        field = self.field
+        # release: the tissue pulls these particles off the tool; those the tool did not push
+        # go back where they were
+        pulled = np.einsum('ij,ij->i', field.particle_forces(x, v, contacts), normals) > 0.0
+        restore = pulled & ~pushed
+        x[contacts[restore]] = before[restore]
+        v[contacts[restore]] = velocity_before[restore]
         held_contacts, released = contacts[~pulled], contacts[pulled]
+        f_int = field.compute(x, v, self.internal_forces, damping=self.integrator.damped_forces)
+        f_int[held_contacts] = field.particle_forces(x, v, held_contacts)
         held = self._held
         held[:] = self.model.fixed
         held[held_contacts] = True
+        self._was_held[:] = False
+        self._was_held[held_contacts] = True
         np.add(f_int, self._weight, out=self._total)
         self.integrator.advance(self.field, x, v, self._total, held)
         if self.tissue is not None:
             self.tissue.resolve(x, v, skip=held_contacts)
+        net = self.network
         _feedback(x, f_int, held_contacts, normals[~pulled], pose.position, held, net.first,
                   net.second, net.stiffness, net.bending, net.rest_length, net.rest_direction,
-                  net.one_sided, self.field.relative_position, self.field.per_spring, net.adjacency_start,
+                  net.one_sided, field.relative_position, field.per_spring, net.adjacency_start,
                   net.adjacency_spring, self._force, self._torque, self._jacobian)
         self.time += dt
         self._pose = pose
+        jacobian = _passive(self._jacobian) if len(held_contacts) else np.zeros((3, 3))
         self._model = LinearContactModel(pose.position.copy(), self._force.copy(),
-                                         self._torque.copy(), self._jacobian.copy())
+                                         self._torque.copy(), jacobian)
         return StepResult(self.time, self._model.force, self._model.torque, held_contacts,
                           released, getattr(self.integrator, 'iterations', 0))
 

@@ -189,62 +189,95 @@ def gather_springs(start, middle, spring, per_spring, out):
 
 
 @numba.njit(inline='always', **_JIT)
-def spring_jacobian(rx, ry, rz, k, kb, l0, d0x, d0y, d0z, one_sided, on):
+def spring_jacobian(rx, ry, rz, k, kb, l0, d0x, d0y, d0z, one_sided, on, definite):
     """Force derivative of one spring, dF/dr = along u u^T + across (I - u u^T), from
     r = x_j - x_i: returns (ux, uy, uz, along, across), N/m. u is the direction of the
-    structural and damping terms (d, or d0 for a contact-only spring). This is the positive
-    semidefinite approximation of Baraff and Witkin (1998): the geometric term k (1 - l0 / l) of
-    a compressed spring is dropped and the flexural term is linearised as k_b / l across. ``on``
-    is 1.0 for an active spring, 0.0 for an inactive contact-only one."""
+    structural and damping terms (d, or d0 for a contact-only spring). The across term is the
+    geometric stiffness k (1 - l0 / l) of the structural term plus the flexural term linearised
+    as k_b / l. With ``definite`` the geometric term of a compressed spring (negative) is
+    dropped: the positive semidefinite approximation of Baraff and Witkin (1998). ``on`` is 1.0
+    for an active spring, 0.0 for an inactive contact-only one."""
     length = np.sqrt(rx * rx + ry * ry + rz * rz)
     inv = 1.0 / length if length > 0.0 else 0.0
     stretch = 0.0 if one_sided else 1.0 - l0 * inv
-    across = (k * (stretch if stretch > 0.0 else 0.0) + kb * inv) * on
+    if definite and stretch < 0.0:
+        stretch = 0.0
+    across = (k * stretch + kb * inv) * on
     if one_sided:
         return d0x, d0y, d0z, k * on, across
     return rx * inv, ry * inv, rz * inv, k * on, across
 
 
+@numba.njit(inline='always', **_JIT)
+def spring_force(rx, ry, rz, wx, wy, wz, k, c, kb, l0, d0x, d0y, d0z, one_sided, damping):
+    """The force of one spring on its first particle i, from r = x_j - x_i and w = v_j - v_i:
+    returns (fx, fy, fz, on), N, with the damping term times ``damping`` (1.0 or 0.0) and ``on``
+    1.0 if the spring acts, 0.0 if it is a contact-only spring that is not compressed."""
+    length = np.sqrt(rx * rx + ry * ry + rz * rz)
+    inv = 1.0 / length if length > 0.0 else 0.0
+    dx = rx * inv
+    dy = ry * inv
+    dz = rz * inv
+    separation = rx * d0x + ry * d0y + rz * d0z
+    on = 0.0 if (one_sided and separation >= l0) else 1.0
+    # direction and extension of the structural and damping terms
+    ux = d0x if one_sided else dx
+    uy = d0y if one_sided else dy
+    uz = d0z if one_sided else dz
+    extension = (separation if one_sided else length) - l0
+    vu = wx * ux + wy * uy + wz * uz
+    cos = dx * d0x + dy * d0y + dz * d0z
+    cx = dy * d0z - dz * d0y
+    cy = dz * d0x - dx * d0z
+    cz = dx * d0y - dy * d0x
+    sin = np.sqrt(cx * cx + cy * cy + cz * cz)
+    theta = _atan2_positive(sin, cos)
+    bend = (kb * theta / sin if sin > 1e-12 else 0.0) * on
+    along = (k * extension + damping * c * vu) * on
+    bend_d = bend * cos
+    return (along * ux + bend_d * dx - bend * d0x, along * uy + bend_d * dy - bend * d0y,
+            along * uz + bend_d * dz - bend * d0z, on)
+
+
 @numba.njit(**_JIT)
 def _spring_forces(r, w, k, c, kb, l0, d0, one_sided, damping, out):
     """Per spring e, from r = x_j - x_i and w = v_j - v_i (both (3, S)): out[0:3, e] the force
-    on particle i, N (the damping term times ``damping``, 1.0 or 0.0); out[3, e] 1.0 if the
-    spring acts, 0.0 if it is an inactive contact-only spring. (Four output rows: more separate
-    rows stop LLVM from vectorising the loop.)"""
+    on particle i, N; out[3, e] whether it acts (see :func:`spring_force`). (Four output rows:
+    more separate rows stop LLVM from vectorising the loop.)"""
     for e in range(r.shape[1]):
-        rx = r[0, e]
-        ry = r[1, e]
-        rz = r[2, e]
-        length = np.sqrt(rx * rx + ry * ry + rz * rz)
-        inv = 1.0 / length if length > 0.0 else 0.0
-        dx = rx * inv
-        dy = ry * inv
-        dz = rz * inv
-        d0x = d0[0, e]
-        d0y = d0[1, e]
-        d0z = d0[2, e]
-        normal = one_sided[e]
-        separation = rx * d0x + ry * d0y + rz * d0z
-        on = 0.0 if (normal and separation >= l0[e]) else 1.0
-        # direction and extension of the structural and damping terms
-        ux = d0x if normal else dx
-        uy = d0y if normal else dy
-        uz = d0z if normal else dz
-        extension = (separation if normal else length) - l0[e]
-        vu = w[0, e] * ux + w[1, e] * uy + w[2, e] * uz
-        cos = dx * d0x + dy * d0y + dz * d0z
-        cx = dy * d0z - dz * d0y
-        cy = dz * d0x - dx * d0z
-        cz = dx * d0y - dy * d0x
-        sin = np.sqrt(cx * cx + cy * cy + cz * cz)
-        theta = _atan2_positive(sin, cos)
-        bend = (kb[e] * theta / sin if sin > 1e-12 else 0.0) * on
-        along = (k[e] * extension + damping * c[e] * vu) * on
-        bend_d = bend * cos
-        out[0, e] = along * ux + bend_d * dx - bend * d0x
-        out[1, e] = along * uy + bend_d * dy - bend * d0y
-        out[2, e] = along * uz + bend_d * dz - bend * d0z
+        fx, fy, fz, on = spring_force(r[0, e], r[1, e], r[2, e], w[0, e], w[1, e], w[2, e], k[e],
+                                      c[e], kb[e], l0[e], d0[0, e], d0[1, e], d0[2, e],
+                                      one_sided[e], damping)
+        out[0, e] = fx
+        out[1, e] = fy
+        out[2, e] = fz
         out[3, e] = on
+
+
+@numba.njit(**_JIT)
+def _particle_forces(x, v, particles, first, second, k, c, kb, l0, d0, one_sided, start, middle,
+                     spring, out):
+    """out[q] = complete internal force on particle particles[q], from its own springs."""
+    for q in range(len(particles)):
+        p = particles[q]
+        a0 = 0.0
+        a1 = 0.0
+        a2 = 0.0
+        for m in range(start[p], start[p + 1]):
+            e = spring[m]
+            i = first[e]
+            j = second[e]
+            fx, fy, fz, _ = spring_force(x[j, 0] - x[i, 0], x[j, 1] - x[i, 1], x[j, 2] - x[i, 2],
+                                         v[j, 0] - v[i, 0], v[j, 1] - v[i, 1], v[j, 2] - v[i, 2],
+                                         k[e], c[e], kb[e], l0[e], d0[0, e], d0[1, e], d0[2, e],
+                                         one_sided[e], 1.0)
+            sign = 1.0 if m < middle[p] else -1.0
+            a0 += sign * fx
+            a1 += sign * fy
+            a2 += sign * fz
+        out[q, 0] = a0
+        out[q, 1] = a1
+        out[q, 2] = a2
 
 
 @numba.njit(**_JIT)
@@ -286,6 +319,21 @@ class ForceField:
                          net.one_sided, net.adjacency_start, net.adjacency_middle,
                          net.adjacency_spring, self.relative_position, self.relative_velocity,
                          damping, self.per_spring, out)
+        return out
+
+    def particle_forces(self, positions: np.ndarray, velocities: np.ndarray,
+                        particles: np.ndarray) -> np.ndarray:
+        """Complete internal force (damping included) on a few particles, from their springs
+        only (cost proportional to their springs, not to the model).
+
+        particles : (k,) int; returns : (k, 3) float, N
+        """
+        net = self.network
+        out = np.zeros((len(particles), 3))
+        _particle_forces(positions, velocities, np.ascontiguousarray(particles, np.int64),
+                         net.first, net.second, net.stiffness, net.damping, net.bending,
+                         net.rest_length, net.rest_direction, net.one_sided, net.adjacency_start,
+                         net.adjacency_middle, net.adjacency_spring, out)
         return out
 
 

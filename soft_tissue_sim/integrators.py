@@ -99,7 +99,7 @@ def _coefficients(r, per_spring, k, c, kb, l0, d0, one_sided, dt, coef):
         on = per_spring[3, e]
         ux, uy, uz, along, across = spring_jacobian(r[0, e], r[1, e], r[2, e], k[e], kb[e], l0[e],
                                                     d0[0, e], d0[1, e], d0[2, e], one_sided[e],
-                                                    on)
+                                                    on, True)
         damp = dt * c[e] * on
         coef[0, e] = ux
         coef[1, e] = uy
@@ -153,6 +153,15 @@ def _held_drag(v, held, free, first, second, start, spring, coef, rhs):
 
 
 @numba.njit(**_JIT)
+def _precondition(inverse_blocks, r, out):
+    """out_i = P_i^-1 r_i with the 3x3 blocks of the preconditioner, (n, 3, 3)."""
+    for i in range(len(r)):
+        for a in range(3):
+            out[i, a] = (inverse_blocks[i, a, 0] * r[i, 0] + inverse_blocks[i, a, 1] * r[i, 1]
+                         + inverse_blocks[i, a, 2] * r[i, 2])
+
+
+@numba.njit(**_JIT)
 def _dot(a, b):
     s = 0.0
     for i in range(a.shape[0]):
@@ -161,7 +170,7 @@ def _dot(a, b):
 
 
 @numba.njit(**_JIT)
-def _implicit_step(x, v, f, masses, held, free, inverse_diagonal, first, second, k, c, kb, l0,
+def _implicit_step(x, v, f, masses, held, free, inverse_blocks, first, second, k, c, kb, l0,
                    d0, one_sided, start, middle, spring, r, per_spring, dt, tolerance, floor, max_iterations,
                    coef, u, g, w, rhs, res, z, p, ap):
     """One linearised backward-Euler step for the new velocity w = v(t + dt) of the free
@@ -179,12 +188,12 @@ def _implicit_step(x, v, f, masses, held, free, inverse_diagonal, first, second,
     for i in range(n):
         for a in range(3):
             res[i, a] = rhs[i, a] - ap[i, a]
-            z[i, a] = res[i, a] * inverse_diagonal[i]
-            p[i, a] = z[i, a]
-    scale = 0.0
+    _precondition(inverse_blocks, rhs, z)
+    scale = _dot(rhs, z)
+    _precondition(inverse_blocks, res, z)
     for i in range(n):
         for a in range(3):
-            scale += rhs[i, a] * rhs[i, a] * inverse_diagonal[i]
+            p[i, a] = z[i, a]
     rz = _dot(res, z)
     target = max(tolerance * tolerance * scale, floor)
     iterations = 0
@@ -198,7 +207,7 @@ def _implicit_step(x, v, f, masses, held, free, inverse_diagonal, first, second,
             for a in range(3):
                 w[i, a] += alpha * p[i, a]
                 res[i, a] -= alpha * ap[i, a]
-                z[i, a] = res[i, a] * inverse_diagonal[i]
+        _precondition(inverse_blocks, res, z)
         rz_new = _dot(res, z)
         beta = rz_new / rz
         rz = rz_new
@@ -245,20 +254,24 @@ class ImplicitEuler:
         self.g = np.zeros((3, s))
         self.buffers = [np.zeros((n, 3)) for _ in range(6)]
         self.free = np.zeros(n)
-        self.inverse_diagonal = 1.0 / self._rest_diagonal()
+        self.inverse_blocks = np.ascontiguousarray(np.linalg.inv(self._rest_blocks()))
         self.iterations = 0
 
-    def _rest_diagonal(self) -> np.ndarray:
-        """Mean diagonal entry of M + dt C + dt^2 K per particle at rest (Jacobi preconditioner):
-        m_i + sum over its springs of (dt c + dt^2 k) / 3 + dt^2 k_b / l0."""
+    def _rest_blocks(self) -> np.ndarray:
+        """The 3x3 diagonal blocks of M + dt C + dt^2 K at rest, (n, 3, 3): the block-Jacobi
+        preconditioner (computed once; every spring counted as active)."""
         net, dt = self.network, self.dt
+        d = net.rest_direction.T
         inv_l0 = np.divide(1.0, net.rest_length, out=np.zeros(net.n_springs),
                            where=net.rest_length > 0)
-        per_spring = (dt * net.damping + dt * dt * net.stiffness) / 3.0 \
-            + dt * dt * net.bending * inv_l0
-        ends = np.concatenate([net.first, net.second])
-        return self.masses + np.bincount(ends, weights=np.tile(per_spring, 2),
-                                         minlength=net.n_particles)
+        along = dt * net.damping + dt * dt * net.stiffness
+        across = dt * dt * net.bending * inv_l0
+        per_spring = (along - across)[:, None, None] * np.einsum('ei,ej->eij', d, d) \
+            + across[:, None, None] * np.eye(3)
+        blocks = self.masses[:, None, None] * np.eye(3)
+        for end in (net.first, net.second):
+            np.add.at(blocks, end, per_spring)
+        return blocks
 
     def reset(self) -> None:
         """Forget any state carried from step to step."""
@@ -272,7 +285,7 @@ class ImplicitEuler:
         np.logical_not(held, out=self.free, casting='unsafe')
         w, rhs, res, z, p, ap = self.buffers
         self.iterations = _implicit_step(
-            positions, velocities, forces, self.masses, held, self.free, self.inverse_diagonal,
+            positions, velocities, forces, self.masses, held, self.free, self.inverse_blocks,
             net.first, net.second, net.stiffness, net.damping, net.bending, net.rest_length,
             net.rest_direction, net.one_sided, net.adjacency_start, net.adjacency_middle, net.adjacency_spring,
             field.relative_position, field.per_spring, self.dt, self.tolerance, self.floor,

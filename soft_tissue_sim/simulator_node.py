@@ -54,7 +54,7 @@ resets the tissue to rest (logged, counted, diagnostics ERROR) and the loop goes
 from __future__ import annotations
 
 import math
-import sys
+import os
 import threading
 import time
 import traceback
@@ -71,6 +71,7 @@ from visualization_msgs.msg import MarkerArray
 
 from msgs_util.convert import MarkerArrayEncoder, point_cloud, pose_from_msg, wrench_stamped
 from msgs_util.nodes import EVENT_QOS, LATCHED_QOS, STREAM_QOS, ParameterError, declare, run_node
+from msgs_util.recording import share_directories
 
 from .builder import model_for_scene
 from .engine import Engine
@@ -93,21 +94,15 @@ KEEP_UP_FRACTION = 0.95
 def share_path(*parts: str) -> Path:
     """A file of the package's share folder (``config/...``, ``launch/...``).
 
-    Looked up, in this order: beside the Python packages when they run from the source tree (the
-    code and its configuration then come from the same tree); in the ament index (a colcon
-    install, ``AMENT_PREFIX_PATH``); in ``<sys.prefix>/share/haptic_anatomy`` (a pip install into
-    a venv). Returns the first that exists, else the source-tree path (whose absence the caller
-    reports).
+    Looked up beside the Python packages first, when they run from the source tree (the code and
+    its configuration then come from the same tree), then in ``<prefix>/share/haptic_anatomy``
+    of each install prefix (:func:`msgs_util.recording.share_directories`: a colcon install on
+    ``AMENT_PREFIX_PATH``, then this venv, where ``pip install`` puts the data files). Returns the
+    first that exists, else the source-tree path (whose absence the caller reports).
     """
     source = Path(__file__).resolve().parents[1].joinpath(*parts)
-    candidates = [source]
-    try:
-        from ament_index_python.packages import get_package_share_directory
-        candidates.append(Path(get_package_share_directory(PACKAGE)).joinpath(*parts))
-    except (ImportError, LookupError, OSError, ValueError):
-        pass
-    candidates.append(Path(sys.prefix, 'share', PACKAGE).joinpath(*parts))
-    return next((c for c in candidates if c.exists()), source)
+    installed = [share.joinpath(PACKAGE, *parts) for share in share_directories()]
+    return next((c for c in [source, *installed] if c.exists()), source)
 
 
 def default_scene() -> Path:
@@ -164,18 +159,22 @@ class Simulator(Node):
         surfaces_rate = declare(self, 'surfaces_rate', 20.0,
                                 'rate of organ_surfaces (0: none)', low=0.0, high=1000.0,
                                 unit='Hz')
+        self.physics_nice = declare(self, 'physics_nice', 0,
+                                    'nice increment of the physics thread: above 0, the '
+                                    'pose answers and the other nodes get the CPU first',
+                                    low=0, high=19)
         diagnostics_rate = declare(self, 'diagnostics_rate', 1.0,
                                    'rate of /diagnostics (0: none)', low=0.0, high=100.0,
                                    unit='Hz')
 
-        self.scene_path = Path(scene).resolve() if scene else default_scene()
-        model = model_for_scene(self.scene_path)
         if shape not in TOOL_SHAPES:
             raise ParameterError(f'{self.get_name()}: parameter tool_shape must be one of '
                                  f'{", ".join(TOOL_SHAPES)}, got {shape!r}')
         if shape == 'mesh' and not mesh:
             raise ParameterError(f'{self.get_name()}: parameter tool_mesh must name a closed '
                                  f'mesh file when tool_shape is mesh')
+        self.scene_path = Path(scene).resolve() if scene else default_scene()
+        model = model_for_scene(self.scene_path)
         tool = tool_from_config({'sphere': {'shape': shape, 'radius': radius},
                                  'capsule': {'shape': shape, 'radius': radius, 'length': length},
                                  'mesh': {'shape': shape, 'path': mesh, 'units': mesh_units},
@@ -269,19 +268,26 @@ class Simulator(Node):
         (the previous one overran) counts as an overrun and starts at once, and the schedule
         restarts from there: missed periods are not made up in a burst."""
         period, stats = 1.0 / self.physics_rate, self._stats
+        if self.physics_nice:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
+                           os.getpriority(os.PRIO_PROCESS, 0) + self.physics_nice)
         deadline = last_step = stats.started = time.monotonic()
         visuals = [[publish, interval, deadline] for publish, interval in self._visuals if interval]
         while not self._stop.is_set():
             wait = deadline - time.monotonic()
             if wait > 0 and self._stop.wait(wait):
                 break
-            if not self._paused:
-                self._step(last_step)
-            last_step = time.monotonic()
-            for visual in visuals:               # [publish, interval, due]
-                if last_step >= visual[2]:
-                    visual[2] = max(visual[2] + visual[1], last_step)
-                    visual[0]()
+            try:
+                if not self._paused:
+                    self._step(last_step)
+                last_step = time.monotonic()
+                for visual in visuals:               # [publish, interval, due]
+                    if last_step >= visual[2]:
+                        visual[2] = max(visual[2] + visual[1], last_step)
+                        visual[0]()
+            except Exception:   # a bug must not stop the physics: log it and go on
+                self.get_logger().error(f'physics loop: {traceback.format_exc()}',
+                                        throttle_duration_sec=WARN_PERIOD_S)
             deadline += period
             if time.monotonic() > deadline:
                 if not self._paused:

@@ -135,9 +135,9 @@ def read_trajectory(path: str | os.PathLike, units: str = 'm') -> Trajectory:
     for r in range(1, len(times)):
         if not times[r] > times[r - 1]:
             raise TrajectoryError(
-                f'{path}: line {rows[r + 1][0]}: time {times[r]!r} s is not after the previous '
-                f'row\'s {times[r - 1]!r} s (line {rows[r][0]}); rows must be sorted by strictly '
-                'increasing time')
+                f'{path}: line {rows[r + 1][0]}: time {float(times[r])!r} s is not after the '
+                f'previous row\'s {float(times[r - 1])!r} s (line {rows[r][0]}); rows must be '
+                'sorted by strictly increasing time')
     positions = values[:, [index[name] for name in ('x', 'y', 'z')]] * UNITS[units]
     if has_quaternion:
         orientations = values[:, [index[name] for name in QUATERNION]]

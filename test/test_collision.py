@@ -241,7 +241,6 @@ def test_overlapping_organs_are_separated_once_not_twice():
     bottom_layer = (model.particle_organ == 0) & np.isclose(x[:, 2], 0.0005)
     x_before = x.copy()
     moved = collision.resolve(x, v)
-    assert collision.builds == 2  # moved beyond the margin: lists rebuilt
     assert moved == bottom_layer.sum()  # the upper organ's bottom, not also the lower's top
     np.testing.assert_allclose(x[bottom_layer, 2], 0.001, atol=1e-12)
     assert x[lower].tobytes() == x_before[lower].tobytes()

@@ -1,0 +1,523 @@
+"""``haptic-anatomy demo``: the workstation on a scene, as separate processes, then a summary.
+
+    haptic-anatomy demo [--duration S] [--scene SCENE.yaml] [--params-file FILE ...]
+        [--domain-id N] [--startup-timeout S] [--json]
+
+Builds (or loads from the cache) the scene's model, then starts the ``simulator``,
+``haptic_bridge`` and ``virtual_device`` nodes as child processes (``python -m``, the same
+interpreter and the same code as this command) with the package's parameter files
+(``config/simulator.yaml``, ``config/bridge.yaml``, ``config/virtual_device.yaml``), then
+``config/demo.yaml`` (the probing target on the default scene), then any ``--params-file``. It
+runs on its own ROS domain (``--domain-id``, default 100 + pid % 100) with localhost-only
+discovery, so it never talks to another graph.
+
+This process is a ROS node too (:class:`Monitor`): once the loop device -> bridge -> simulator is
+closed (a feedback wrench answers a device pose), it watches ``measured_cp``, ``servo_cf``,
+``feedback_wrench`` and the simulator's ``/diagnostics`` for ``--duration`` seconds, and prints
+(text, or one JSON object with ``--json``):
+
+- the physics rate reached and the real-time factor (from the simulator's diagnostics);
+- the pose -> wrench latency: ``p50_ms``/``p99_ms`` from a device pose to the device wrench that
+  answers it (matched by stamp: the bridge answers every pose at once with its latest feedback),
+  and ``feedback_p50_ms``/``feedback_p99_ms`` from a device pose to the simulator's feedback
+  for it (through the bridge and the simulator), with the fraction of device poses answered;
+- the peak and mean force (mean over the samples in contact), of the simulator's feedback (scene
+  frame) and of the device wrench (after the bridge's limits);
+- the contact time per organ (wall-clock seconds the tool held particles of it) and the CPU use
+  of each process (from /proc/<pid>/stat).
+
+The children are stopped with SIGINT (the bridge sends a zero wrench) and always cleaned up: on
+success, on Ctrl-C or SIGTERM (exit 130), when a child dies or the loop does not close within
+``--startup-timeout`` (exit 1, with the tail of the children's logs); a child left running after
+``STOP_TIMEOUT_S`` is killed. Children also get SIGTERM if this process dies
+(``PR_SET_PDEATHSIG``). Exit 0 when the run went through and every child stopped cleanly.
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import math
+import os
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped, WrenchStamped
+from rclpy.context import Context
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+from msgs_util.nodes import EVENT_QOS
+from soft_tissue_sim.builder import model_for_scene
+from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.simulator_node import default_scene, share_path
+
+#: (node name, module, parameter file in config/), in start order
+NODES = (('simulator', 'soft_tissue_sim.simulator_node', 'simulator.yaml'),
+         ('haptic_bridge', 'haptic_bridge.bridge_node', 'bridge.yaml'),
+         ('virtual_device', 'haptic_bridge.virtual_device', 'virtual_device.yaml'))
+DEFAULT_DURATION_S = 10.0
+STARTUP_TIMEOUT_S = 60.0
+#: s after SIGINT: SIGTERM to a child still running, then SIGKILL
+STOP_GRACE_S, STOP_TIMEOUT_S = 2.0, 10.0
+#: s to wait for the simulator's diagnostics after the run
+DIAGNOSTICS_TIMEOUT_S = 5.0
+LOG_TAIL_LINES = 25
+#: The monitor's queue per stream (messages) and how often it is emptied (s).
+MONITOR_QUEUE, MONITOR_POLL_S = 1000, 0.02
+_PR_SET_PDEATHSIG = 1
+
+
+class DemoFailed(Exception):
+    """The workstation did not run through: the message says why, with the children's logs."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('--duration', type=float, default=DEFAULT_DURATION_S, metavar='S',
+                        help=f'seconds of probing to summarise (default {DEFAULT_DURATION_S:g})')
+    parser.add_argument('--scene', type=Path, default=None, metavar='SCENE.yaml',
+                        help='scene to simulate (default: the built-in default scene)')
+    parser.add_argument('--params-file', type=Path, action='append', default=[],
+                        metavar='FILE', dest='params_files',
+                        help='extra ROS parameter file for the nodes, loaded last (repeatable)')
+    parser.add_argument('--domain-id', type=int, default=None, metavar='N',
+                        help='ROS domain of the demo (default: 100 + pid %% 100)')
+    parser.add_argument('--startup-timeout', type=float, default=STARTUP_TIMEOUT_S, metavar='S',
+                        help=f'seconds for the nodes to close the loop (default '
+                             f'{STARTUP_TIMEOUT_S:g})')
+    parser.add_argument('--json', action='store_true', help='print the summary as one JSON object')
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        summary = run_workstation(args.scene, args.duration, args.params_files, args.domain_id,
+                                  args.startup_timeout)
+    except DemoFailed as exc:
+        print(f'haptic-anatomy demo: {exc}', file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print('haptic-anatomy demo: interrupted; the nodes are stopped', file=sys.stderr)
+        return 130
+    print(json.dumps(summary) if args.json else format_summary(summary))
+    return 0
+
+
+def run_workstation(scene: Path | None, duration: float, params_files: list[Path],
+                    domain_id: int | None, startup_timeout: float) -> dict:
+    """Run the three nodes and the monitor; returns the summary (see the module docstring).
+
+    Raises InputError for a bad scene, duration or parameter file (before anything starts),
+    DemoFailed if the run does not go through, KeyboardInterrupt on Ctrl-C or SIGTERM; the
+    children are stopped in every case.
+    """
+    if not (math.isfinite(duration) and duration > 0):
+        raise InputError(f'--duration must be a positive number of seconds, got {duration}')
+    domain_id = 100 + os.getpid() % 100 if domain_id is None else domain_id
+    if not 0 <= domain_id <= 232:
+        raise InputError(f'--domain-id must be 0 to 232, got {domain_id}')
+    scene = (scene or default_scene()).resolve()
+    configs = [share_path('config', name) for _, _, name in NODES]
+    configs.append(share_path('config', 'demo.yaml'))
+    for path in configs + list(params_files):
+        if not Path(path).is_file():
+            raise InputError(f'{path}: no such parameter file')
+    _log(f'model of {scene} ...')
+    start = time.monotonic()
+    model = model_for_scene(scene)
+    _log(f'model {model.hash[:12]}: {model.n_particles} particles, '
+         f'{", ".join(o.name for o in model.organs)} ({time.monotonic() - start:.1f} s)')
+
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    workstation = Workstation(scene, domain_id, configs[:3],
+                              [configs[3], *(Path(p).resolve() for p in params_files)])
+    interrupted = False
+    try:
+        workstation.start()
+        pids = ', '.join(f'{name} (pid {child.pid})'
+                         for name, child in workstation.children.items())
+        _log(f'{pids} on ROS domain {domain_id} (localhost); logs in {workstation.log_dir}')
+        summary = _monitor(workstation, domain_id, duration, startup_timeout)
+    except KeyboardInterrupt:
+        interrupted = True
+        raise
+    finally:
+        exits = workstation.stop()
+        signal.signal(signal.SIGTERM, previous)
+        if interrupted:
+            workstation.remove_logs()
+    failed = {name: code for name, code in exits.items() if code != 0}
+    if failed:
+        raise DemoFailed(f'nodes did not stop cleanly: {failed}\n{workstation.tails(failed)}')
+    workstation.remove_logs()
+    summary.update(scene=str(scene), model_hash=model.hash, particles=model.n_particles,
+                   domain_id=domain_id, exit_codes=exits)
+    return summary
+
+
+def _interrupt(signum, frame) -> None:
+    """SIGTERM: end the run as Ctrl-C does."""
+    raise KeyboardInterrupt
+
+
+def _log(text: str) -> None:
+    print(f'[demo] {text}', file=sys.stderr, flush=True)
+
+
+# --- the child processes -------------------------------------------------------------------------
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the parent dies (Linux), whatever kills it."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
+
+
+class Workstation:
+    """The node processes, each with its log file; :meth:`stop` always ends them.
+
+    scene : the scene file of the simulator; domain_id : their ROS domain
+    node_configs : the parameter file of each node of :data:`NODES`, in order
+    extra_params : parameter files loaded after them by every node
+    """
+
+    def __init__(self, scene: Path, domain_id: int, node_configs: list[Path],
+                 extra_params: list[Path]) -> None:
+        self.scene = scene
+        self.domain_id = domain_id
+        self.node_configs = node_configs
+        self.extra_params = extra_params
+        self.log_dir = Path(tempfile.mkdtemp(prefix='haptic-anatomy-demo-'))
+        self.children: dict[str, subprocess.Popen] = {}
+
+    def environment(self) -> dict[str, str]:
+        """The children's environment: own domain, localhost discovery, this code first."""
+        env = dict(os.environ, ROS_DOMAIN_ID=str(self.domain_id),
+                   ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
+        code = str(Path(__file__).resolve().parents[1])
+        env['PYTHONPATH'] = os.pathsep.join([code] + [p for p in
+                                                      env.get('PYTHONPATH', '').split(os.pathsep)
+                                                      if p])
+        return env
+
+    def start(self) -> None:
+        env = self.environment()
+        for (name, module, _), config in zip(NODES, self.node_configs):
+            # -P: the working folder does not shadow the code of this demo (PYTHONPATH)
+            command = [sys.executable, '-P', '-m', module, '--ros-args', '--params-file',
+                       str(config)]
+            for extra in self.extra_params:
+                command += ['--params-file', str(extra)]
+            if name == 'simulator':
+                command += ['-p', f'scene:={self.scene}']
+            with (self.log_dir / f'{name}.log').open('w') as log:
+                self.children[name] = subprocess.Popen(
+                    command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                    env=env, start_new_session=True, preexec_fn=_die_with_parent)
+
+    def check(self) -> None:
+        """Raise DemoFailed if a child has ended."""
+        dead = {name: child.returncode for name, child in self.children.items()
+                if child.poll() is not None}
+        if dead:
+            raise DemoFailed(f'{", ".join(dead)} ended early (exit status '
+                             f'{", ".join(str(c) for c in dead.values())})\n{self.tails(dead)}')
+
+    def cpu_seconds(self) -> dict[str, float]:
+        """CPU time (user + system, s) of each running child, from /proc/<pid>/stat."""
+        return {name: _cpu_seconds(child.pid) for name, child in self.children.items()
+                if child.poll() is None}
+
+    def stop(self) -> dict[str, int]:
+        """Stop every child (the device first); returns their exit codes.
+
+        SIGINT first; SIGTERM to those still running after STOP_GRACE_S (a SIGINT that arrives
+        while a node is still importing can be swallowed by a library's catch-all import guard;
+        once a node runs, SIGTERM is its clean shutdown too, before that it ends the process);
+        SIGKILL after STOP_TIMEOUT_S.
+        """
+        handlers = {sig: signal.signal(sig, signal.SIG_IGN)       # a second Ctrl-C must not
+                    for sig in (signal.SIGINT, signal.SIGTERM)}    # cut the cleanup short
+        try:
+            self._signal_children()
+        finally:
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
+        return {name: child.returncode for name, child in self.children.items()}
+
+    def _signal_children(self) -> None:
+        start = time.monotonic()
+        for sig, until in ((signal.SIGINT, STOP_GRACE_S), (signal.SIGTERM, STOP_TIMEOUT_S),
+                           (signal.SIGKILL, None)):
+            running = [(name, child) for name, child in reversed(self.children.items())
+                       if child.poll() is None]
+            if not running:
+                break
+            if sig == signal.SIGKILL:
+                _log(f'{", ".join(name for name, _ in running)} did not stop within '
+                     f'{STOP_TIMEOUT_S:g} s: killed')
+            for _, child in running:
+                child.send_signal(sig)
+            for _, child in running:
+                try:
+                    child.wait(None if until is None
+                               else max(0.0, start + until - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+
+    def tails(self, names) -> str:
+        """The last lines of the named children's logs."""
+        parts = []
+        for name in names:
+            path = self.log_dir / f'{name}.log'
+            lines = path.read_text(errors='replace').splitlines() if path.exists() else []
+            parts.append(f'--- {path} (last {LOG_TAIL_LINES} lines) ---\n'
+                         + '\n'.join(lines[-LOG_TAIL_LINES:]))
+        return '\n'.join(parts)
+
+    def remove_logs(self) -> None:
+        shutil.rmtree(self.log_dir, ignore_errors=True)
+
+
+def _cpu_seconds(pid: int | str) -> float:
+    """utime + stime (s) of a process, from /proc/<pid>/stat (0 if it is gone)."""
+    try:
+        stat = Path(f'/proc/{pid}/stat').read_text()
+    except OSError:
+        return 0.0
+    fields = stat[stat.rindex(')') + 2:].split()     # after the command name, from field 3
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+# --- the monitor ---------------------------------------------------------------------------------
+
+def _monitor(workstation: Workstation, domain_id: int, duration: float,
+             startup_timeout: float) -> dict:
+    """Wait for the loop to close, watch it for ``duration`` s, return the measured figures."""
+    os.environ.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    context = Context()
+    rclpy.init(context=context, domain_id=domain_id,
+               signal_handler_options=SignalHandlerOptions.NO)
+    executor = EventsExecutor(context=context)
+    monitor = Monitor(context)
+    executor.add_node(monitor)
+
+    def spin_while(condition, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while condition():
+            workstation.check()
+            if time.monotonic() >= deadline:
+                return False
+            executor.spin_once(timeout_sec=0.05)
+        return True
+
+    try:
+        if not spin_while(lambda: not (monitor.loop_closed and monitor.diagnostics),
+                          startup_timeout):
+            raise DemoFailed(f'the loop did not close within {startup_timeout:g} s (device poses '
+                             f'seen: {monitor.seen_poses}, loop closed: {monitor.loop_closed})\n'
+                             f'{workstation.tails(workstation.children)}')
+        cpu0, own0, wall0 = workstation.cpu_seconds(), _cpu_seconds('self'), time.monotonic()
+        monitor.recording = True
+        _log(f'probing for {duration:g} s ...')
+        spin_while(lambda: True, duration)
+        monitor.recording = False
+        cpu1, own1, wall1 = workstation.cpu_seconds(), _cpu_seconds('self'), time.monotonic()
+        spin_while(lambda: monitor.diagnostics_end is None, DIAGNOSTICS_TIMEOUT_S)
+    finally:
+        executor.remove_node(monitor)
+        monitor.destroy_node()
+        executor.shutdown()
+        rclpy.try_shutdown(context=context)
+    wall = wall1 - wall0
+    cpu = {name: 100.0 * (cpu1.get(name, 0.0) - cpu0[name]) / wall for name in cpu0}
+    cpu['demo'] = 100.0 * (own1 - own0) / wall
+    return monitor.summary(wall) | {'cpu_percent': {k: round(v, 1) for k, v in cpu.items()}}
+
+
+def _stamp_and_force(data: bytes) -> tuple[int, float]:
+    """(header stamp ns, |force| N) of a serialised little-endian geometry_msgs/WrenchStamped,
+    or of a PoseStamped (its force is then meaningless): CDR = 4-byte encapsulation, stamp
+    (int32 s, uint32 ns), frame id (uint32 length with the NUL, bytes), then doubles aligned to 8
+    bytes from the end of the encapsulation."""
+    sec, nanosec, length = _STAMP.unpack_from(data, 4)
+    at = 4 + ((12 + length + 7) & ~7)
+    fx, fy, fz = _FORCE.unpack_from(data, at) if len(data) >= at + 24 else (0.0, 0.0, 0.0)
+    return sec * 1_000_000_000 + nanosec, math.sqrt(fx * fx + fy * fy + fz * fz)
+
+
+_STAMP, _FORCE = struct.Struct('<iII'), struct.Struct('<3d')
+
+
+class Monitor(Node):
+    """Watches device poses, device wrenches, feedback and the simulator's diagnostics.
+
+    The three streams are raw subscriptions of a second node that no executor spins, with a deep
+    queue, emptied by a timer (as the session recorder does): no message is lost to this
+    process's own scheduling, none is deserialised into Python, and each gets the middleware's
+    receive time, so a late poll does not count as latency.
+    """
+
+    def __init__(self, context) -> None:
+        super().__init__('demo_monitor', context=context)
+        self.recording = False
+        self.loop_closed = False             # a feedback wrench answered a device pose
+        self.seen_poses = 0
+        self._recent: dict[int, None] = {}   # stamps of the latest device poses
+        self.poses: set[int] = set()         # device poses of the recording
+        self.device_latency: dict[int, float] = {}     # stamp -> s, first servo_cf
+        self.feedback_latency: dict[int, float] = {}   # stamp -> s, first feedback
+        self.device_force: list[float] = []  # N, |F| of every servo_cf of the recording
+        self.feedback_force: list[float] = []
+        self.diagnostics: dict[str, str] | None = None      # latest simulator values
+        self.diagnostics_start: dict[str, str] | None = None
+        self.diagnostics_end: dict[str, str] | None = None
+        self._io = Node('demo_monitor_streams', context=context)
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=MONITOR_QUEUE,
+                         reliability=ReliabilityPolicy.BEST_EFFORT)
+        self._streams = [(self._io.create_subscription(msg_type, topic, lambda _: None, qos,
+                                                       raw=True), msg_type, handler)
+                         for topic, msg_type, handler in (
+                             ('measured_cp', PoseStamped, self._on_pose),
+                             ('servo_cf', WrenchStamped, self._on_device_wrench),
+                             ('feedback_wrench', WrenchStamped, self._on_feedback))]
+        self.create_timer(MONITOR_POLL_S, self._poll)
+        self.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
+                                 EVENT_QOS)
+
+    def _poll(self) -> None:
+        for subscription, msg_type, handler in self._streams:
+            handle = subscription.handle
+            with handle:
+                while (taken := handle.take_message(msg_type, True)) is not None:
+                    data, info = taken
+                    stamp, force = _stamp_and_force(data)
+                    handler(stamp, force, info['received_timestamp'] or time.time_ns())
+
+    def _on_pose(self, stamp: int, _force: float, _received: int) -> None:
+        self.seen_poses += 1
+        self._recent[stamp] = None
+        if len(self._recent) > 2000:
+            del self._recent[next(iter(self._recent))]
+        if self.recording:
+            self.poses.add(stamp)
+
+    def _on_device_wrench(self, stamp: int, force: float, received: int) -> None:
+        if self.recording:
+            self.device_force.append(force)
+            if stamp in self.poses and stamp not in self.device_latency:
+                self.device_latency[stamp] = (received - stamp) * 1e-9
+
+    def _on_feedback(self, stamp: int, force: float, received: int) -> None:
+        self.loop_closed = self.loop_closed or stamp in self._recent
+        if self.recording:
+            self.feedback_force.append(force)
+            if stamp in self.poses and stamp not in self.feedback_latency:
+                self.feedback_latency[stamp] = (received - stamp) * 1e-9
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name.startswith('simulator'):
+                self.diagnostics = {v.key: v.value for v in status.values}
+                if self.recording and self.diagnostics_start is None:
+                    self.diagnostics_start = self.diagnostics
+                elif not self.recording and self.diagnostics_start is not None:
+                    self.diagnostics_end = self.diagnostics_end or self.diagnostics
+
+    def destroy_node(self) -> None:
+        self._io.destroy_node()
+        super().destroy_node()
+
+    def summary(self, wall: float) -> dict:
+        """The figures of the recording (``wall`` s long); see the module docstring."""
+        start = self.diagnostics_start or {}
+        end = self.diagnostics_end or self.diagnostics or {}
+
+        def delta(key: str) -> float:
+            return float(end.get(key, 'nan')) - float(start.get(key, 'nan'))
+        running = delta('running_time_s')
+        organs = sorted(k.split('/', 1)[1] for k in end if k.startswith('contact_time_s/'))
+        device = np.array(list(self.device_latency.values())) * 1e3
+        feedback = np.array(list(self.feedback_latency.values())) * 1e3
+        return {
+            'duration_s': round(wall, 3),
+            'physics_hz': _round(delta('steps') / running),
+            'physics_target_hz': _round(float(end.get('target_rate_hz', 'nan'))),
+            'real_time_factor': _round(delta('simulated_time_s') / running, 3),
+            'device_poses': len(self.poses),
+            'answered_fraction': _round(len(self.device_latency) / max(len(self.poses), 1),
+                                        4),
+            'p50_ms': _percentile(device, 50), 'p99_ms': _percentile(device, 99),
+            'feedback_answered_fraction': _round(
+                len(self.feedback_latency) / max(len(self.poses), 1), 4),
+            'feedback_p50_ms': _percentile(feedback, 50),
+            'feedback_p99_ms': _percentile(feedback, 99),
+            **_force_figures('force', self.feedback_force),
+            **_force_figures('device_force', self.device_force),
+            'contact_time_s': {o: _round(delta(f'contact_time_s/{o}'), 3) for o in organs},
+        }
+
+
+def _round(value: float, digits: int = 1) -> float | None:
+    return round(value, digits) if math.isfinite(value) else None
+
+
+def _percentile(samples: np.ndarray, q: float) -> float | None:
+    return round(float(np.percentile(samples, q)), 3) if len(samples) else None
+
+
+def _force_figures(prefix: str, magnitudes: list[float]) -> dict:
+    """Peak and mean (over the samples in contact, |F| > 0) of force magnitudes, N."""
+    values = np.array(magnitudes)
+    touching = values[values > 0]
+    return {f'{prefix}_peak_N': round(float(values.max()), 4) if len(values) else 0.0,
+            f'{prefix}_mean_N': round(float(touching.mean()), 4) if len(touching) else 0.0}
+
+
+def format_summary(s: dict) -> str:
+    """The summary as text, one figure per line."""
+    def ms(value):
+        return 'n/a' if value is None else f'{value:.3f} ms'
+    contact = ', '.join(f'{organ} {t:.2f} s' for organ, t in s['contact_time_s'].items())
+    cpu = ', '.join(f'{name} {p:.0f}%' for name, p in s['cpu_percent'].items())
+    keeps_up = (s['real_time_factor'] or 0.0) >= 0.95
+    lines = [
+        f'haptic-anatomy demo: {s["duration_s"]:.1f} s of probing on {s["scene"]} '
+        f'({s["particles"]} particles, model {s["model_hash"][:12]}, ROS domain '
+        f'{s["domain_id"]})',
+        f'  physics rate      {s["physics_hz"]} Hz of {s["physics_target_hz"]} Hz, real-time '
+        f'factor {s["real_time_factor"]}'
+        + ('' if keeps_up else ' (the force between steps comes from the linear contact model)'),
+        f'  pose -> wrench    p50 {ms(s["p50_ms"])}, p99 {ms(s["p99_ms"])} '
+        f'({s["answered_fraction"]:.1%} of {s["device_poses"]} device poses answered)',
+        f'  through simulator p50 {ms(s["feedback_p50_ms"])}, p99 {ms(s["feedback_p99_ms"])} '
+        f'(device pose -> feedback wrench, {s["feedback_answered_fraction"]:.1%} answered)',
+        f'  force             peak {s["force_peak_N"]:.3f} N, mean {s["force_mean_N"]:.3f} N in '
+        f'contact (simulator); at the device peak {s["device_force_peak_N"]:.3f} N, mean '
+        f'{s["device_force_mean_N"]:.3f} N',
+        f'  contact time      {contact or "none"}',
+        f'  CPU               {cpu}',
+    ]
+    return '\n'.join(lines)
+
+
+if __name__ == '__main__':
+    _parser = argparse.ArgumentParser(prog='haptic-anatomy demo', description=__doc__.splitlines()[0])
+    add_arguments(_parser)
+    _args = _parser.parse_args()
+    try:
+        raise SystemExit(run(_args))
+    except InputError as _exc:
+        print(f'haptic-anatomy demo: error: {_exc}', file=sys.stderr)
+        raise SystemExit(2)

@@ -1,0 +1,127 @@
+"""``haptic-anatomy demo`` end to end: three node processes over real DDS and the summary; a child
+that dies and a Ctrl-C both end the run with every child stopped."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from soft_tissue_sim.builder import model_for_scene
+from test_simulator_node import TOOL_RADIUS, write_scene
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: The virtual device presses the left block of the two-block scene. With config/bridge.yaml
+#: (scene = 2 x device + (0, 0, 0.03), no rotation) the tool centre touches the block's top
+#: (z = 0.02 m) at scene z = 0.028, device z = -0.001; it rests 1 cm above and presses 6 mm in.
+PARAMS = f'''
+virtual_device:
+  ros__parameters:
+    target: [-0.015, 0.0, -0.001]
+    press_direction: [0.0, 0.0, -1.0]
+    approach: 0.005
+    depth: 0.003
+    press_time: 0.4
+    hold_time: 0.4
+    release_time: 0.4
+    rest_time: 0.2
+simulator:
+  ros__parameters:
+    tool_radius: {TOOL_RADIUS}
+    diagnostics_rate: 5.0
+'''
+
+
+@pytest.fixture(scope='module')
+def scene(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp('demo_scene')
+    path = write_scene(folder)
+    model_for_scene(path)                       # built once, into the session's cache
+    (folder / 'params.yaml').write_text(PARAMS)
+    return path
+
+
+def demo(scene: Path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, '-m', 'haptic_bridge.demo', '--scene', str(scene), '--params-file',
+         str(scene.parent / 'params.yaml'), '--domain-id', os.environ['ROS_DOMAIN_ID'], *args],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def children_of(stderr: str) -> dict[str, int]:
+    return {name: int(pid) for name, pid in re.findall(r'(\w+) \(pid (\d+)\)', stderr)}
+
+
+def assert_gone(pids) -> None:
+    deadline = time.monotonic() + 5.0
+    for pid in pids:
+        while Path(f'/proc/{pid}').exists() and 'Z' not in _state(pid):
+            assert time.monotonic() < deadline, f'child {pid} still running'
+            time.sleep(0.05)
+
+
+def _state(pid: int) -> str:
+    try:
+        stat = Path(f'/proc/{pid}/stat').read_text()
+    except OSError:
+        return 'Z'
+    return stat[stat.rindex(')') + 2]
+
+
+def test_demo_runs_the_workstation_and_prints_the_summary(scene):
+    process = demo(scene, '--duration', '3', '--json')
+    out, err = process.communicate(timeout=120)
+    assert process.returncode == 0, err
+    summary = json.loads(out)
+    assert summary['exit_codes'] == {'simulator': 0, 'haptic_bridge': 0, 'virtual_device': 0}
+    assert summary['duration_s'] == pytest.approx(3.0, abs=0.5)
+    assert summary['physics_hz'] > 100.0 and summary['physics_target_hz'] == 1000.0
+    assert 0.1 < summary['real_time_factor'] <= 1.05
+    assert summary['device_poses'] > 1000                     # 1 kHz device, loaded machine
+    assert summary['answered_fraction'] > 0.5
+    assert 0.0 < summary['p50_ms'] <= summary['p99_ms'] < 100.0
+    assert 0.0 < summary['feedback_p50_ms'] <= summary['feedback_p99_ms'] < 100.0
+    # it pressed the left block, never the right one
+    assert summary['contact_time_s']['left'] > 0.3
+    assert summary['contact_time_s']['right'] == 0.0
+    assert 0.0 < summary['force_mean_N'] <= summary['force_peak_N']
+    assert 0.0 < summary['device_force_peak_N'] <= 3.3 + 1e-9          # the bridge's clamp
+    assert set(summary['cpu_percent']) == {'simulator', 'haptic_bridge', 'virtual_device',
+                                           'demo'}
+    assert summary['model_hash'] == model_for_scene(scene).hash
+    assert_gone(children_of(err).values())
+
+
+def test_a_child_that_dies_ends_the_demo_with_its_log(scene, tmp_path):
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('haptic_bridge:\n  ros__parameters:\n    peak_force: 500.0\n')
+    process = demo(scene, '--duration', '30', '--params-file', str(bad))
+    out, err = process.communicate(timeout=120)
+    assert process.returncode == 1, err
+    assert 'haptic_bridge ended early (exit status 2)' in err
+    assert 'peak_force' in err                      # the tail of the bridge's own log
+    assert not out
+    children = children_of(err)
+    assert set(children) == {'simulator', 'haptic_bridge', 'virtual_device'}
+    assert_gone(children.values())
+
+
+def test_ctrl_c_stops_every_child(scene):
+    process = demo(scene, '--duration', '30')
+    err = ''
+    deadline = time.monotonic() + 60.0
+    while 'probing for' not in err:
+        assert process.poll() is None and time.monotonic() < deadline, err
+        err += process.stderr.readline()
+    process.send_signal(signal.SIGINT)
+    out, rest = process.communicate(timeout=30)
+    assert process.returncode == 130, err + rest
+    assert 'interrupted' in rest
+    assert_gone(children_of(err).values())

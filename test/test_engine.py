@@ -1,0 +1,257 @@
+"""The simulation loop: feedback force, contact release, fixed particles, determinism, recovery,
+organ interfaces, sag under gravity and the local contact model."""
+import numpy as np
+import pytest
+import trimesh
+
+from soft_tissue_sim import forces
+from soft_tissue_sim.assembly import OrganPart, assemble_model
+from soft_tissue_sim.creation import block_model, box_tetmesh
+from soft_tissue_sim.engine import Engine, EngineConfigError
+from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.model import InterfaceInfo, Material
+from soft_tissue_sim.tools import Pose, SphereTool
+
+RADIUS = 0.006
+TOP = 0.01                      # top face of the test blocks, m
+
+
+def block(zeta=0.3, beta=0.1, gravity=(0.0, 0.0, -9.8), youngs_modulus=5e3):
+    """40 x 40 x 20 mm, 4 mm edges, bottom fixed."""
+    return block_model(np.array([0.04, 0.04, 0.02]), 0.004,
+                       Material(youngs_modulus, 1000.0, zeta, beta), fixed_below=-0.0099,
+                       gravity=gravity)
+
+
+def pressing(depth: float, x: float = 0.0, y: float = 0.0) -> Pose:
+    """The sphere with its lowest point ``depth`` below the block's rest top face."""
+    return Pose([x, y, TOP + RADIUS - depth])
+
+
+def press_slide_retract(steps: int = 900):
+    """Press 4 mm, slide 8 mm sideways, lift off; one pose per 1 ms step."""
+    poses = []
+    for k in range(steps):
+        s = k / steps
+        depth = 0.004 * min(1.0, 3 * s) if s < 2 / 3 else 0.004 - 0.012 * (s - 2 / 3) * 3
+        poses.append(pressing(depth, x=0.008 * min(1.0, max(0.0, 3 * s - 1))))
+    return poses
+
+
+@pytest.mark.parametrize('integrator', ['implicit', 'explicit'])
+def test_feedback_force_is_the_internal_force_on_the_contact_particles(integrator):
+    model = block(youngs_modulus=1e3)         # soft enough for the explicit scheme at 1 ms
+    engine = Engine(model, SphereTool(RADIUS), integrator)
+    checked = 0
+    for k, pose in enumerate(press_slide_retract(600)):
+        x, v = engine.positions.copy(), engine.velocities.copy()
+        result = engine.step(pose)
+        if len(result.contacts) == 0 or len(result.released) or k % 20:
+            continue
+        # the state the forces were computed at: contact particles on the tool, others as before
+        c = result.contacts
+        x[c], v[c] = engine.positions[c], engine.velocities[c]
+        f = forces.internal_forces(model, x, v)[c]
+        assert np.allclose(result.force, f.sum(axis=0), rtol=1e-9, atol=1e-12)
+        torque = np.cross(engine.positions[c] - pose.position, f).sum(axis=0)
+        assert np.allclose(result.torque, torque, rtol=1e-9, atol=1e-14)
+        checked += 1
+    assert checked >= 10
+
+
+def test_force_is_exactly_zero_out_of_contact_and_pushes_the_hand_up():
+    engine = Engine(block(), SphereTool(RADIUS))
+    result = engine.step(pressing(-0.005))
+    assert len(result.contacts) == 0
+    assert np.array_equal(result.force, np.zeros(3)) and np.array_equal(result.torque, np.zeros(3))
+    model = engine.contact_model()
+    assert np.array_equal(model.force, np.zeros(3)) and np.array_equal(model.jacobian,
+                                                                      np.zeros((3, 3)))
+    for k in range(200):
+        result = engine.step(pressing(0.004 * min(1.0, k / 100)))
+    assert result.force[2] > 0.05                      # pressing down pushes the hand up
+    for k in range(200):
+        result = engine.step(pressing(0.004 - 0.0001 * k))
+    assert len(result.contacts) == 0
+    assert np.array_equal(result.force, np.zeros(3))
+
+
+def test_the_tool_does_not_glue_tissue_that_pulls_away():
+    model = block()
+    engine = Engine(model, SphereTool(RADIUS))
+    released, lifted = 0, 0.0
+    for pose in press_slide_retract():
+        result = engine.step(pose)
+        released += len(result.released)
+        c = result.contacts
+        # no held particle is pulled off the tool by the tissue: its force points into the tool
+        normal = engine.positions[c] - pose.position
+        normal /= np.linalg.norm(normal, axis=1)[:, None]
+        assert np.all(np.einsum('ij,ij->i', engine.internal_forces[c], normal) <= 0.0)
+        lifted = max(lifted, (engine.positions[:, 2] - model.rest_positions[:, 2]).max())
+    assert released > 0                                # the trailing edge of the slide lets go
+    assert lifted < 2e-4                               # the lifting tool never pulls tissue up
+    assert len(result.contacts) == 0 and np.array_equal(result.force, np.zeros(3))
+
+
+def test_fixed_particles_stay_and_the_others_move():
+    model = block()
+    engine = Engine(model, SphereTool(RADIUS))
+    moved = 0.0
+    for pose in press_slide_retract(300):
+        engine.step(pose)
+        assert np.array_equal(engine.positions[model.fixed], model.rest_positions[model.fixed])
+        assert np.all(engine.velocities[model.fixed] == 0.0)
+        moved = max(moved, np.linalg.norm(engine.positions - model.rest_positions, axis=1).max())
+    assert moved > 0.003
+
+
+@pytest.mark.parametrize('integrator', ['implicit', 'explicit'])
+def test_runs_are_bit_identical(integrator):
+    model = block(youngs_modulus=1e3)
+    poses = press_slide_retract(400)
+    runs = []
+    for _ in range(2):
+        engine = Engine(model, SphereTool(RADIUS), integrator)
+        forces_, torques = [], []
+        for pose in poses:
+            result = engine.step(pose)
+            forces_.append(result.force)
+            torques.append(result.torque)
+        runs.append((engine.positions.copy(), engine.velocities.copy(), np.array(forces_),
+                     np.array(torques)))
+        engine.reset()                                   # a reset engine replays identically
+        for pose in poses:
+            result = engine.step(pose)
+        assert np.array_equal(engine.positions, runs[-1][0])
+        assert np.array_equal(result.force, runs[-1][2][-1])
+    for a, b in zip(*runs):
+        assert np.array_equal(a, b)
+
+
+def recovery(beta: float) -> np.ndarray:
+    """Press 6 mm, hold, lift off; the largest displacement from rest at every step after."""
+    model = block(zeta=0.1, beta=beta, gravity=(0.0, 0.0, 0.0))
+    engine = Engine(model, SphereTool(0.008))
+    for k in range(500):
+        engine.step(Pose([0.0, 0.0, TOP + 0.008 - 0.006 * min(1.0, k / 200)]))
+    assert np.linalg.norm(engine.positions - model.rest_positions, axis=1).max() > 0.005
+    trace = []
+    for k in range(1000):
+        engine.step(Pose([0.0, 0.0, TOP + 0.002 + 0.0004 * k]))
+        trace.append(np.linalg.norm(engine.positions - model.rest_positions, axis=1).max())
+    return np.array(trace)
+
+
+def test_press_hold_release_recovers_the_rest_shape_and_bending_speeds_it_up():
+    size = 0.04
+    plain, bending = recovery(beta=0.0), recovery(beta=0.2)
+    assert plain[-1] < 0.01 * size and bending[-1] < 0.01 * size
+    # time to come back within 0.1% of the size: the flexural springs shorten it
+    t_plain = np.argmax(plain < 0.001 * size)
+    t_bending = np.argmax(bending < 0.001 * size)
+    assert 0 < t_bending < 0.8 * t_plain
+
+
+def liver_and_gallbladder():
+    """A liver-like block (bottom fixed) with a gallbladder-like block resting on it, 1 mm apart,
+    joined by contact-only repulsive springs."""
+    liver, liver_tets = box_tetmesh(np.array([0.04, 0.04, 0.02]), 0.004)
+    gall, gall_tets = box_tetmesh(np.array([0.024, 0.024, 0.012]), 0.004,
+                                  center=np.array([0.0, 0.0, TOP + 0.001 + 0.006]))
+    parts = [OrganPart('liver', liver, liver_tets, Material(5e3, 1060, 0.3, 0.1),
+                       fixed=liver[:, 2] <= -0.0099),
+             OrganPart('gallbladder', gall, gall_tets, Material(2e4, 1030, 0.3, 0.1))]
+    interface = InterfaceInfo(('gallbladder', 'liver'), capture_distance=0.002, stiffness=200.0,
+                              damping_ratio=0.5, bending_ratio=0.0, attached=False)
+    return assemble_model(parts, [interface], [], 'scene', np.array([0.0, 0.0, -9.8]))
+
+
+def test_gallbladder_pressed_into_liver_moves_it_without_interpenetration():
+    model = liver_and_gallbladder()
+    assert len(model.interface_pairs) == 49
+    engine = Engine(model, SphereTool(RADIUS))
+    liver = model.organ_slice('particle', model.organ_index('liver'))
+    gall = model.organ_index('gallbladder')
+    liver_surface = model.surface_triangles[model.organ_slice('triangle', 0)]
+    gall_surface = np.unique(model.surface_triangles[model.organ_slice('triangle', gall)])
+    top = TOP + 0.013
+    deepest = -np.inf
+    for k in range(900):
+        result = engine.step(Pose([0.003 * np.sin(0.005 * k), 0.0,
+                                   top + RADIUS - 0.004 * min(1.0, k / 400)]))
+        if k % 100 == 99:
+            liver_mesh = trimesh.Trimesh(engine.positions, liver_surface, process=False)
+            depth = trimesh.proximity.signed_distance(liver_mesh, engine.positions[gall_surface])
+            deepest = max(deepest, depth.max())          # > 0: inside the liver
+    assert result.force[2] > 0.1
+    sunk = model.rest_positions[liver, 2] - engine.positions[liver, 2]
+    assert sunk.max() > 0.001                             # the liver is pushed down
+    assert deepest < 2e-4                                 # no interpenetration beyond 0.2 mm
+
+
+def test_hanging_block_sags_as_the_elastic_formula_predicts():
+    length, youngs_modulus, density = 0.08, 2e4, 1000.0
+    x, tets = box_tetmesh(np.array([0.02, 0.02, length]), 0.005)
+    top = x[:, 2] >= length / 2 - 1e-9
+    part = OrganPart('column', x, tets, Material(youngs_modulus, density, 1.0, 0.0), fixed=top)
+    model = assemble_model([part], [], [], 'scene', np.array([0.0, 0.0, -9.8]))
+    # backward Euler with a long step relaxes to the static equilibrium
+    engine = Engine(model, SphereTool(0.001), dt=0.05, tolerance=1e-8, max_iterations=300)
+    for _ in range(60):
+        engine.step(Pose([1.0, 1.0, 1.0]))
+    bottom = x[:, 2] <= -length / 2 + 1e-9
+    sag = np.mean(x[bottom, 2] - engine.positions[bottom, 2])
+    formula = density * 9.8 * length ** 2 / (2 * youngs_modulus)   # bar under its own weight
+    assert 0.8 < sag / formula < 1.4
+    assert np.abs(engine.velocities).max() < 1e-4
+
+
+def test_local_contact_model_is_the_stiffness_of_the_next_step():
+    """K = dF/dx: two identical engines step from the same state with the tool at x and at
+    x + h e_k; their forces differ by K h e_k (undamped, so that only the springs respond)."""
+    model = block(zeta=0.0, beta=0.1, gravity=(0.0, 0.0, 0.0))
+    engines = [Engine(model, SphereTool(0.008)) for _ in range(4)]
+    base = Pose([0.0, 0.0, TOP + 0.008 - 0.004])
+    for k in range(100):
+        pose = Pose([0.0, 0.0, TOP + 0.008 - 0.004 * min(1.0, k / 80)])
+        results = [engine.step(pose) for engine in engines]
+    local = engines[0].contact_model()
+    jacobian = local.jacobian
+    assert np.allclose(jacobian, jacobian.T)
+    assert np.linalg.eigvalsh(jacobian).max() <= 1e-12 * np.abs(jacobian).max()
+    assert -jacobian[2, 2] > 10.0                       # N/m: pressing deeper pushes back harder
+    h = 2e-6
+    reference = engines[0].step(base)
+    columns = []
+    for axis, engine in enumerate(engines[1:]):
+        moved = engine.step(Pose(base.position + h * np.eye(3)[axis]))
+        assert np.array_equal(moved.contacts, reference.contacts)
+        columns.append((moved.force - reference.force) / h)
+    measured = np.column_stack(columns)
+    symmetric = 0.5 * (measured + measured.T)
+    assert np.linalg.eigvalsh(symmetric).max() < 0.0     # the passive projection changes nothing
+    # (the flexural term is linearised in K: a few per cent with beta = 0.1)
+    assert np.abs(symmetric - jacobian).max() < 0.05 * np.abs(jacobian).max()
+
+
+def test_local_contact_model_is_continuous_and_never_pulls():
+    engine = Engine(block(), SphereTool(RADIUS))
+    for k in range(200):
+        engine.step(pressing(0.004 * min(1.0, k / 100)))
+    local = engine.contact_model()
+    assert np.array_equal(local.force_at(local.position), local.force)
+    path = local.position + np.linspace(-0.01, 0.03, 4001)[:, None] * np.array([0.2, 0.1, 1.0])
+    rendered = np.array([local.force_at(p) for p in path])
+    steps = np.linalg.norm(np.diff(rendered, axis=0), axis=1)
+    lipschitz = np.abs(np.linalg.eigvalsh(local.jacobian)).max() * np.linalg.norm(path[1] - path[0])
+    assert steps.max() <= 1.0001 * lipschitz            # continuous: no jump anywhere
+    assert np.all(rendered @ local.force >= -1e-15)     # never pulls the tool into the tissue
+    assert np.linalg.norm(rendered[-1]) < np.linalg.norm(local.force)
+
+
+def test_engine_refuses_bad_parameters():
+    with pytest.raises(EngineConfigError, match='integrator'):
+        Engine(block(), SphereTool(RADIUS), 'rk4')
+    with pytest.raises(InputError, match='dt'):
+        Engine(block(), SphereTool(RADIUS), dt=0.0)

@@ -1,0 +1,379 @@
+"""The simulator node over real DDS, on a small scene of two soft blocks: in one process (the node
+and a probe in one executor) and across processes (the node as a child process)."""
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+import rclpy.exceptions
+import trimesh
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped, WrenchStamped
+from rclpy.context import Context
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import PointCloud2
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import Marker, MarkerArray
+
+from msgs_util.convert import (point_cloud_arrays, pose_stamped, stamp_ns,
+                               wrench_stamped_from_msg)
+from msgs_util.nodes import EVENT_QOS, LATCHED_QOS, STREAM_QOS, ParameterError, spin_until
+from soft_tissue_sim.builder import model_for_scene
+from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.simulator_node import Simulator, default_scene
+
+REPO = Path(__file__).resolve().parents[1]
+IDENTITY = (0.0, 0.0, 0.0, 1.0)
+#: Generous bounds for a loaded 2-core machine (s).
+CONNECT_TIMEOUT, REPLY_TIMEOUT = 30.0, 1.0
+
+#: Two 4 x 4 x 2 cm blocks side by side on the plane z = 0 (their bottoms fixed), tops at z = 2 cm.
+SCENE = '''
+name: two_blocks
+frame_id: scene
+gravity: [0.0, 0.0, -9.8]
+organs:
+  - name: left
+    source: {mesh: left.stl}
+    material: {E: 10000.0, rho: 1000.0, zeta: 0.3, beta: 0.0}
+    resolution: 0.005
+    color: [0.8, 0.2, 0.2]
+    anchors: [{plane: {point: [0, 0, 0], normal: [0, 0, 1]}, distance: 0.001}]
+  - name: right
+    source: {mesh: right.stl}
+    material: {E: 20000.0, rho: 1000.0, zeta: 0.3, beta: 0.0}
+    resolution: 0.005
+    color: [0.2, 0.2, 0.8]
+    anchors: [{plane: {point: [0, 0, 0], normal: [0, 0, 1]}, distance: 0.001}]
+'''
+TOOL_RADIUS = 0.008
+LEFT_TOP = np.array([-0.03, 0.0, 0.02])          # top centre of the left block
+ABOVE = LEFT_TOP + [0.0, 0.0, 0.03]              # 2.2 cm clear of it
+PRESSED = LEFT_TOP + [0.0, 0.0, TOOL_RADIUS - 0.006]    # 6 mm deep
+SHALLOW = LEFT_TOP + [0.0, 0.0, TOOL_RADIUS - 0.002]    # 2 mm deep
+
+
+def write_scene(folder: Path) -> Path:
+    """The two-block scene (YAML and its two STL meshes) in ``folder``; returns the YAML path."""
+    for name, x in (('left', -0.03), ('right', 0.03)):
+        box = trimesh.creation.box((0.04, 0.04, 0.02))
+        box.apply_translation((x, 0.0, 0.01))
+        box.export(folder / f'{name}.stl')
+    path = folder / 'scene.yaml'
+    path.write_text(SCENE)
+    return path
+
+
+@pytest.fixture(scope='module')
+def scene(tmp_path_factory) -> Path:
+    return write_scene(tmp_path_factory.mktemp('two_blocks'))
+
+
+class Probe(Node):
+    """Stands in for the bridge (tool poses out, feedback in) and for RViz (tissue state in)."""
+
+    def __init__(self, context: Context) -> None:
+        super().__init__('probe', context=context)
+        self.pose_pub = self.create_publisher(PoseStamped, 'tool_pose', STREAM_QOS)
+        self.feedback: dict[int, list[tuple[np.ndarray, str]]] = {}   # stamp -> replies
+        self.last_feedback: tuple[np.ndarray, int] | None = None
+        self.clouds: list[PointCloud2] = []
+        self.surfaces: list[MarkerArray] = []
+        self.diagnostics: list[dict[str, str]] = []
+        self.create_subscription(WrenchStamped, 'feedback_wrench', self._on_feedback,
+                                 STREAM_QOS)
+        self.create_subscription(PointCloud2, 'particles', self.clouds.append, STREAM_QOS)
+        self.create_subscription(MarkerArray, 'organ_surfaces', self.surfaces.append,
+                                 STREAM_QOS)
+        self.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
+                                 EVENT_QOS)
+        self.triggers = {name: self.create_client(Trigger, f'/simulator/{name}')
+                         for name in ('reset', 'pause', 'resume')}
+
+    def _on_feedback(self, msg: WrenchStamped) -> None:
+        force, _, stamp, frame = wrench_stamped_from_msg(msg)
+        self.feedback.setdefault(stamp, []).append((force, frame))
+        self.last_feedback = (force, stamp)
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name.startswith('simulator'):
+                self.diagnostics.append({v.key: v.value for v in status.values} |
+                                        {'level': status.level, 'message': status.message})
+
+    def send_pose(self, position, quaternion=IDENTITY, frame='scene') -> int:
+        stamp = time.time_ns()
+        self.pose_pub.publish(pose_stamped(np.asarray(position, float),
+                                           np.asarray(quaternion, float), stamp, frame))
+        return stamp
+
+
+def exchange(executor, probe: Probe, position, **pose) -> np.ndarray | None:
+    """Send one tool pose; spin until the feedback answering it arrives (its force, or None)."""
+    stamp = probe.send_pose(position, **pose)
+    spin_until(executor, lambda: stamp in probe.feedback, REPLY_TIMEOUT)
+    replies = probe.feedback.get(stamp)
+    if replies is None:
+        return None
+    assert all(frame == 'scene' for _, frame in replies)
+    return replies[0][0]
+
+
+def move(executor, probe: Probe, start, end, seconds: float) -> list[np.ndarray]:
+    """Lock-step poses from ``start`` to ``end`` (straight, then held at ``end``) for ``seconds``;
+    returns the forces that answered them."""
+    start, end = np.asarray(start, float), np.asarray(end, float)
+    t0 = time.monotonic()
+    forces = []
+    while (t := time.monotonic() - t0) < seconds:
+        s = min(1.0, t / (0.6 * seconds))
+        force = exchange(executor, probe, start + s * (end - start))
+        if force is not None:
+            forces.append(force)
+    return forces
+
+
+def call(executor, probe: Probe, name: str) -> Trigger.Response:
+    client = probe.triggers[name]
+    assert client.wait_for_service(timeout_sec=10.0)
+    future = client.call_async(Trigger.Request())
+    assert spin_until(executor, future.done, 5.0)
+    return future.result()
+
+
+def next_cloud(executor, probe: Probe) -> tuple[np.ndarray, np.ndarray]:
+    count = len(probe.clouds)
+    assert spin_until(executor, lambda: len(probe.clouds) > count, 2.0)
+    return point_cloud_arrays(probe.clouds[-1])
+
+
+@pytest.fixture(scope='module')
+def graph(scene):
+    """(executor, simulator, probe, model) in a private context, the probe connected."""
+    context = Context()
+    rclpy.init(context=context)
+    executor = EventsExecutor(context=context)
+    simulator = Simulator(context=context, parameter_overrides=[
+        Parameter('scene', value=str(scene)), Parameter('tool_radius', value=TOOL_RADIUS),
+        Parameter('diagnostics_rate', value=20.0)])
+    probe = Probe(context)
+    for node in (simulator, probe):
+        executor.add_node(node)
+    deadline = time.monotonic() + CONNECT_TIMEOUT
+    while exchange(executor, probe, ABOVE) is None:
+        assert time.monotonic() < deadline, 'the simulator did not answer'
+    yield executor, simulator, probe, model_for_scene(scene)
+    for node in (simulator, probe):
+        executor.remove_node(node)
+        node.destroy_node()
+    executor.shutdown()
+    rclpy.shutdown(context=context)
+
+
+@pytest.fixture
+def sim(graph):
+    """The graph with the tissue at rest, the tool above it and the physics running."""
+    executor, simulator, probe, model = graph
+    move(executor, probe, ABOVE, ABOVE, 0.05)
+    call(executor, probe, 'resume')
+    call(executor, probe, 'reset')
+    return graph
+
+
+# --- in one process ------------------------------------------------------------------------------
+
+def test_pressing_down_pushes_the_tool_up_and_out_of_contact_the_force_is_zero(sim):
+    executor, simulator, probe, _ = sim
+    free = move(executor, probe, ABOVE, ABOVE, 0.1)
+    assert free and all(not f.any() for f in free)                   # exactly zero
+    shallow = move(executor, probe, ABOVE, SHALLOW, 0.5)[-1]
+    pressing = move(executor, probe, SHALLOW, PRESSED, 0.6)
+    force = pressing[-1]
+    assert force[2] > 0.1, force                                    # pushes the hand up (+z)
+    assert force[2] > 3.0 * math.hypot(force[0], force[1]), force
+    assert 0.0 < shallow[2] < force[2] / 1.5, (shallow, force)      # deeper pushes harder
+    lifted = move(executor, probe, PRESSED, ABOVE, 0.5)
+    assert not lifted[-1].any(), lifted[-1]
+    # every feedback message answers a pose sent, in the scene frame (checked in exchange)
+    sent = set(probe.feedback)
+    assert len(sent) >= len(free) + len(pressing) + len(lifted)
+
+
+def test_bad_tool_poses_change_nothing(sim):
+    executor, simulator, probe, _ = sim
+    steady = move(executor, probe, ABOVE, PRESSED, 0.8)[-1]
+    assert steady[2] > 0.1
+    refused = simulator.refused_poses
+    bad = []
+    for pose in ({'position': (math.nan, 0.0, 0.02)}, {'position': (0.0, math.inf, 0.0)},
+                 {'position': PRESSED, 'quaternion': (0.0, 0.0, 0.0, 0.0)},
+                 {'position': ABOVE, 'frame': 'world'}):
+        bad.append(probe.send_pose(**pose))      # one at a time: the queue is one deep
+        spin_until(executor, lambda: simulator.refused_poses > refused + len(bad) - 1,
+                   REPLY_TIMEOUT)
+    assert simulator.refused_poses == refused + 4
+    spin_until(executor, lambda: False, 0.1)     # the physics goes on at the last valid pose
+    assert not set(bad) & set(probe.feedback)    # no answer to a refused pose
+    np.testing.assert_allclose(probe.last_feedback[0], steady, rtol=0.05, atol=1e-3)
+    np.testing.assert_allclose(exchange(executor, probe, PRESSED), steady, rtol=0.05, atol=1e-3)
+
+
+def test_pause_holds_the_force_reset_goes_back_to_rest_resume_goes_on(sim):
+    executor, simulator, probe, model = sim
+    pressed = move(executor, probe, ABOVE, PRESSED, 0.8)[-1]
+    assert call(executor, probe, 'pause').success and simulator.paused
+    held = exchange(executor, probe, PRESSED)
+    deformed, organs = next_cloud(executor, probe)
+    # while paused: nothing moves, and every pose gets the force of the last step, even away
+    np.testing.assert_allclose(held, pressed, rtol=0.05, atol=1e-3)
+    away = move(executor, probe, PRESSED, ABOVE, 0.2)
+    assert all(np.array_equal(f, held) for f in away)
+    np.testing.assert_array_equal(next_cloud(executor, probe)[0], deformed)
+    rest = model.rest_positions.astype(np.float32).astype(np.float64)
+    assert np.abs(deformed - rest).max() > 0.003          # pressed 6 mm deep
+    # reset while paused: exactly the rest state, and no force
+    assert call(executor, probe, 'reset').success
+    np.testing.assert_array_equal(next_cloud(executor, probe)[0], rest)
+    assert not exchange(executor, probe, ABOVE).any()
+    # resume: the physics goes on (gravity sags the tissue a little)
+    assert call(executor, probe, 'resume').success and not simulator.paused
+    spin_until(executor, lambda: False, 0.2)
+    assert not np.array_equal(next_cloud(executor, probe)[0], rest)
+    assert not exchange(executor, probe, ABOVE).any()
+
+
+def test_particles_and_surfaces_have_the_model_sizes_and_organ_ids(sim):
+    executor, simulator, probe, model = sim
+    probe.clouds.clear()
+    probe.surfaces.clear()
+    spin_until(executor, lambda: False, 0.5)
+    assert len(probe.clouds) >= 15 and len(probe.surfaces) >= 5    # about 60 Hz and 20 Hz
+    positions, organs = point_cloud_arrays(probe.clouds[-1])
+    assert probe.clouds[-1].header.frame_id == 'scene'
+    assert positions.shape == (model.n_particles, 3)
+    np.testing.assert_array_equal(organs, model.particle_organ)
+    assert np.abs(positions - model.rest_positions).max() < 0.002   # near rest, tool above
+    check_surfaces(probe.surfaces[-1], model, positions, atol=1e-6)
+
+
+def check_surfaces(msg: MarkerArray, model, positions: np.ndarray, atol: float) -> None:
+    """One TRIANGLE_LIST per organ, its name and colour, its triangle corners at ``positions``."""
+    assert [m.ns for m in msg.markers] == ['left', 'right']
+    assert [m.id for m in msg.markers] == [0, 1]
+    for organ, marker in enumerate(msg.markers):
+        assert marker.type == Marker.TRIANGLE_LIST and marker.header.frame_id == 'scene'
+        triangles = model.surface_triangles[model.organ_slice('triangle', organ)]
+        points = np.array([(p.x, p.y, p.z) for p in marker.points])
+        np.testing.assert_allclose(points, positions[triangles.reshape(-1)], atol=atol)
+        color = (marker.color.r, marker.color.g, marker.color.b)
+        np.testing.assert_allclose(color, model.organs[organ].color)
+
+
+def test_diagnostics_report_rate_hash_scene_and_contact_time_per_organ(sim):
+    executor, simulator, probe, model = sim
+    move(executor, probe, ABOVE, PRESSED, 0.6)
+    move(executor, probe, PRESSED, ABOVE, 0.3)
+    probe.diagnostics.clear()
+    assert spin_until(executor, lambda: len(probe.diagnostics) >= 2, 2.0)
+    last = probe.diagnostics[-1]
+    assert last['model_hash'] == model.hash == simulator.model_hash
+    assert Path(last['scene_path']) == simulator.scene_path
+    assert simulator.get_parameter('model_hash').value == model.hash
+    assert simulator.get_parameter('scene_path').value == str(simulator.scene_path)
+    assert float(last['physics_rate_hz']) > 200.0         # 1 kHz target, loaded machine
+    assert 0.2 < float(last['real_time_factor']) <= 1.05
+    assert float(last['contact_time_s/left']) > 0.1
+    assert float(last['contact_time_s/right']) == 0.0
+    assert int(last['failed_steps']) == 0 and last['paused'] == 'False'
+
+
+def test_rest_topology_reaches_a_late_subscriber(graph):
+    executor, simulator, probe, model = graph
+    late = Node('late', context=probe.context)
+    received = []
+    late.create_subscription(MarkerArray, 'rest_surfaces', received.append, LATCHED_QOS)
+    executor.add_node(late)
+    try:
+        assert spin_until(executor, lambda: received, 10.0)
+        check_surfaces(received[0], model, model.rest_positions, atol=0.0)
+    finally:
+        executor.remove_node(late)
+        late.destroy_node()
+
+
+def test_bad_parameters_are_refused(scene, tmp_path):
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        for name, value, error in (('integrator', 'rk4', InputError),
+                                   ('tool_shape', 'cube', ParameterError),
+                                   ('scene', str(tmp_path / 'missing.yaml'), InputError),
+                                   ('physics_rate', 0.0,
+                                    rclpy.exceptions.InvalidParameterValueException),
+                                   ('tool_radius', 1.0,
+                                    rclpy.exceptions.InvalidParameterValueException)):
+            overrides = {'scene': str(scene), name: value}
+            with pytest.raises(error):
+                Simulator(context=context, parameter_overrides=[
+                    Parameter(k, value=v) for k, v in overrides.items()])
+    finally:
+        rclpy.shutdown(context=context)
+
+
+def test_default_scene_is_found():
+    assert default_scene() == REPO / 'config' / 'scenes' / 'default.yaml'
+
+
+# --- across processes ----------------------------------------------------------------------------
+
+def test_simulator_process_answers_poses_serves_reset_and_stops_on_sigint(scene, tmp_path):
+    log = tmp_path / 'simulator.log'
+    child = subprocess.Popen(
+        [sys.executable, '-m', 'soft_tissue_sim.simulator_node', '--ros-args',
+         '--params-file', str(REPO / 'config' / 'simulator.yaml'),
+         '-p', f'scene:={scene}', '-p', f'tool_radius:={TOOL_RADIUS}'],
+        cwd=REPO, stdout=log.open('w'), stderr=subprocess.STDOUT)
+    context = Context()
+    rclpy.init(context=context)
+    executor = EventsExecutor(context=context)
+    probe = Probe(context)
+    executor.add_node(probe)
+    try:
+        deadline = time.monotonic() + CONNECT_TIMEOUT
+        while exchange(executor, probe, ABOVE) is None:
+            assert child.poll() is None and time.monotonic() < deadline, log.read_text()
+        # a subscriber that joins late still gets the rest topology (transient local)
+        received = []
+        probe.create_subscription(MarkerArray, 'rest_surfaces', received.append, LATCHED_QOS)
+        assert spin_until(executor, lambda: received, 10.0)
+        model = model_for_scene(scene)
+        check_surfaces(received[0], model, model.rest_positions, atol=0.0)
+
+        free = move(executor, probe, ABOVE, ABOVE, 0.1)
+        assert free and not free[-1].any()
+        force = move(executor, probe, ABOVE, PRESSED, 0.8)[-1]
+        assert force[2] > 0.1 and force[2] > 3.0 * math.hypot(force[0], force[1]), force
+        # reset while pressing: the tissue starts again from rest under the tool, which is
+        # then inside it and pushes it out again: the force comes back up
+        assert call(executor, probe, 'reset').success
+        again = move(executor, probe, PRESSED, PRESSED, 0.3)[-1]
+        assert again[2] > 0.05, again
+        child.send_signal(signal.SIGINT)
+        assert child.wait(timeout=10) == 0, log.read_text()
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+        executor.remove_node(probe)
+        probe.destroy_node()
+        executor.shutdown()
+        rclpy.shutdown(context=context)
