@@ -1,7 +1,7 @@
 # haptic_bridge parameters: `haptic_bridge --ros-args --params-file config/bridge.yaml`.
 # Every parameter is described, with its range, by `ros2 param describe /haptic_bridge NAME`.
 # Frames: device = the stylus frame of measured_cp (a Geomagic Touch: x right, y up, z toward the
-# user); scene = the organs' frame of the default scene (RAS: x patient left, y anterior, z
+# user); scene = the organs' frame of the default scene (RAS: x patient right, y anterior, z
 # superior; the patient lies supine, so anterior is up, like the device's y).
 haptic_bridge:
   ros__parameters:

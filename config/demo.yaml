@@ -3,9 +3,10 @@
 #
 # The probing target. With config/bridge.yaml (scene = 2 x device + (0, 0, 0.03) m) the target of
 # config/virtual_device.yaml lands on the liver's anterior surface at rest, scene
-# (-0.07, 0.065, 0.06); but the default scene's liver, held only at its dome, sags 4-5 cm under
-# gravity within its first 1.5 s of simulated time and sways by several mm after, so that stroke
-# never reaches it. The right kidney lies on the posterior wall and stays within 1.5 mm of its rest
+# (-0.07, 0.065, 0.06); but the default scene's liver sags under gravity (posterior, -y) within
+# its first second of simulated time, by 4-5 cm held at its dome only and still about 2 cm with
+# a posterior anchor too, and sways by millimetres after: that stroke (down to y = 0.055) never
+# reaches it. The right kidney lies on the posterior wall and stays within 1.5 mm of its rest
 # place: its anterior surface at scene x = -0.09, z = -0.05 is at y = -0.026 m, with no organ
 # above it. The tool (a 5 mm sphere) touches it with its centre at scene y = -0.021, device
 # (-0.045, -0.0105, -0.04); it rests 2 cm (scene) above and presses 8 mm (scene) in.

@@ -1,12 +1,12 @@
 # virtual_device parameters: `virtual_device --ros-args --params-file config/virtual_device.yaml`.
 # Device frame, metres and seconds. With config/bridge.yaml (scale 2, offset (0, 0, 0.03)) the
-# target lands at about scene (-0.07, 0.065, 0.06), on the anterior surface of the default
+# target lands at about scene (0.07, 0.065, 0.06), on the anterior surface of the default
 # scene's liver (right lobe): the stylus starts 2 cm (scene) above it and presses 1 cm in.
 virtual_device:
   ros__parameters:
     device_frame: device
     rate: 1000.0                        # Hz, poses and hand integration
-    target: [-0.035, 0.0325, 0.015]     # m, device frame
+    target: [0.035, 0.0325, 0.015]      # m, device frame
     press_direction: [0.0, -1.0, 0.0]   # downward (device y is up)
     approach: 0.01                      # m before the target at rest
     depth: 0.005                        # m beyond the target at the deepest point

@@ -328,7 +328,7 @@ class HapticBridge(Node):
         values = {
             'device_poses': self.poses, 'refused_poses': self.refused_poses,
             'clamped_poses': self.clamped_poses, 'pose_jumps': self.jumps,
-            'refused_feedback': self.refused_feedback + safety.rejected,
+            'refused_feedback': self.refused_feedback,
             'feedback_age_s': _age(safety.feedback_age(now)),
             'pose_age_s': _age(safety.pose_age(now)),
             'force_N': f'{math.sqrt(float(safety.force @ safety.force)):.4f}',

@@ -329,10 +329,10 @@ def _monitor(workstation: Workstation, domain_id: int, duration: float,
                              f'seen: {monitor.seen_poses}, loop closed: {monitor.loop_closed})\n'
                              f'{workstation.tails(workstation.children)}')
         cpu0, own0, wall0 = workstation.cpu_seconds(), _cpu_seconds('self'), time.monotonic()
-        monitor.recording = True
+        monitor.start_window()
         _log(f'probing for {duration:g} s ...')
         spin_while(lambda: True, duration)
-        monitor.recording = False
+        monitor.end_window()
         cpu1, own1, wall1 = workstation.cpu_seconds(), _cpu_seconds('self'), time.monotonic()
         spin_while(lambda: monitor.diagnostics_end is None, DIAGNOSTICS_TIMEOUT_S)
     finally:
@@ -371,14 +371,14 @@ class Monitor(Node):
 
     def __init__(self, context) -> None:
         super().__init__('demo_monitor', context=context)
-        self.recording = False
+        self.window: list[float] = [math.inf, math.inf]    # ns, [start, end) of the recording
         self.loop_closed = False             # a feedback wrench answered a device pose
         self.seen_poses = 0
         self._recent: dict[int, None] = {}   # stamps of the latest device poses
-        self.poses: set[int] = set()         # device poses of the recording
+        self.poses: set[int] = set()         # device poses sent during the recording
         self.device_latency: dict[int, float] = {}     # stamp -> s, first servo_cf
         self.feedback_latency: dict[int, float] = {}   # stamp -> s, first feedback
-        self.device_force: list[float] = []  # N, |F| of every servo_cf of the recording
+        self.device_force: list[float] = []  # N, |F| of every servo_cf received in it
         self.feedback_force: list[float] = []
         self.diagnostics: dict[str, str] | None = None      # latest simulator values
         self.diagnostics_start: dict[str, str] | None = None
@@ -396,6 +396,17 @@ class Monitor(Node):
         self.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
                                  EVENT_QOS)
 
+    def start_window(self) -> None:
+        self._poll()
+        self.window[0] = time.time_ns()
+
+    def end_window(self) -> None:
+        self.window[1] = time.time_ns()
+        self._poll()
+
+    def _in_window(self, t: int) -> bool:
+        return self.window[0] <= t < self.window[1]
+
     def _poll(self) -> None:
         for subscription, msg_type, handler in self._streams:
             handle = subscription.handle
@@ -410,30 +421,31 @@ class Monitor(Node):
         self._recent[stamp] = None
         if len(self._recent) > 2000:
             del self._recent[next(iter(self._recent))]
-        if self.recording:
+        if self._in_window(stamp):           # the stamp is the device's send time
             self.poses.add(stamp)
 
     def _on_device_wrench(self, stamp: int, force: float, received: int) -> None:
-        if self.recording:
+        if self._in_window(received):
             self.device_force.append(force)
-            if stamp in self.poses and stamp not in self.device_latency:
-                self.device_latency[stamp] = (received - stamp) * 1e-9
+        if stamp in self.poses and stamp not in self.device_latency:
+            self.device_latency[stamp] = (received - stamp) * 1e-9
 
     def _on_feedback(self, stamp: int, force: float, received: int) -> None:
         self.loop_closed = self.loop_closed or stamp in self._recent
-        if self.recording:
+        if self._in_window(received):
             self.feedback_force.append(force)
-            if stamp in self.poses and stamp not in self.feedback_latency:
-                self.feedback_latency[stamp] = (received - stamp) * 1e-9
+        if stamp in self.poses and stamp not in self.feedback_latency:
+            self.feedback_latency[stamp] = (received - stamp) * 1e-9
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         for status in msg.status:
             if status.name.startswith('simulator'):
                 self.diagnostics = {v.key: v.value for v in status.values}
-                if self.recording and self.diagnostics_start is None:
+                now = time.time_ns()
+                if now >= self.window[0] and self.diagnostics_start is None:
                     self.diagnostics_start = self.diagnostics
-                elif not self.recording and self.diagnostics_start is not None:
-                    self.diagnostics_end = self.diagnostics_end or self.diagnostics
+                elif now >= self.window[1] and self.diagnostics_end is None:
+                    self.diagnostics_end = self.diagnostics
 
     def destroy_node(self) -> None:
         self._io.destroy_node()
@@ -512,12 +524,18 @@ def format_summary(s: dict) -> str:
     return '\n'.join(lines)
 
 
-if __name__ == '__main__':
-    _parser = argparse.ArgumentParser(prog='haptic-anatomy demo', description=__doc__.splitlines()[0])
-    add_arguments(_parser)
-    _args = _parser.parse_args()
+def main(argv: list[str] | None = None) -> int:
+    """``python -m haptic_bridge.demo [ARGS]``: the same as ``haptic-anatomy demo [ARGS]``."""
+    parser = argparse.ArgumentParser(prog='haptic-anatomy demo',
+                                     description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
     try:
-        raise SystemExit(run(_args))
-    except InputError as _exc:
-        print(f'haptic-anatomy demo: error: {_exc}', file=sys.stderr)
-        raise SystemExit(2)
+        return run(args)
+    except InputError as exc:
+        print(f'haptic-anatomy demo: error: {exc}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -35,7 +35,7 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument('device_wrench', default_value='servo_cf',
                               description='topic of the device wrench (WrenchStamped)'),
         Node(package=PACKAGE, executable='simulator', name='simulator', output='screen',
-             parameters=[{'scene': scene}]),
+             parameters=[os.path.join(config, 'simulator.yaml'), {'scene': scene}]),
         Node(package=PACKAGE, executable='haptic_bridge', name='haptic_bridge', output='screen',
              parameters=[os.path.join(config, 'bridge.yaml')],
              remappings=[('measured_cp', device_pose), ('servo_cf', device_wrench)]),

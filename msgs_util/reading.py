@@ -107,9 +107,15 @@ def _decode(opcode: int, body: bytes) -> McapRecord:
         raise _Damaged(f'{Opcode(opcode).name.lower()} record does not decode ({exc})') from None
 
 
+#: Larger uncompressed chunks than this are taken as a damaged header (the writer's are 4 MiB).
+_MAX_CHUNK_BYTES = 1 << 30
+
+
 def _chunk_content(chunk: Chunk) -> tuple[list[McapRecord], list[Message]]:
     """(schema and channel records, messages) inside a chunk; _Damaged if it does not decode or
     its CRC (when set) does not match."""
+    if chunk.uncompressed_size > _MAX_CHUNK_BYTES:
+        raise _Damaged(f'chunk claims {chunk.uncompressed_size} bytes uncompressed')
     try:
         if chunk.compression == 'zstd':
             content = zstandard.ZstdDecompressor().decompress(
@@ -120,7 +126,7 @@ def _chunk_content(chunk: Chunk) -> tuple[list[McapRecord], list[Message]]:
             content = chunk.data
         else:
             raise _Damaged(f'unknown compression {chunk.compression!r}')
-    except (zstandard.ZstdError, RuntimeError, MemoryError) as exc:
+    except (zstandard.ZstdError, RuntimeError, MemoryError, OverflowError) as exc:
         raise _Damaged(f'{chunk.compression} data does not decompress ({exc})') from None
     if len(content) != chunk.uncompressed_size:
         raise _Damaged(f'decompressed to {len(content)} bytes, not {chunk.uncompressed_size}')

@@ -47,11 +47,11 @@ from rclpy.subscription import Subscription
 
 from soft_tissue_sim import __version__
 
+from .convert import NS_PER_S
 from .nodes import ParameterError, declare, run_node
 from .recording import (COMPRESSIONS, SESSION_METADATA, WORKSTATION_TOPICS, DefinitionError,
                         RecordingStopped, SessionWriter, message_class, qos_profiles_yaml)
 
-NS_PER_S = 1_000_000_000
 
 
 def qos_dict(qos: QoSProfile) -> dict[str, Any]:

@@ -27,11 +27,11 @@ from rclpy.signals import SignalHandlerOptions
 from soft_tissue_sim.errors import InputError
 
 from . import reading
-from .recording import DefinitionError, message_class
+from .convert import NS_PER_S
+from .recording import INFINITE_DURATION, DefinitionError, message_class
 
-NS_PER_S = 1_000_000_000
 #: Infinite durations as Foxy-era rmw implementations wrote them; rosbag2 reads them as infinite.
-_FOXY_INFINITE = {(9223372036, 854775807), (2147483647, 4294967295), (2147483647, 2147483647)}
+_FOXY_INFINITE = {INFINITE_DURATION, (2147483647, 4294967295), (2147483647, 2147483647)}
 _MATCHING = ('reliability', 'durability', 'deadline', 'liveliness', 'liveliness_lease_duration')
 
 
@@ -146,9 +146,10 @@ def run(args: argparse.Namespace) -> int:
         rounds = total = 0
         started = time.monotonic()
         while True:
-            total += play(summary, publishers, args.rate, on_problem)
+            played = play(summary, publishers, args.rate, on_problem)
+            total += played
             rounds += 1
-            if not args.loop:
+            if not args.loop or played == 0:
                 break
         time.sleep(0.1)  # let reliable messages reach their subscribers
         print(f'replayed {total} messages on {len(publishers)} topics'

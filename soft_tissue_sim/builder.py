@@ -4,7 +4,7 @@ Organ sources: surface meshes (OBJ, STL, PLY, OFF), tetrahedral meshes (gmsh .ms
 labelled segmentation volumes (NIfTI, NRRD) and intensity CT volumes segmented classically
 (:mod:`.segmentation`). Surfaces are tetrahedralised with gmsh at each organ's ``resolution``.
 Built models are cached by the content hash of the scene, its input files and the software
-version (``$HAPTIC_ANATOMY_CACHE``, default ``~/.cache/haptic_anatomy``).
+version (:func:`cache_dir`).
 
 ``haptic-anatomy build-model SCENE.yaml [-o MODEL.npz] [--json]``
 """
@@ -22,13 +22,14 @@ import trimesh
 
 from . import __version__, anchors, scene as scene_mod, surface, tetmesh
 from .assembly import HardSurface, OrganPart, assemble_model
+from .errors import InputError
 from .model import FORMAT_VERSION, TissueModel, load
 from .scene import Scene, SceneError, SourceSpec
 from .springs import tet_volumes
 
 
 def cache_dir() -> Path:
-    """Folder of cached models: ``$HAPTIC_ANATOMY_CACHE`` or ``~/.cache/haptic_anatomy/models``."""
+    """Folder of cached models: ``$HAPTIC_ANATOMY_CACHE``, else ``~/.cache/haptic_anatomy/models``."""
     env = os.environ.get('HAPTIC_ANATOMY_CACHE')
     return Path(env) if env else Path.home() / '.cache' / 'haptic_anatomy' / 'models'
 
@@ -154,7 +155,10 @@ def _model_and_origin(scene: Scene, use_cache: bool) -> tuple[TissueModel, bool]
             cached.unlink(missing_ok=True)  # a corrupt cache entry is rebuilt
     model = build(scene)
     if use_cache:
-        model.save(cached)
+        try:
+            model.save(cached)
+        except OSError as exc:  # an unwritable cache costs the next build's speed, nothing else
+            model.notes.append(f'not cached: cannot write {cached} ({exc.strerror})')
     return model, False
 
 
@@ -215,7 +219,10 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     model, from_cache = _model_and_origin(scene_mod.load(args.scene), not args.no_cache)
     if args.output is not None:
-        model.save(args.output)
+        try:
+            model.save(args.output)
+        except OSError as exc:
+            raise InputError(f'{args.output}: cannot write the model ({exc.strerror})') from exc
     info = summary(model)
     info['seconds'] = round(time.perf_counter() - start, 3)
     info['from_cache'] = from_cache

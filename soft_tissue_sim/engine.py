@@ -4,20 +4,28 @@ One :meth:`Engine.step` with the tool pose of this step (scene frame):
 
 1. Tool contact (patent step 3): the swept query of :class:`~.collision.ToolContact` over the
    tool's motion since the last step gives the surface particles the tool touches and their
-   targets on the tool surface.
+   targets on the tool surface (no tunnelling). When the motion is short (one sub-step of the
+   sweep: no tool point moves more than a quarter of the tool's thickness), a particle inside
+   the tool goes to the closest point of the tool surface instead (**choice**: frictionless
+   contact, the tissue slides over the tool; the sweep carries particles along with the face
+   that met them, which suits fast strokes). A particle outside the tool but within the contact
+   ``skin`` stays in contact only if it was held in the last step.
 2. Displacement-driven contact (step 4): those particles are set onto the tool surface, their
    velocity is their displacement over dt; they are held (not integrated) this step, like the
    particles fixed to hard tissue.
-3. Forces (steps 6-7): internal forces of every spring at this state, plus gravity.
-4. Release: a contact particle whose internal force points out of the tool (f . n > 0, n the
-   outward tool normal) is being pulled off the tool by the tissue; it is released and integrated
-   freely instead of held (the tool pushes, it does not glue).
+3. Release: a contact particle whose internal force points out of the tool (f . n > 0, n the
+   outward tool normal) is being pulled off the tool by the tissue: it is released and
+   integrated freely instead (the tool pushes, it does not glue); if the tool had not pushed it
+   (it came within the skin), it goes back where it was.
+4. Forces (steps 6-7): internal forces of every spring at this state, plus gravity.
 5. Update (steps 8-9): the integrator advances every particle that is not held.
 6. Tissue against tissue (step 3 for the next step): particles of one organ that the update moved
-   into another organ are pushed back to its surface (models with several organs).
+   into another organ are pushed back to its surface (models with several organs,
+   :class:`~.collision.TissueCollision`).
 7. Output (step 10): positions, and the feedback force on the tool, F = sum of the internal forces
-   on the held contact particles (claims 1, 2), in the scene frame, with its torque about the
-   tool's reference point; F is exactly zero when nothing is held.
+   (structural, damping, flexural, repulsive) on the held contact particles at the state of step
+   4 (claims 1, 2), in the scene frame, with its torque about the tool's reference point; F is
+   exactly zero when nothing is held.
 
 F is the force the tissue exerts on the tool, which the device applies to the user's hand:
 pressing down into an organ gives an upward F.
@@ -48,6 +56,11 @@ from .model import TissueModel
 from .tools import Pose, Tool, substep_count
 
 _JIT = dict(cache=True, error_model='numpy', nogil=True)
+
+#: m; particles beyond this from the scene origin (or NaN) mean that the run has diverged (the
+#: explicit scheme beyond its step limit): the tissue-tissue push-out is skipped, the caller sees
+#: the non-finite or absurd positions and forces and resets.
+DIVERGED = 1e3
 
 
 class EngineConfigError(InputError):
@@ -83,13 +96,13 @@ class LinearContactModel:
     force : (3,) F0, N; torque : (3,) N m, held constant
     jacobian : (3, 3) K, N/m: the passive part of dF/dx. Moving the tool by dx moves each held
         contact particle c by (n_c . dx) n_c (n_c the tool normal there), so that
-        dF/dx = -sum over c, over the springs e joining c to a particle that is not held, of
-        K_e n_c n_c^T (K_e the spring's stiffness matrix; springs between two held particles add
-        nothing to F) -- exactly the change of the next step's force, which is evaluated before
-        the free particles move (elastic part; the damping term follows the tool's velocity and
-        stays in F0). K is the nearest symmetric negative semidefinite matrix to its symmetric
-        part: a conservative spring, so that rendering it is passive, like the contact
-        compliance that SOFA's LCPForceFeedback renders.
+        dF/dx = -sum over c, over the springs e joining c to a particle out of contact, of
+        K_e n_c n_c^T (K_e the spring's stiffness matrix, :func:`~.forces.spring_jacobian`;
+        springs between two contact particles add nothing to F) -- the change of the next
+        step's force, which is evaluated before the free particles move (elastic part; the
+        damping term follows the tool's velocity and stays in F0). K is the nearest symmetric
+        negative semidefinite matrix to its symmetric part: a conservative spring, so that
+        rendering it is passive, like the contact compliance of SOFA's LCPForceFeedback.
     :meth:`force_at` is continuous in x and never pulls the tool into the tissue: the component
     of F along F0 is not allowed below zero. Out of contact F0 and K are zero.
     """
@@ -122,8 +135,8 @@ def _placement(x, v, contacts, targets, dt):
 
 
 @numba.njit(**_JIT)
-def _feedback(x, f_int, held_contacts, normals, reference, held, first, second, k, kb, l0, d0,
-              one_sided, relative, per_spring, start, spring, force, torque, jacobian):
+def _feedback(x, f_int, held_contacts, normals, reference, in_contact, first, second, k, kb, l0,
+              d0, one_sided, relative, per_spring, start, spring, force, torque, jacobian):
     """Feedback force and torque of the held contact particles (in their ascending order) and
     the Jacobian dF/dx of F with respect to the tool position (see :class:`LinearContactModel`)."""
     for a in range(3):
@@ -144,14 +157,15 @@ def _feedback(x, f_int, held_contacts, normals, reference, held, first, second, 
         torque[1] += rz * fx - rx * fz
         torque[2] += rx * fy - ry * fx
         nx, ny, nz = normals[q, 0], normals[q, 1], normals[q, 2]
-        # -K_e n summed over the springs to free particles (the tool moves i by (n . dx) n)
+        # -K_e n summed over the springs to particles out of contact (the tool moves i by
+        # (n . dx) n; a spring between two contact particles adds nothing to F)
         gx = 0.0
         gy = 0.0
         gz = 0.0
         for p in range(start[i], start[i + 1]):
             e = spring[p]
             other = second[e] if first[e] == i else first[e]
-            if held[other]:
+            if in_contact[other]:
                 continue
             ux, uy, uz, along, across = spring_jacobian(
                 relative[0, e], relative[1, e], relative[2, e], k[e], kb[e], l0[e], d0[0, e],
@@ -236,10 +250,13 @@ class Engine:
         self._warm_up()
 
     def _warm_up(self) -> None:
-        """One step with the tool far from the tissue compiles (or loads) every kernel."""
+        """One step with the tool far from the tissue compiles (or loads) every kernel, and the
+        closest-point query of the tool the first contact will use."""
         x = self.model.rest_positions
-        far = x.max(axis=0) + 10.0 * (self.tool.bounding_radius + float(np.ptp(x, axis=0).max()))
-        self.step(Pose(far))
+        far = Pose(x.max(axis=0) + 10.0 * (self.tool.bounding_radius
+                                           + float(np.ptp(x, axis=0).max())))
+        self.step(far)
+        self.tool.project(far, x[:1])
         self.reset()
 
     def reset(self) -> None:
@@ -293,10 +310,11 @@ class Engine:
         self._was_held[held_contacts] = True
         np.add(f_int, self._weight, out=self._total)
         self.integrator.advance(self.field, x, v, self._total, held)
-        if self.tissue is not None:
+        if self.tissue is not None and float(np.abs(x).max()) < DIVERGED:
             self.tissue.resolve(x, v, skip=held_contacts)
         net = self.network
-        _feedback(x, f_int, held_contacts, normals[~pulled], pose.position, held, net.first,
+        _feedback(x, f_int, held_contacts, normals[~pulled], pose.position, self._was_held,
+                  net.first,
                   net.second, net.stiffness, net.bending, net.rest_length, net.rest_direction,
                   net.one_sided, field.relative_position, field.per_spring, net.adjacency_start,
                   net.adjacency_spring, self._force, self._torque, self._jacobian)
@@ -306,7 +324,7 @@ class Engine:
         self._model = LinearContactModel(pose.position.copy(), self._force.copy(),
                                          self._torque.copy(), jacobian)
         return StepResult(self.time, self._model.force, self._model.torque, held_contacts,
-                          released, getattr(self.integrator, 'iterations', 0))
+                          released, self.integrator.iterations)
 
     def contact_model(self) -> LinearContactModel:
         """Local linear contact model of the last step (zero before the first step)."""

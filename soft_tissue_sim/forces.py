@@ -14,6 +14,16 @@ and exactly zero at theta = 0 (MODEL.md's guard). theta = atan2(s, d . d0) uses 
 polynomial (error below 2e-9 rad) instead of ``math.atan2``, a scalar library call that keeps the
 loop from vectorising (MEASURED.md).
 
+Effective material. A Lloyd spring network represents Poisson's ratio 1/4 only, and its Young's
+modulus depends on the mesh: measured in uniaxial compression, 0.87 E (and nu 0.09) on the
+regular Kuhn grid of ``creation.block_model``, whose cubes are all split along the same
+diagonal (it is anisotropic: pressing straight down gives a sideways force too), 1.25 E on the
+mirrored Kuhn grid; sphere indentation of a gmsh Delaunay mesh follows Hertz with E to within
+-8%..+29% at 0.1-0.4 R (test/test_hertz.py). The flexural springs stiffen the tissue: measured in
+that indentation, beta = 0.05 raises the force 1.21x, beta = 0.1 1.38x, beta = 1 3.6x over
+beta = 0, so a material with bending on has an indentation modulus of about E (1 + 4 beta) for
+beta up to 0.1 (the default scene's beta = 0.05: 1.2 E), 3.6 E at beta = 1.
+
 A repulsive (interface) spring that is ``attached`` acts as above, both ways. One that is
 contact-only acts only while compressed, and **(choice, refining MODEL.md)** its structural and
 damping terms act along its rest direction d0 -- the contact normal of the two organs at rest --
@@ -33,10 +43,14 @@ acts; the tissue-against-tissue push-out of :mod:`.collision` covers such interf
 
 Gravity m_i g is the one external force.
 
-The kernels run on one thread in a fixed order: a per-spring pass (vectorised by LLVM:
-``error_model='numpy'``, flat contiguous arrays) and then a per-particle gather over a CSR list of
-each particle's springs, so that every sum is taken in the same order on every run and the results
-are bit-identical (no scatter with atomics, no parallel reduction).
+The kernels run on one thread in a fixed order, in three passes over flat contiguous arrays
+(MEASURED.md): the relative positions (and velocities) of every spring's ends, gathered into
+(3, S) arrays; the per-spring arithmetic, vectorised by LLVM (``error_model='numpy'``, no more
+than four output rows: measured, a fused gather-and-compute loop or more output rows stopped
+the vectorisation and ran 2.5x slower); and a per-particle gather over a CSR list of each
+particle's springs. Every sum is taken in the same order on every run, so results are
+bit-identical (no scatter with atomics, no parallel reduction). Measured on a 5k-particle block
+with 30.7k springs, one thread: 0.35-0.45 ms for the whole pass.
 """
 from __future__ import annotations
 

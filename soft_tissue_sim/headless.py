@@ -40,7 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--trajectory-units', choices=sorted(UNITS), default='m',
                         help='unit of the trajectory positions (default m)')
     parser.add_argument('--tool', default=json.dumps(DEFAULT_TOOL), metavar='JSON',
-                        help=f'tool shape as a JSON/YAML mapping (default {json.dumps(DEFAULT_TOOL)})')
+                        help='tool shape as a JSON/YAML mapping '
+                             f'(default {json.dumps(DEFAULT_TOOL)})')
     parser.add_argument('--dt', type=float, default=1e-3, metavar='S',
                         help='physics time step, s (default 0.001)')
 

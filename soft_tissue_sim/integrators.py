@@ -14,34 +14,51 @@ conditionally stable: dt must stay below about 2 / omega_max of the mesh (MODEL.
 E = 10 kPa and 0.26 ms at E = 100 kPa on a 5k-particle liver mesh); per-spring damping lowers the
 limit further.
 
-``implicit`` (the default) -- backward Euler linearised once per step with the
-constraint-filtered conjugate gradient of Baraff and Witkin (1998), matrix-free::
+``implicit`` (the default) -- backward Euler linearised once per step, solved for the new
+velocity by the constraint-filtered conjugate gradient of Baraff and Witkin (1998), matrix-free::
 
-    (M + dt C + dt^2 K) dv = dt (f + dt (-K) v),   v' = v + dv,   x' = x + dt v'
+    (M + dt C + dt^2 K) v' = M v + dt f_el,   x' = x + dt v'
 
-with K the positive semidefinite spring stiffness (geometric term of compressed springs dropped,
-bending linearised), C the damping along the springs, held particles filtered out of the solve
-(their dv is 0), a 3x3 block-Jacobi preconditioner, the previous step's dv as a warm start and a
-relative residual tolerance with an iteration cap. Backward Euler is unconditionally stable for
-any stiffness and damping and only damps (it never adds energy): the stability matrix of
-test/test_integrators.py runs it at dt = 1 ms for E from 1 kPa to 1 MPa and zeta from 0 to 1.
+f_el is the internal force without its damping term plus gravity (the engine's force pass leaves
+damping out for this integrator: it is implicit in C), K the spring stiffness in its positive
+semidefinite approximation (:func:`~.forces.spring_jacobian`), C the damping along the springs.
+Held particles are filtered out of the solve (their rows and columns are zero; the damping drag
+of the particles the tool moves on their free neighbours goes to the right-hand side). CG starts
+from v' = v, uses the diagonal of the matrix at rest as a Jacobi preconditioner (invariant
+under rotation), and stops when the preconditioned residual falls below ``tolerance`` times that
+of the right-hand side, or the mass-weighted velocity correction below ``velocity_tolerance``,
+or after ``max_iterations``. The per-spring coefficients and differences of the solve are single
+precision (the solve is memory-bound), the sums double. Backward Euler is unconditionally stable
+and only dissipates: the stability matrix of test/test_integrators.py runs it at dt = 1 ms for
+E from 1 kPa to 1 MPa and zeta from 0 to 1 with a moving tool (the stiffest cells reach the
+iteration cap and stay stable), and its energy decreases monotonically in free motion.
+Implicit Euler damps high frequencies numerically: free vibrations die out faster than zeta
+alone would make them.
 
-Why this default, measured on this 2-core machine (one thread; 5k-particle block, 35k springs;
-figures also in bench/physics.py):
+Why this default, measured on this 2-core machine (one thread, numba; 5k-particle block with
+30-41k springs, best of repeated runs; the figures vary by 30% with the load of the machine):
 
-- Liu et al. 2013 (local/global with a prefactored global matrix): MEASURED.md reports 17 ms per
-  step at 5k particles (SuperLU, 5 iterations), 17x over the 1 ms budget; its constant matrix also
-  has to be refactorised whenever the set of held contact particles changes (every few steps while
-  the tool moves) or a contact-only interface spring switches. Rejected.
-- XPBD: unconditionally stable too, but Gauss-Seidel constraint projection is a sequential,
-  non-vectorisable sweep (XPBD_MEASUREMENT below), and a stiff material needs many sweeps per
-  step, otherwise it comes out softer than its E, which would bias the feedback force; its
-  forces are Lagrange multipliers, not the spring forces of MODEL.md that the feedback force is
-  defined by. Rejected.
-- Implicit Euler: one force pass plus a few matrix-vector products per step, each a vectorised
-  pass over the springs like the force pass; on soft tissue at dt = 1 ms the system is well
-  conditioned (dt^2 k / m is small) and CG converges in a few iterations; stiff materials take
-  more iterations, never blow up. Chosen.
+- Implicit Euler costs one force pass (0.35-0.45 ms), one coefficient pass (0.10 ms) and one
+  matrix-vector product per CG iteration plus one for the initial residual (0.15-0.23 ms each: a
+  vectorised spring pass, a CSR gather). Soft tissue at dt = 1 ms is well conditioned
+  (dt^2 k / m is small): 1.5 iterations on average at the default tolerance on a 5 kPa block
+  with a probing tool (1.1 ms a step in all), 5 on the default scene while it sags under
+  gravity; stiff materials take more, never blow up. Chosen.
+- XPBD (Macklin et al. 2016), prototyped with the same numba settings: one Gauss-Seidel sweep of
+  the distance constraints costs 0.59 ms on 40.7k springs (14.6 ns per constraint: the sweep is
+  sequential, it cannot vectorise) and one of the flexural constraints 0.79 ms, so 1.4 ms per
+  iteration, more than a whole implicit step; and a stiff material needs many iterations,
+  otherwise it comes out softer than its E and biases the feedback force, whose spring forces
+  (MODEL.md) XPBD does not compute (its forces are Lagrange multipliers). Rejected.
+- Liu et al. 2013 (local/global, prefactored global matrix): MEASURED.md reports 17 ms per step
+  at 5k particles (SuperLU, 5 iterations), and its constant matrix would have to be refactorised
+  whenever the set of held contact particles or of compressed contact-only springs changes,
+  every few steps while the tool moves. Rejected.
+- A 3x3 block-Jacobi preconditioner from the rest state doubled the iterations on the default
+  scene sagging under gravity (the blocks rotate with the tissue); one recomputed every step
+  cost as much as an iteration (a CSR pass over 6 coefficients per spring). An explicit
+  predictor v + dt f / m as CG start made the stiff interface springs overshoot (30 iterations
+  instead of 5). Both rejected.
 """
 from __future__ import annotations
 
@@ -69,6 +86,8 @@ class SymplecticEuler:
     name = 'explicit'
     #: the forces passed to :meth:`advance` include the damping term
     damped_forces = True
+    #: linear-solver iterations of the last step (none: the scheme is explicit)
+    iterations = 0
 
     def __init__(self, network: SpringNetwork, masses: np.ndarray, dt: float) -> None:
         self.dt = float(dt)
@@ -153,15 +172,6 @@ def _held_drag(v, held, free, first, second, start, spring, coef, rhs):
 
 
 @numba.njit(**_JIT)
-def _precondition(inverse_blocks, r, out):
-    """out_i = P_i^-1 r_i with the 3x3 blocks of the preconditioner, (n, 3, 3)."""
-    for i in range(len(r)):
-        for a in range(3):
-            out[i, a] = (inverse_blocks[i, a, 0] * r[i, 0] + inverse_blocks[i, a, 1] * r[i, 1]
-                         + inverse_blocks[i, a, 2] * r[i, 2])
-
-
-@numba.njit(**_JIT)
 def _dot(a, b):
     s = 0.0
     for i in range(a.shape[0]):
@@ -170,8 +180,9 @@ def _dot(a, b):
 
 
 @numba.njit(**_JIT)
-def _implicit_step(x, v, f, masses, held, free, inverse_blocks, first, second, k, c, kb, l0,
-                   d0, one_sided, start, middle, spring, r, per_spring, dt, tolerance, floor, max_iterations,
+def _implicit_step(x, v, f, masses, held, free, inverse_diagonal, first, second, k, c, kb, l0,
+                   d0, one_sided, start, middle, spring, r, per_spring, dt, tolerance, floor,
+                   max_iterations,
                    coef, u, g, w, rhs, res, z, p, ap):
     """One linearised backward-Euler step for the new velocity w = v(t + dt) of the free
     particles, (M + dt C + dt^2 K) w = M v + dt f (f without damping), by preconditioned CG
@@ -185,15 +196,13 @@ def _implicit_step(x, v, f, masses, held, free, inverse_blocks, first, second, k
             w[i, a] = v[i, a] * free[i]
     _held_drag(v, held, free, first, second, start, spring, coef, rhs)
     _apply(w, masses, free, coef, first, second, start, middle, spring, u, g, ap)
+    scale = 0.0
     for i in range(n):
         for a in range(3):
             res[i, a] = rhs[i, a] - ap[i, a]
-    _precondition(inverse_blocks, rhs, z)
-    scale = _dot(rhs, z)
-    _precondition(inverse_blocks, res, z)
-    for i in range(n):
-        for a in range(3):
+            z[i, a] = res[i, a] * inverse_diagonal[i]
             p[i, a] = z[i, a]
+            scale += rhs[i, a] * rhs[i, a] * inverse_diagonal[i]
     rz = _dot(res, z)
     target = max(tolerance * tolerance * scale, floor)
     iterations = 0
@@ -207,7 +216,7 @@ def _implicit_step(x, v, f, masses, held, free, inverse_blocks, first, second, k
             for a in range(3):
                 w[i, a] += alpha * p[i, a]
                 res[i, a] -= alpha * ap[i, a]
-        _precondition(inverse_blocks, res, z)
+                z[i, a] = res[i, a] * inverse_diagonal[i]
         rz_new = _dot(res, z)
         beta = rz_new / rz
         rz = rz_new
@@ -238,7 +247,7 @@ class ImplicitEuler:
     damped_forces = False
 
     def __init__(self, network: SpringNetwork, masses: np.ndarray, dt: float,
-                 tolerance: float = 1e-3, velocity_tolerance: float = 1e-6,
+                 tolerance: float = 1e-2, velocity_tolerance: float = 1e-5,
                  max_iterations: int = 30) -> None:
         self.network = network
         self.dt = float(dt)
@@ -254,24 +263,22 @@ class ImplicitEuler:
         self.g = np.zeros((3, s))
         self.buffers = [np.zeros((n, 3)) for _ in range(6)]
         self.free = np.zeros(n)
-        self.inverse_blocks = np.ascontiguousarray(np.linalg.inv(self._rest_blocks()))
+        self.inverse_diagonal = 1.0 / self._rest_diagonal()
         self.iterations = 0
 
-    def _rest_blocks(self) -> np.ndarray:
-        """The 3x3 diagonal blocks of M + dt C + dt^2 K at rest, (n, 3, 3): the block-Jacobi
-        preconditioner (computed once; every spring counted as active)."""
+    def _rest_diagonal(self) -> np.ndarray:
+        """Mean diagonal entry of M + dt C + dt^2 K per particle at rest, (n,): the Jacobi
+        preconditioner, computed once. It is invariant under rotation of the tissue, which the
+        3x3 blocks of the rest state are not: measured on the default scene sagging under
+        gravity, the rest-state block-Jacobi preconditioner needed twice the iterations."""
         net, dt = self.network, self.dt
-        d = net.rest_direction.T
         inv_l0 = np.divide(1.0, net.rest_length, out=np.zeros(net.n_springs),
                            where=net.rest_length > 0)
-        along = dt * net.damping + dt * dt * net.stiffness
-        across = dt * dt * net.bending * inv_l0
-        per_spring = (along - across)[:, None, None] * np.einsum('ei,ej->eij', d, d) \
-            + across[:, None, None] * np.eye(3)
-        blocks = self.masses[:, None, None] * np.eye(3)
-        for end in (net.first, net.second):
-            np.add.at(blocks, end, per_spring)
-        return blocks
+        per_spring = (dt * net.damping + dt * dt * net.stiffness) / 3.0 \
+            + dt * dt * net.bending * inv_l0
+        ends = np.concatenate([net.first, net.second])
+        return self.masses + np.bincount(ends, weights=np.tile(per_spring, 2),
+                                         minlength=net.n_particles)
 
     def reset(self) -> None:
         """Forget any state carried from step to step."""
@@ -285,13 +292,14 @@ class ImplicitEuler:
         np.logical_not(held, out=self.free, casting='unsafe')
         w, rhs, res, z, p, ap = self.buffers
         self.iterations = _implicit_step(
-            positions, velocities, forces, self.masses, held, self.free, self.inverse_blocks,
+            positions, velocities, forces, self.masses, held, self.free, self.inverse_diagonal,
             net.first, net.second, net.stiffness, net.damping, net.bending, net.rest_length,
-            net.rest_direction, net.one_sided, net.adjacency_start, net.adjacency_middle, net.adjacency_spring,
+            net.rest_direction, net.one_sided, net.adjacency_start, net.adjacency_middle,
+            net.adjacency_spring,
             field.relative_position, field.per_spring, self.dt, self.tolerance, self.floor,
             self.max_iterations, self.coef, self.u, self.g, w, rhs, res, z, p, ap)
 
 
-#: Integrators by name; the first is the default.
+#: Integrators by name.
 INTEGRATORS = {'implicit': ImplicitEuler, 'explicit': SymplecticEuler}
 DEFAULT_INTEGRATOR = 'implicit'

@@ -203,19 +203,19 @@ def load(path: str | os.PathLike) -> TissueModel:
                     f'{path}: model format version {version}, this software reads version '
                     f'{FORMAT_VERSION}; rebuild it with `haptic-anatomy build-model`')
             arrays = {k: data[k] for k in ARRAY_FIELDS}
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            model = TissueModel(
+                frame_id=meta['frame_id'], gravity=np.array(meta['gravity']),
+                organs=[OrganInfo(name=o['name'], material=Material(**o['material']),
+                                  color=tuple(o['color']), notes=tuple(o['notes']))
+                        for o in meta['organs']],
+                interfaces=[InterfaceInfo(**dict(i, organs=tuple(i['organs'])))
+                            for i in meta['interfaces']],
+                hard_names=list(meta['hard_names']), **arrays, scene_name=meta['scene_name'],
+                source_hash=meta['source_hash'], notes=list(meta['notes']))
+    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as exc:
         if isinstance(exc, ModelFormatError):
             raise
         raise ModelFormatError(f'{path}: not a haptic_anatomy model file ({exc})') from exc
-    model = TissueModel(
-        frame_id=meta['frame_id'], gravity=np.array(meta['gravity']),
-        organs=[OrganInfo(name=o['name'], material=Material(**o['material']),
-                          color=tuple(o['color']), notes=tuple(o['notes']))
-                for o in meta['organs']],
-        interfaces=[InterfaceInfo(**dict(i, organs=tuple(i['organs'])))
-                    for i in meta['interfaces']],
-        hard_names=list(meta['hard_names']), **arrays,
-        scene_name=meta['scene_name'], source_hash=meta['source_hash'], notes=list(meta['notes']))
     if model.hash != meta.get('hash'):
         raise ModelFormatError(f'{path}: content hash mismatch, the file is corrupt')
     return model

@@ -1,7 +1,9 @@
 """A deterministic synthetic abdominal CT with ground-truth labels: the built-in default data.
 
-:func:`abdominal_ct` draws the upper abdomen of a supine adult in world RAS metres (+x patient
-left, +y anterior, +z superior; origin on the body axis at about the level of L1):
+:func:`abdominal_ct` gives the upper abdomen of a supine adult in world RAS metres (+x patient
+right, +y anterior, +z superior, a right-handed frame as in NIfTI and 3D Slicer; origin on the body
+axis at about the level of L1). The drawing code below places the patient's right at -x; the
+finished volumes are mirrored along x (the grid is symmetric about x = 0) into RAS:
 
 - body: an elliptic cross-section 33 x 24 cm with skin (+40 HU), subcutaneous fat (-100 HU), an
   abdominal muscle wall (+50 HU), paraspinal and psoas muscles, visceral fat inside (-90 HU), the
@@ -277,6 +279,8 @@ def abdominal_ct(voxel_size: float = 0.0015, seed: int = 0) -> Phantom:
     ndimage.gaussian_filter(tissue, _BLUR_VOXELS, output=tissue)
     tissue += rng.standard_normal(g.shape, dtype=np.float32) * np.float32(_NOISE_HU)
     ct = np.rint(tissue).clip(-1024, 3071).astype(np.int16)
+    # Drawn with the patient's right at -x: mirror along x into RAS (voxel i <-> n-1-i is x <-> -x).
+    ct, labels = np.ascontiguousarray(ct[::-1]), np.ascontiguousarray(labels[::-1])
     affine = g.affine()
     return Phantom(ct=Volume(ct, affine), labels=Volume(labels, affine.copy()),
                    label_names=dict(LABELS))

@@ -4,8 +4,12 @@ The physics core (:mod:`soft_tissue_sim.engine`) imports no ROS; this module is 
 (no module of the core imports it). It loads a scene (``model_for_scene``, cached by content
 hash), builds the :class:`~.engine.Engine` and runs it in its own thread at ``physics_rate``,
 one step of ``dt`` per period on absolute deadlines (a late step starts at once; missed periods
-are not made up: the real-time factor then drops below 1 and diagnostics say so). The numba
-kernels release the GIL, so the physics thread and the rclpy executor overlap.
+are not made up: the real-time factor then drops below 1 and diagnostics say so). The physics
+starts with the first tool pose (the tissue rests until then), so that the tool's first step
+starts where it is instead of sweeping in from elsewhere through the organs. The numba kernels
+release the GIL, so the physics thread and the rclpy executor overlap; both still take the GIL
+between kernels, so nothing else in the process may keep it busy (the executor blocks between
+messages; a busy loop in the same process, e.g. a lock-step test, starves the physics thread).
 
 Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`; frame = the scene's
 ``frame_id``, ``scene`` in the default scene):
@@ -21,10 +25,11 @@ Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`; frame = the
   pose, and (2) after every physics step, from the physics thread, the same model of that step at
   the latest pose. Each message carries the stamp of the tool pose it answers, so round trips can
   be matched. (1) gives the lowest pose -> wrench latency (nothing waits for a step: the answer
-  costs tens of microseconds whatever the scene size) and renders the force at the pose rate when
-  the physics runs slower than the poses (multirate, as SOFA's LCPForceFeedback); (2) brings in
-  the tissue's own motion between poses. A lock keeps the two in order (a later message never
-  answers an earlier pose).
+  costs tens of microseconds whatever the scene size; measured across processes at 1 kHz on the
+  default scene, physics thread running: p50 0.45 ms, p99 1.3 ms) and renders the force at the
+  pose rate when the physics runs slower than the poses (multirate, as SOFA's LCPForceFeedback);
+  (2) brings in the tissue's own motion between poses. A lock keeps the two in order (a later
+  message never answers an earlier pose).
 - out ``particles`` (sensor_msgs/PointCloud2: x y z float32 m, organ_id uint32) at
   ``particles_rate``; out ``organ_surfaces`` (visualization_msgs/MarkerArray: one TRIANGLE_LIST
   per organ, namespace = organ name, the organ's colour) at ``surfaces_rate``; both from the
@@ -43,10 +48,12 @@ Parameters (read only; ``ros2 param describe /simulator NAME``; ``config/simulat
 ``particles_rate``, ``surfaces_rate``, ``diagnostics_rate``. Set by the node for the session
 recorder: ``scene_path`` (the absolute scene file) and ``model_hash`` (the model's content hash).
 
-Services (std_srvs/Trigger): ``~/reset`` (tissue back to rest, time 0), ``~/pause`` (the
-physics stops; each tool pose is still answered, with the force of the last step held: the frozen
-tissue keeps pushing as it did, with no jump at pause or resume, and the bridge's limits still
-apply), ``~/resume``.
+Services (std_srvs/Trigger): ``~/reset`` (tissue back to rest, time 0; the next step starts at
+the current tool pose, and a tool inside the tissue then pushes it out again), ``~/pause`` (a step
+under way ends, then the physics stops; each tool pose is still answered, with the force of the
+last step held: the frozen tissue keeps pushing as it did, with no jump at the pause, and the
+bridge's limits still apply), ``~/resume`` (the tool's motion while paused is swept in the next
+step, as any motion between two steps).
 
 Never crashes on bad input: refused poses change nothing; a step that raises or goes non-finite
 resets the tissue to rest (logged, counted, diagnostics ERROR) and the loop goes on.
@@ -54,7 +61,6 @@ resets the tissue to rest (logged, counted, diagnostics ERROR) and the loop goes
 from __future__ import annotations
 
 import math
-import os
 import threading
 import time
 import traceback
@@ -159,10 +165,6 @@ class Simulator(Node):
         surfaces_rate = declare(self, 'surfaces_rate', 20.0,
                                 'rate of organ_surfaces (0: none)', low=0.0, high=1000.0,
                                 unit='Hz')
-        self.physics_nice = declare(self, 'physics_nice', 0,
-                                    'nice increment of the physics thread: above 0, the '
-                                    'pose answers and the other nodes get the CPU first',
-                                    low=0, high=19)
         diagnostics_rate = declare(self, 'diagnostics_rate', 1.0,
                                    'rate of /diagnostics (0: none)', low=0.0, high=100.0,
                                    unit='Hz')
@@ -188,9 +190,6 @@ class Simulator(Node):
             self.declare_parameter(name, value, ParameterDescriptor(
                 name=name, description=text, read_only=True), ignore_override=True)
 
-        x = model.rest_positions
-        # Where the tool waits until the first tool pose: far outside the tissue.
-        self._parked = Pose(x.max(axis=0) + 10.0 * (tool.bounding_radius + float(np.ptp(x))))
         self._organ_of = model.particle_organ
         self._organ_names = [organ.name for organ in model.organs]
         self.poses = self.refused_poses = 0
@@ -268,9 +267,6 @@ class Simulator(Node):
         (the previous one overran) counts as an overrun and starts at once, and the schedule
         restarts from there: missed periods are not made up in a burst."""
         period, stats = 1.0 / self.physics_rate, self._stats
-        if self.physics_nice:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
-                           os.getpriority(os.PRIO_PROCESS, 0) + self.physics_nice)
         deadline = last_step = stats.started = time.monotonic()
         visuals = [[publish, interval, deadline] for publish, interval in self._visuals if interval]
         while not self._stop.is_set():
@@ -278,8 +274,7 @@ class Simulator(Node):
             if wait > 0 and self._stop.wait(wait):
                 break
             try:
-                if not self._paused:
-                    self._step(last_step)
+                self._step(last_step)
                 last_step = time.monotonic()
                 for visual in visuals:               # [publish, interval, due]
                     if last_step >= visual[2]:
@@ -296,10 +291,13 @@ class Simulator(Node):
                 deadline = time.monotonic()
 
     def _step(self, last_step: float) -> None:
-        """One engine step at the latest tool pose, then its feedback (physics thread)."""
+        """One engine step at the latest tool pose, then its feedback (physics thread); none
+        while paused or before the first tool pose."""
         engine, stats = self.engine, self._stats
-        pose = self._pose or self._parked
-        with self._engine_lock:
+        with self._engine_lock:      # pause takes it too: no step starts after pause returned
+            pose = self._pose
+            if self._paused or pose is None:
+                return
             start = time.perf_counter()
             try:
                 result = engine.step(pose)
@@ -365,7 +363,8 @@ class Simulator(Node):
     def _on_pause(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         response.success = True
         response.message = 'was paused' if self._paused else 'paused: last force held'
-        self._paused = True
+        with self._engine_lock:      # a step under way ends first
+            self._paused = True
         self.get_logger().info('paused')
         return response
 
@@ -380,6 +379,11 @@ class Simulator(Node):
     @property
     def paused(self) -> bool:
         return self._paused
+
+    @property
+    def tool_pose(self) -> Pose | None:
+        """The latest accepted tool pose (scene frame), None before the first."""
+        return self._pose
 
     # --- diagnostics -----------------------------------------------------------------------------
 
@@ -401,6 +405,9 @@ class Simulator(Node):
             status.level, status.message = DiagnosticStatus.ERROR, 'physics step failed: reset'
         elif self._paused:
             status.level, status.message = DiagnosticStatus.OK, 'paused'
+        elif self._pose is None:
+            status.level = DiagnosticStatus.OK
+            status.message = 'waiting for the first tool pose (the tissue rests)'
         elif factor < KEEP_UP_FRACTION:
             status.level = DiagnosticStatus.WARN
             status.message = (f'physics cannot keep up: {rate:.0f} of {self.physics_rate:g} Hz, '

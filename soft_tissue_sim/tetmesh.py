@@ -80,6 +80,18 @@ def check(positions: np.ndarray, tets: np.ndarray, name: str) -> None:
                            'zero volume')
 
 
+def _gmsh_tets() -> tuple[np.ndarray, np.ndarray]:
+    """Nodes (n, 3) and linear tets (m, 4), as row indices, of the current gmsh model."""
+    import gmsh
+    tags, coords, _ = gmsh.model.mesh.getNodes()
+    _, nodes = gmsh.model.mesh.getElementsByType(4)
+    if len(tags) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 4), dtype=np.int64)
+    lookup = np.full(int(tags.max()) + 1, -1, dtype=np.int64)
+    lookup[tags.astype(np.int64)] = np.arange(len(tags))
+    return coords.reshape(-1, 3), lookup[nodes.astype(np.int64)].reshape(-1, 4)
+
+
 def read(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """Read a tetrahedral mesh file (.msh any gmsh version, .vtk, .vtu).
 
@@ -94,18 +106,13 @@ def read(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
             try:
                 gmsh.option.setNumber('General.Terminal', 0)
                 gmsh.open(str(path))
-                tags, coords, _ = gmsh.model.mesh.getNodes()
-                _, nodes = gmsh.model.mesh.getElementsByType(4)
+                positions, tets = _gmsh_tets()
             except Exception as exc:  # gmsh raises plain Exception
                 raise TetMeshError(f'{path}: gmsh cannot read it ({exc})') from exc
             finally:
                 gmsh.finalize()
-        if len(tags) == 0:
+        if len(positions) == 0:
             raise TetMeshError(f'{path}: no nodes in the file')
-        lookup = np.full(int(tags.max()) + 1, -1, dtype=np.int64)
-        lookup[tags.astype(np.int64)] = np.arange(len(tags))
-        positions = coords.reshape(-1, 3)
-        tets = lookup[nodes.astype(np.int64)].reshape(-1, 4)
     elif suffix in ('.vtk', '.vtu'):
         import meshio
         try:
@@ -153,17 +160,14 @@ def tetrahedralize(vertices: np.ndarray, faces: np.ndarray, edge_length: float,
             gmsh.option.setNumber('Mesh.Algorithm3D', 1)
             gmsh.option.setNumber('Mesh.Optimize', 1)
             gmsh.model.mesh.generate(3)
-            tags, coords, _ = gmsh.model.mesh.getNodes()
-            _, nodes = gmsh.model.mesh.getElementsByType(4)
+            positions, tets = _gmsh_tets()
         except Exception as exc:  # gmsh raises plain Exception
             raise TetMeshError(f'{name}: gmsh could not tetrahedralise the surface ({exc})') from exc
         finally:
             gmsh.finalize()
-    if len(nodes) == 0:
+    if len(tets) == 0:
         raise TetMeshError(f'{name}: gmsh produced no tetrahedra from the surface')
-    lookup = np.full(int(tags.max()) + 1, -1, dtype=np.int64)
-    lookup[tags.astype(np.int64)] = np.arange(len(tags))
-    positions, tets = compact(coords.reshape(-1, 3), lookup[nodes.astype(np.int64)].reshape(-1, 4))
+    positions, tets = compact(positions, tets)
     tets = orient(positions, tets)
     check(positions, tets, name)
     return positions, tets

@@ -26,10 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .scene import UNITS
 from .tools import Pose
 
-#: Length units a trajectory may be given in, in metres.
-UNITS = {'m': 1.0, 'mm': 1e-3}
 
 REQUIRED = ('t', 'x', 'y', 'z')
 QUATERNION = ('qx', 'qy', 'qz', 'qw')

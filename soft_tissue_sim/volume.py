@@ -1,7 +1,7 @@
 """CT/MRI and label volumes in world coordinates, and organ surfaces from their masks.
 
 A :class:`Volume` is a 3-D voxel array plus the affine that maps voxel indices to world
-coordinates, RAS (+x patient left, +y anterior, +z superior), in METRES. Volumes come from NIfTI
+coordinates, RAS (+x patient right, +y anterior, +z superior), in METRES. Volumes come from NIfTI
 (.nii, .nii.gz, read with nibabel) and NRRD (.nrrd, .nhdr, read with pynrrd) files, or from the
 built-in phantom (:mod:`.phantom`). A label (or segmentation) mask becomes a closed, outward-wound
 triangle surface by :func:`mask_surface`: marching cubes, Taubin smoothing and quadric decimation.

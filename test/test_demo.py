@@ -91,7 +91,7 @@ def test_demo_runs_the_workstation_and_prints_the_summary(scene):
     # it pressed the left block, never the right one
     assert summary['contact_time_s']['left'] > 0.3
     assert summary['contact_time_s']['right'] == 0.0
-    assert 0.0 < summary['force_mean_N'] <= summary['force_peak_N']
+    assert 0.0 < summary['force_mean_N'] <= summary['force_peak_N'] < 3.0   # 6 mm in 10 kPa
     assert 0.0 < summary['device_force_peak_N'] <= 3.3 + 1e-9          # the bridge's clamp
     assert set(summary['cpu_percent']) == {'simulator', 'haptic_bridge', 'virtual_device',
                                            'demo'}

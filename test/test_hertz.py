@@ -1,10 +1,10 @@
 """Hertz contact: a rigid sphere pressed into a block whose bottom is fixed.
 
 F = (4/3) E / (1 - nu^2) sqrt(R) delta^1.5 with nu = 1/4 (the Poisson ratio of a Lloyd spring
-network), bending off. The block is a gmsh Delaunay mesh graded from 2.2 mm edges at the contact to
-about 10 mm at the far boundary, and the engine's backward Euler with a long step (0.05 s) walks through
-quasi-static equilibria as the sphere goes down in 0.5 mm increments (0.1 mm increments give the
-same forces within 1.5%).
+network), bending off. The block is a gmsh Delaunay mesh graded from 2.2 mm edges at the contact
+to about 10 mm at the far boundary, and the engine's backward Euler with a long step (0.05 s)
+walks through quasi-static equilibria as the sphere goes down in 0.5 mm increments (0.1 mm
+increments give the same forces within 1.5%).
 """
 import gmsh
 import numpy as np
@@ -71,13 +71,14 @@ def mesh():
     return x, tets
 
 
-def indent(mesh, youngs_modulus: float):
+def indent(mesh, youngs_modulus: float, beta: float = 0.0):
     """Equilibrium feedback force at each depth, and the reaction of the fixed bottom there."""
     x, tets = mesh
-    part = OrganPart('block', x, tets, Material(youngs_modulus, 1000.0, 1.0, 0.0),
+    part = OrganPart('block', x, tets, Material(youngs_modulus, 1000.0, 1.0, beta),
                      fixed=x[:, 2] <= -DEPTH + 1e-9)
     model = assemble_model([part], [], [], 'scene', np.zeros(3))
-    engine = Engine(model, SphereTool(RADIUS), dt=0.05, tolerance=1e-6, max_iterations=500)
+    engine = Engine(model, SphereTool(RADIUS), dt=0.05, tolerance=1e-6, velocity_tolerance=1e-7,
+                    max_iterations=500)
     depth, results = 0.0, []
     for target in DEPTHS:
         while depth < target - 1e-12:
@@ -117,3 +118,10 @@ def test_doubling_youngs_modulus_doubles_the_force(mesh):
     soft, stiff = indent(mesh, 4e3), indent(mesh, 8e3)
     for (f_soft, _), (f_stiff, _) in zip(soft, stiff):
         assert f_stiff[2] / f_soft[2] == pytest.approx(2.0, rel=0.01)
+
+
+def test_bending_stiffens_indentation_as_documented(mesh):
+    """soft_tissue_sim.forces states an indentation modulus of about E (1 + 4 beta)."""
+    plain = np.array([f[2] for f, _ in indent(mesh, 5e3)])
+    bending = np.array([f[2] for f, _ in indent(mesh, 5e3, beta=0.1)])
+    assert np.all((1.25 < bending / plain) & (bending / plain < 1.55))      # measured 1.36-1.41

@@ -66,10 +66,10 @@ def test_anatomy_is_plausible(phantom):
     liver, gb, kidney = (_points(phantom, n) for n in ('liver', 'gallbladder', 'kidney'))
     spine, ribs = _points(phantom, 'spine'), _points(phantom, 'ribs')
     voxel_l = h ** 3 * 1e3
-    # Liver: on the patient's right (-x), 15-20 cm wide, 1.3-1.8 L, the highest organ.
+    # Liver: on the patient's right (+x in RAS), 15-20 cm wide, 1.3-1.8 L, the highest organ.
     assert 0.15 <= np.ptp(liver[:, 0]) + h <= 0.20
     assert 1.3 <= len(liver) * voxel_l <= 1.8
-    assert liver[:, 0].mean() < -0.03
+    assert liver[:, 0].mean() > 0.03
     assert liver[:, 2].max() > max(gb[:, 2].max(), kidney[:, 2].max()) + 0.05
     # Gallbladder: 8-10 cm long, 3-4 cm wide, under and in front of the liver's centre.
     length, width, _ = _principal_extents(gb, h)
@@ -80,7 +80,7 @@ def test_anatomy_is_plausible(phantom):
     np.testing.assert_allclose(_principal_extents(kidney, h), [0.11, 0.06, 0.04], rtol=0.15)
     assert kidney[:, 1].mean() < liver[:, 1].mean() - 0.03
     assert kidney[:, 2].mean() < liver[:, 2].mean() - 0.05
-    assert kidney[:, 0].mean() < -0.05
+    assert kidney[:, 0].mean() > 0.05
     # Spine at the posterior midline; ribs on both sides, round the liver's height.
     assert abs(spine[:, 0].mean()) < 0.003 and spine[:, 1].mean() < -0.05
     assert ribs[:, 0].min() < -0.12 and ribs[:, 0].max() > 0.12
