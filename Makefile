@@ -25,13 +25,13 @@ $(STAMP): $(DEPS) setup.py setup.cfg package.xml $(SOURCES)
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/haptic-anatomy build-model config/scenes/default.yaml
+	$(BIN)/haptic-anatomy demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q test
 
 bench: $(STAMP)
-	$(BIN)/python bench/build.py
+	for b in build physics collision convert latency sessions; do $(BIN)/python bench/$$b.py; done
 
 clean:
 	rm -rf $(VENV) build install log *.egg-info

@@ -6,7 +6,7 @@ fixed, E = 5 kPa, rho = 1060 kg/m^3, zeta = 0.2, beta = 0.05 as the default scen
 For each model and integrator: 300 steps with the tool far from the tissue (``us_per_step``,
 median wall time of Engine.step, Python overhead and tissue-tissue collision included;
 ``steps_per_s`` = 1e6 / us_per_step), then 500 steps of an 8 mm sphere pressed 3 mm into the
-uppermost surface (along -gravity) while it slides sideways (``contact_us_per_step``).
+uppermost surface (along -gravity, or anterior +y in a scene without gravity) while it slides sideways (``contact_us_per_step``).
 ``kernel_us_per_step`` is the numba work alone (forces + integrator update on the same state,
 best of 20 repeats); ``cg_iterations`` the mean linear-solver iterations; ``stable`` that the
 run stayed finite and bounded (every particle within 0.5 m of its rest position).
@@ -36,6 +36,9 @@ from soft_tissue_sim.tools import Pose, SphereTool  # noqa: E402
 LIVER = Material(youngs_modulus=5000.0, density=1060.0, damping_ratio=0.2, bending_ratio=0.05)
 BLOCKS = {'block_1k': 0.0096, 'block_5k': 0.0059, 'block_20k': 0.0036}   # edge, m
 RADIUS, DEPTH = 0.008, 0.003
+#: the press direction of a scene without gravity (the default scene compensates it): anterior,
+#: +y of the RAS scene frame, where a supine patient is touched from
+ANTERIOR = np.array([0.0, 1.0, 0.0])
 
 
 def models() -> dict[str, TissueModel]:
@@ -69,7 +72,8 @@ def kernel_time(engine: Engine) -> float:
 def run(model: TissueModel, integrator: str, free_steps: int, contact_steps: int) -> dict:
     engine = Engine(model, SphereTool(RADIUS), integrator)
     rest = model.rest_positions
-    up = -model.gravity / np.linalg.norm(model.gravity)
+    g = float(np.linalg.norm(model.gravity))
+    up = -model.gravity / g if g > 0 else ANTERIOR
     far = Pose(rest.max(axis=0) + 0.1)
     stable, times, iterations = True, [], []
 

@@ -1,20 +1,21 @@
 # Overrides that `haptic-anatomy demo` (and `make demo`) loads after config/simulator.yaml,
-# config/bridge.yaml and config/virtual_device.yaml (each node reads its own section).
+# config/bridge.yaml and config/virtual_device.yaml (each node reads its own section; the demo
+# reads all of them and its own `demo` section).
 #
-# The probing target. With config/bridge.yaml (scene = 2 x device + (0, 0, 0.03) m) the target of
-# config/virtual_device.yaml lands on the liver's anterior surface at rest, scene
-# (-0.07, 0.065, 0.06); but the default scene's liver sags under gravity (posterior, -y) within
-# its first second of simulated time, by 4-5 cm held at its dome only and still about 2 cm with
-# a posterior anchor too, and sways by millimetres after: that stroke (down to y = 0.055) never
-# reaches it. The right kidney lies on the posterior wall and stays within 1.5 mm of its rest
-# place: its anterior surface at scene x = -0.09, z = -0.05 is at y = -0.026 m, with no organ
-# above it. The tool (a 5 mm sphere) touches it with its centre at scene y = -0.021, device
-# (-0.045, -0.0105, -0.04); it rests 2 cm (scene) above and presses 8 mm (scene) in.
+# The probing target. The fixed target of config/virtual_device.yaml cannot follow the scene (it
+# missed the default scene's organs once they moved), so the demo computes it from the built
+# model: the tool centre touching the middle of the face of `probe_organ` that the press
+# direction reaches first with no other tissue in the way, mapped into the device frame through
+# the bridge's scale, rotation and offset; it is passed to the virtual device as `target`.
+# An empty probe_organ keeps the virtual device's own target.
+demo:
+  ros__parameters:
+    probe_organ: liver
+
 virtual_device:
   ros__parameters:
-    target: [-0.045, -0.0105, -0.04]    # m, device frame
     press_direction: [0.0, -1.0, 0.0]   # downward (device y is up, scene y is anterior)
-    approach: 0.01                      # m, device frame (2 cm in the scene)
+    approach: 0.01                      # m, device frame (2 cm in the scene at scale 2)
     depth: 0.004                        # m, device frame (8 mm in the scene)
 
 simulator:

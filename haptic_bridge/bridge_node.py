@@ -51,8 +51,9 @@ from msgs_util.convert import (pose_from_msg, pose_stamped, wrench_array, wrench
                                wrench_stamped_from_msg)
 from msgs_util.nodes import (EVENT_QOS, LATCHED_QOS, STREAM_QOS, declare, declare_vector,
                              run_node)
+from soft_tissue_sim.transforms import normalized_quaternion, quaternion_from_rpy
 
-from .mapping import DeviceMapping, normalized_quaternion, quaternion_from_rpy
+from .mapping import UNIT_NORM_RANGE, DeviceMapping
 from .safety import SafetyFilter, SafetyLimits
 
 #: s between two warnings of the same kind
@@ -201,7 +202,7 @@ class HapticBridge(Node):
                      frame: str, now: float) -> np.ndarray | None:
         """Checks of one device pose: its unit quaternion, or None if refused (counted, warned)."""
         log = self.get_logger()
-        unit = normalized_quaternion(quaternion)
+        unit = normalized_quaternion(quaternion, *UNIT_NORM_RANGE)
         if frame not in (self.device_frame, ''):
             log.warning(f'device pose in frame {frame!r}, expected {self.device_frame!r}: '
                         f'refused', throttle_duration_sec=WARN_PERIOD_S)

@@ -26,6 +26,11 @@ closed (a feedback wrench answers a device pose), it watches ``measured_cp``, ``
 - the contact time per organ (wall-clock seconds the tool held particles of it) and the CPU use
   of each process (from /proc/<pid>/stat).
 
+Where the virtual device presses comes from the model (:func:`probe_settings`): the ``demo``
+section of the parameter files names ``probe_organ`` (``liver`` in ``config/demo.yaml``), and the
+target is placed on its exposed face and mapped into the device frame through the bridge's
+parameters, so it follows the scene.
+
 The children are stopped with SIGINT (the bridge sends a zero wrench) and always cleaned up: on
 success, on Ctrl-C or SIGTERM (exit 130), when a child dies or the loop does not close within
 ``--startup-timeout`` (exit 1, with the tail of the children's logs); a child left running after
@@ -50,6 +55,7 @@ from pathlib import Path
 
 import numpy as np
 import rclpy
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.context import Context
@@ -61,7 +67,11 @@ from rclpy.signals import SignalHandlerOptions
 from msgs_util.nodes import EVENT_QOS
 from soft_tissue_sim.builder import model_for_scene
 from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.model import TissueModel
 from soft_tissue_sim.simulator_node import default_scene, share_path
+from soft_tissue_sim.transforms import quaternion_from_rpy
+
+from .mapping import DeviceMapping
 
 #: (node name, module, parameter file in config/), in start order
 NODES = (('simulator', 'soft_tissue_sim.simulator_node', 'simulator.yaml'),
@@ -74,6 +84,8 @@ STOP_GRACE_S, STOP_TIMEOUT_S = 2.0, 10.0
 #: s to wait for the simulator's diagnostics after the run
 DIAGNOSTICS_TIMEOUT_S = 5.0
 LOG_TAIL_LINES = 25
+#: m of free path the probe needs before the surface it presses (its rest and approach)
+PROBE_REACH_M = 0.05
 #: The monitor's queue per stream (messages) and how often it is emptied (s).
 MONITOR_QUEUE, MONITOR_POLL_S = 1000, 0.02
 _PR_SET_PDEATHSIG = 1
@@ -138,9 +150,15 @@ def run_workstation(scene: Path | None, duration: float, params_files: list[Path
     _log(f'model {model.hash[:12]}: {model.n_particles} particles, '
          f'{", ".join(o.name for o in model.organs)} ({time.monotonic() - start:.1f} s)')
 
+    extra = [configs[3], *(Path(p).resolve() for p in params_files)]
+    overrides = {'simulator': {'scene': str(scene)}}
+    probe = probe_settings(model, node_parameters(configs[:3] + extra))
+    if probe is not None:
+        overrides['virtual_device'] = {'target': probe['target_device']}
+        _log(f'probing {probe["organ"]} at scene {probe["target_scene"]} m '
+             f'(device {probe["target_device"]} m)')
     previous = signal.signal(signal.SIGTERM, _interrupt)
-    workstation = Workstation(scene, domain_id, configs[:3],
-                              [configs[3], *(Path(p).resolve() for p in params_files)])
+    workstation = Workstation(domain_id, configs[:3], extra, overrides)
     interrupted = False
     try:
         workstation.start()
@@ -161,7 +179,7 @@ def run_workstation(scene: Path | None, duration: float, params_files: list[Path
         raise DemoFailed(f'nodes did not stop cleanly: {failed}\n{workstation.tails(failed)}')
     workstation.remove_logs()
     summary.update(scene=str(scene), model_hash=model.hash, particles=model.n_particles,
-                   domain_id=domain_id, exit_codes=exits)
+                   domain_id=domain_id, probe=probe, exit_codes=exits)
     return summary
 
 
@@ -172,6 +190,91 @@ def _interrupt(signum, frame) -> None:
 
 def _log(text: str) -> None:
     print(f'[demo] {text}', file=sys.stderr, flush=True)
+
+
+# --- the probing target --------------------------------------------------------------------------
+
+def node_parameters(files: list[Path]) -> dict[str, dict]:
+    """node name -> parameters, from the ``name: {ros__parameters: {...}}`` sections of ROS
+    parameter files, later files overriding earlier ones (as ``--params-file`` does)."""
+    merged: dict[str, dict] = {}
+    for path in files:
+        try:
+            data = yaml.safe_load(Path(path).read_text()) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise InputError(f'{path}: not a readable ROS parameter file ({exc})') from exc
+        if not isinstance(data, dict):
+            raise InputError(f'{path}: a ROS parameter file maps node names to sections')
+        for node, section in data.items():
+            if isinstance(section, dict) and isinstance(section.get('ros__parameters'), dict):
+                merged.setdefault(str(node).lstrip('/'), {}).update(section['ros__parameters'])
+    return merged
+
+
+def probe_settings(model: TissueModel, params: dict[str, dict]) -> dict | None:
+    """Where the virtual device presses: the ``demo`` section's ``probe_organ`` (empty or absent:
+    keep the virtual device's own ``target``), through the bridge's mapping.
+
+    Returns {'organ', 'target_scene', 'target_device'} (m) or None.
+    """
+    organ = params.get('demo', {}).get('probe_organ', '')
+    if not organ:
+        return None
+    try:
+        bridge, device = params['haptic_bridge'], params['virtual_device']
+        mapping = DeviceMapping(scale=float(bridge['scale']),
+                                rotation=quaternion_from_rpy(*bridge['rotation_rpy']),
+                                offset=bridge['offset'])
+        direction = np.asarray(device['press_direction'], dtype=float)
+        radius = float(params['simulator']['tool_radius'])
+    except KeyError as exc:
+        raise InputError(f'the parameter files set no {exc.args[0]} (needed to place the probe '
+                         f'on {organ!r})') from None
+    scene_direction = mapping.matrix @ direction
+    target = probe_target(model, organ, scene_direction, radius)
+    low, high = np.asarray(bridge.get('workspace_min', [-math.inf] * 3)), \
+        np.asarray(bridge.get('workspace_max', [math.inf] * 3))
+    if np.any(target < low) or np.any(target > high):
+        raise InputError(f'the probe target {target.round(4).tolist()} on {organ!r} is outside '
+                         f'the bridge workspace {low.tolist()} .. {high.tolist()}')
+    device_target, _ = mapping.unmap_pose(target, np.array((0.0, 0.0, 0.0, 1.0)))
+    return {'organ': organ, 'target_scene': [round(float(v), 5) for v in target],
+            'target_device': [round(float(v), 5) for v in device_target]}
+
+
+def probe_target(model: TissueModel, organ: str, direction: np.ndarray,
+                 radius: float, reach: float = PROBE_REACH_M) -> np.ndarray:
+    """Scene point (3,) m for the centre of a sphere tool of ``radius`` that touches ``organ``
+    at rest, coming along ``direction`` (3,) (the press direction, scene frame).
+
+    The touched particle is one of the organ's free surface particles with no tissue (any organ,
+    hard tissue, the organ itself) within 2 radius of the tool's straight path over ``reach`` m
+    before it: among those, the one nearest the middle of that exposed face.
+    """
+    try:
+        index = model.organ_index(organ)
+    except KeyError as exc:
+        raise InputError(f'probe_organ: {exc.args[0]}') from None
+    up = -np.asarray(direction, dtype=float)
+    up /= np.linalg.norm(up)
+    x = model.rest_positions
+    obstacles = np.vstack([x, model.hard_vertices])
+    height = obstacles @ up                                     # (k,) along the approach
+    across = obstacles - np.outer(height, up)                   # (k, 3) in the plane across it
+    surface = np.unique(model.surface_triangles)
+    own = surface[(model.particle_organ[surface] == index) & ~model.fixed[surface]]
+    clear = []
+    for i in own:
+        ahead = (height > height[i] + 1e-9) & (height < height[i] + reach)
+        near = np.einsum('ij,ij->i', across[ahead] - across[i], across[ahead] - across[i])
+        if not np.any(near < (2.0 * radius) ** 2):
+            clear.append(i)
+    if not clear:
+        raise InputError(f'probe_organ: no surface of {organ!r} can be reached along '
+                         f'{(-up).round(3).tolist()} without touching other tissue first')
+    middle = across[clear].mean(axis=0)
+    best = clear[int(np.argmin(np.linalg.norm(across[clear] - middle, axis=1)))]
+    return x[best] + radius * up
 
 
 # --- the child processes -------------------------------------------------------------------------
@@ -187,17 +290,18 @@ def _die_with_parent() -> None:
 class Workstation:
     """The node processes, each with its log file; :meth:`stop` always ends them.
 
-    scene : the scene file of the simulator; domain_id : their ROS domain
+    domain_id : their ROS domain
     node_configs : the parameter file of each node of :data:`NODES`, in order
     extra_params : parameter files loaded after them by every node
+    overrides : node name -> {parameter: value}, set last (``-p name:=value``)
     """
 
-    def __init__(self, scene: Path, domain_id: int, node_configs: list[Path],
-                 extra_params: list[Path]) -> None:
-        self.scene = scene
+    def __init__(self, domain_id: int, node_configs: list[Path], extra_params: list[Path],
+                 overrides: dict[str, dict]) -> None:
         self.domain_id = domain_id
         self.node_configs = node_configs
         self.extra_params = extra_params
+        self.overrides = overrides
         self.log_dir = Path(tempfile.mkdtemp(prefix='haptic-anatomy-demo-'))
         self.children: dict[str, subprocess.Popen] = {}
 
@@ -219,8 +323,8 @@ class Workstation:
                        str(config)]
             for extra in self.extra_params:
                 command += ['--params-file', str(extra)]
-            if name == 'simulator':
-                command += ['-p', f'scene:={self.scene}']
+            for key, value in self.overrides.get(name, {}).items():
+                command += ['-p', f'{key}:={json.dumps(value)}']
             with (self.log_dir / f'{name}.log').open('w') as log:
                 self.children[name] = subprocess.Popen(
                     command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
@@ -518,7 +622,9 @@ def format_summary(s: dict) -> str:
         f'  force             peak {s["force_peak_N"]:.3f} N, mean {s["force_mean_N"]:.3f} N in '
         f'contact (simulator); at the device peak {s["device_force_peak_N"]:.3f} N, mean '
         f'{s["device_force_mean_N"]:.3f} N',
-        f'  contact time      {contact or "none"}',
+        f'  contact time      {contact or "none"}'
+        + (f' (pressing {s["probe"]["organ"]} at scene {s["probe"]["target_scene"]} m)'
+           if s.get('probe') else ''),
         f'  CPU               {cpu}',
     ]
     return '\n'.join(lines)

@@ -30,52 +30,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.transforms import (normalized_quaternion, quaternion_conjugate,
+                                        quaternion_matrix, quaternion_multiply)
 
 
 class MappingError(InputError):
     """A device mapping that cannot be used (zero scale, empty workspace, bad rotation)."""
 
 
-# --- quaternions (x, y, z, w) --------------------------------------------------------------------
-
-def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a * b of quaternions (4,) x y z w: rotation b first, then a."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array((aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz))
-
-
-def quaternion_conjugate(q: np.ndarray) -> np.ndarray:
-    """Inverse rotation of a unit quaternion (4,) x y z w."""
-    return np.array((-q[0], -q[1], -q[2], q[3]))
-
-
-def quaternion_matrix(q: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation matrix of a unit quaternion (4,) x y z w."""
-    x, y, z, w = q
-    return np.array(((1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
-                     (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
-                     (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y))))
-
-
-def quaternion_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """Unit quaternion (4,) x y z w of fixed-axis roll (x), then pitch (y), then yaw (z); rad."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return np.array((sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-                     cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy))
-
-
-def normalized_quaternion(q: np.ndarray) -> np.ndarray | None:
-    """q / |q|, or None if q is not finite or too far from unit length (|q| outside 0.5..2)."""
-    norm = float(np.sqrt(q @ q))
-    if not math.isfinite(norm) or not 0.5 < norm < 2.0:
-        return None
-    return q / norm
+#: A quaternion from a device or a parameter is taken as a rotation only if its norm lies strictly
+#: between these: one far from unit length is a broken message or a typo, not a rotation.
+UNIT_NORM_RANGE = (0.5, 2.0)
 
 
 @dataclass
@@ -111,7 +76,7 @@ class DeviceMapping:
         force_scale : > 0, device force per scene force (module docstring)
         max_step : m, scene frame, largest tool move per device sample (inf: no limit)
         """
-        rotation = normalized_quaternion(np.asarray(rotation, dtype=float))
+        rotation = normalized_quaternion(rotation, *UNIT_NORM_RANGE)
         self.workspace_min = np.asarray(workspace_min, dtype=float).reshape(3)
         self.workspace_max = np.asarray(workspace_max, dtype=float).reshape(3)
         if not (math.isfinite(scale) and scale > 0):

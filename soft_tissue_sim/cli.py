@@ -16,6 +16,8 @@ from .errors import InputError
 SUBCOMMANDS = {
     'build-model': ('soft_tissue_sim.builder', 'build the mass-spring model of a scene'),
     'simulate': ('soft_tissue_sim.headless', 'drive the tool along a trajectory, no ROS graph'),
+    'demo': ('haptic_bridge.demo', 'run the workstation (simulator, bridge, virtual device) on a '
+             'scene and print a summary'),
     'replay': ('msgs_util.replay', 'publish a session file on the ROS graph, as ros2 bag play'),
     'recover': ('msgs_util.recover', 'rewrite a cut-off or damaged session file as a complete one'),
 }

@@ -52,9 +52,14 @@ class ToolContact:
         positions : (n, 3) float, m, scene frame; not modified
         returns : indices (c,) int, ascending, of the particles the tool touches at pose_to;
             their targets on the tool surface (c, 3) m; the outward tool normals there (c, 3).
-            Particles touching the tool at pose_from slide on it without friction; a particle
-            the tool meets during the motion is carried on the face that met it, so its target
-            is on the side the tool came from, never behind the tool (:mod:`.tools`).
+            Every candidate inside the tool at pose_to is among them, also one that was already
+            inside at pose_from (tissue that moved into a still or slowly moving tool since the
+            last step): particles touching or inside the tool at pose_from slide on it without
+            friction, and one the tool drew back from is projected from its own position (a
+            motion shorter than a sub-step projects each to the closest surface point at
+            pose_to). A particle the tool meets during the motion is carried on the face that
+            met it, so its target is on the side the tool came from, never behind the tool
+            (:mod:`.tools`).
         """
         positions = np.ascontiguousarray(positions, dtype=np.float64)
         return self.tool.sweep(positions, self.candidates, pose_from, pose_to, self.skin)

@@ -185,13 +185,36 @@ def _feedback(x, f_int, held_contacts, normals, reference, in_contact, first, se
         jacobian[2, 2] += gz * nz
 
 
-def _passive(jacobian: np.ndarray) -> np.ndarray:
+@numba.njit(**_JIT)
+def _passive(jacobian):
     """The nearest symmetric negative semidefinite matrix to the symmetric part of a 3x3
     force Jacobian: a conservative spring that rendering cannot draw energy from."""
     symmetric = 0.5 * (jacobian + jacobian.T)
     values, vectors = np.linalg.eigh(symmetric)
     clamped = (vectors * np.minimum(values, 0.0)) @ vectors.T
     return 0.5 * (clamped + clamped.T)
+
+
+@numba.njit(**_JIT)
+def _diverged(x, bound):
+    """Whether any coordinate of x is non-finite or beyond +-bound."""
+    for i in range(x.shape[0]):
+        for a in range(3):
+            if not abs(x[i, a]) < bound:
+                return True
+    return False
+
+
+@numba.njit(**_JIT)
+def _at_rest(v, f, held):
+    """Whether every velocity is zero and the total force on every particle not held is zero:
+    then an integrator step (and the push-out, which finds nothing new) leaves the state as
+    it is."""
+    for i in range(v.shape[0]):
+        for a in range(3):
+            if v[i, a] != 0.0 or (f[i, a] != 0.0 and not held[i]):
+                return False
+    return True
 
 
 class Engine:
@@ -246,6 +269,9 @@ class Engine:
         self._force = np.zeros(3)
         self._torque = np.zeros(3)
         self._jacobian = np.zeros((3, 3))
+        self._none = np.zeros(0, dtype=np.int64)
+        self._zero = np.zeros(3)
+        self._zero.flags.writeable = False
         self.reset()
         self._warm_up()
 
@@ -267,6 +293,7 @@ class Engine:
         self.time = 0.0
         self.integrator.reset()
         self._was_held[:] = False
+        self._still = False
         self._pose: Pose | None = None
         self._model = LinearContactModel(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros((3, 3)))
 
@@ -276,11 +303,60 @@ class Engine:
         x, v, dt = self.positions, self.velocities, self.dt
         start = self._pose if self._pose is not None else pose
         contacts, targets, normals = self.contact.update(x, start, pose)
+        if len(contacts):
+            held_contacts, released, normals = self._contact(x, v, start, pose, contacts,
+                                                             targets, normals)
+        else:
+            held_contacts = released = self._none
+        field = self.field
+        self._pose = pose
+        self.time += dt
+        if len(held_contacts) == 0 and len(released) == 0 and self._still:
+            # the last step left the tissue at rest and the tool touches nothing: this step
+            # would leave it as it is
+            return StepResult(self.time, self._zero, self._zero, held_contacts, released,
+                              self.integrator.iterations)
+        f_int = field.compute(x, v, self.internal_forces, damping=self.integrator.damped_forces)
+        if len(held_contacts):
+            f_int[held_contacts] = field.particle_forces(x, v, held_contacts)
+        held = self._held
+        held[:] = self.model.fixed
+        held[held_contacts] = True
+        self._was_held[:] = False
+        self._was_held[held_contacts] = True
+        np.add(f_int, self._weight, out=self._total)
+        still = (len(held_contacts) == 0 and len(released) == 0
+                 and _at_rest(v, self._total, held))
+        self.integrator.advance(self.field, x, v, self._total, held)
+        if self.tissue is not None and not _diverged(x, DIVERGED):
+            still = self.tissue.resolve(x, v, skip=held_contacts) == 0 and still
+        self._still = still
+        if len(held_contacts) == 0:
+            self._model = LinearContactModel(pose.position.copy(), self._zero, self._zero,
+                                             np.zeros((3, 3)))
+            return StepResult(self.time, self._zero, self._zero, held_contacts, released,
+                              self.integrator.iterations)
+        net = self.network
+        _feedback(x, f_int, held_contacts, normals, pose.position, self._was_held, net.first,
+                  net.second, net.stiffness, net.bending, net.rest_length, net.rest_direction,
+                  net.one_sided, field.relative_position, field.per_spring, net.adjacency_start,
+                  net.adjacency_spring, self._force, self._torque, self._jacobian)
+        self._model = LinearContactModel(pose.position.copy(), self._force.copy(),
+                                         self._torque.copy(), _passive(self._jacobian))
+        return StepResult(self.time, self._model.force, self._model.torque, held_contacts,
+                          released, self.integrator.iterations)
+
+    def _contact(self, x: np.ndarray, v: np.ndarray, start: Pose, pose: Pose,
+                 contacts: np.ndarray, targets: np.ndarray, normals: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Steps 1-3 of the module docstring for the particles the tool query returned: place
+        them on the tool surface, release those the tissue pulls off it; returns the held
+        contact particles, the released ones (both ascending) and the tool normals at the held
+        ones, (c, 3)."""
         contacts = np.asarray(contacts, dtype=np.int64)
         before = x[contacts]
-        if len(contacts) and substep_count(start.position, start.orientation, pose.position,
-                                           pose.orientation, self.tool.bounding_radius,
-                                           self.tool.min_thickness) == 1:
+        if substep_count(start.position, start.orientation, pose.position, pose.orientation,
+                         self.tool.bounding_radius, self.tool.min_thickness) == 1:
             # a short motion: frictionless contact, each particle slides to the closest point
             inside, surface, normal = self.tool.project(pose, before)
             targets = np.where(inside[:, None], surface, targets)
@@ -292,39 +368,14 @@ class Engine:
         targets = np.ascontiguousarray(targets[keep], dtype=np.float64)
         normals = np.ascontiguousarray(normals[keep], dtype=np.float64)
         velocity_before = v[contacts]
-        _placement(x, v, contacts, targets, dt)
-        field = self.field
+        _placement(x, v, contacts, targets, self.dt)
         # release: the tissue pulls these particles off the tool; those the tool did not push
         # go back where they were
-        pulled = np.einsum('ij,ij->i', field.particle_forces(x, v, contacts), normals) > 0.0
+        pulled = np.einsum('ij,ij->i', self.field.particle_forces(x, v, contacts), normals) > 0.0
         restore = pulled & ~pushed
         x[contacts[restore]] = before[restore]
         v[contacts[restore]] = velocity_before[restore]
-        held_contacts, released = contacts[~pulled], contacts[pulled]
-        f_int = field.compute(x, v, self.internal_forces, damping=self.integrator.damped_forces)
-        f_int[held_contacts] = field.particle_forces(x, v, held_contacts)
-        held = self._held
-        held[:] = self.model.fixed
-        held[held_contacts] = True
-        self._was_held[:] = False
-        self._was_held[held_contacts] = True
-        np.add(f_int, self._weight, out=self._total)
-        self.integrator.advance(self.field, x, v, self._total, held)
-        if self.tissue is not None and float(np.abs(x).max()) < DIVERGED:
-            self.tissue.resolve(x, v, skip=held_contacts)
-        net = self.network
-        _feedback(x, f_int, held_contacts, normals[~pulled], pose.position, self._was_held,
-                  net.first,
-                  net.second, net.stiffness, net.bending, net.rest_length, net.rest_direction,
-                  net.one_sided, field.relative_position, field.per_spring, net.adjacency_start,
-                  net.adjacency_spring, self._force, self._torque, self._jacobian)
-        self.time += dt
-        self._pose = pose
-        jacobian = _passive(self._jacobian) if len(held_contacts) else np.zeros((3, 3))
-        self._model = LinearContactModel(pose.position.copy(), self._force.copy(),
-                                         self._torque.copy(), jacobian)
-        return StepResult(self.time, self._model.force, self._model.torque, held_contacts,
-                          released, self.integrator.iterations)
+        return contacts[~pulled], contacts[pulled], normals[~pulled]
 
     def contact_model(self) -> LinearContactModel:
         """Local linear contact model of the last step (zero before the first step)."""

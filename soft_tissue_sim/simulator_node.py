@@ -25,9 +25,9 @@ Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`; frame = the
   pose, and (2) after every physics step, from the physics thread, the same model of that step at
   the latest pose. Each message carries the stamp of the tool pose it answers, so round trips can
   be matched. (1) gives the lowest pose -> wrench latency (nothing waits for a step: the answer
-  costs tens of microseconds whatever the scene size; measured across processes at 1 kHz on the
-  default scene, physics thread running: p50 0.45 ms, p99 1.3 ms) and renders the force at the
-  pose rate when the physics runs slower than the poses (multirate, as SOFA's LCPForceFeedback);
+  costs tens of microseconds whatever the scene size: about 0.5 ms p50 from another process at
+  1 kHz on this 2-core machine, physics thread running) and renders the force at the pose rate
+  when the physics runs slower than the poses (multirate, as SOFA's LCPForceFeedback);
   (2) brings in the tissue's own motion between poses. A lock keeps the two in order (a later
   message never answers an earlier pose).
 - out ``particles`` (sensor_msgs/PointCloud2: x y z float32 m, organ_id uint32) at

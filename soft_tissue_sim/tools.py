@@ -21,15 +21,21 @@ during one step, which cannot tunnel:
   tool's thinnest dimension per sub-step (the tool cannot pass a particle between two
   sub-steps), and only particles within ``bounding_radius`` of the reference point's path are
   examined (the broad phase);
-- a particle already touching the tool at the start (a contact particle of the last step) slides
-  on the surface without friction: it is moved to the closest surface point at each sub-step;
+- a particle touching or inside the tool at the start (a contact particle of the last step, or
+  tissue that moved into the tool since) slides on the surface without friction: at each
+  sub-step after the start at which it is inside, it is moved to the closest surface point. It
+  touches the tool at the end pose if its slid position is within ``skin`` of the surface there;
+  if not (the tool drew back from where it slid), it still does if its own position is, with
+  the closest surface point to its own position as target: tissue that relaxed into a still or
+  slowly retreating tool stays in contact. A motion of one sub-step thus projects each such
+  particle from its own position to the closest surface point at the end pose;
 - a particle the tool meets during the motion is located where it met it (bisection within the
   sub-step) and carried there, fixed to the tool frame, to the end pose: it ends on the face that
   met it, the leading face, on the side the tool came from; a query at the end pose alone would
   miss it or push it out behind the tool;
 - the result lists the particles touching the tool at the end pose.
 
-Units: metres; quaternions x, y, z, w (ROS order).
+Units: metres; quaternions x, y, z, w (ROS order), rotations from :mod:`.transforms`.
 """
 from __future__ import annotations
 
@@ -44,6 +50,7 @@ import numba
 import numpy as np
 import trimesh
 
+from . import transforms
 from .errors import InputError
 from .proximity import signed_closest_many, surface_topology
 from .scene import UNITS
@@ -70,42 +77,9 @@ class ToolConfigError(InputError):
 
 # --- poses -----------------------------------------------------------------------------------
 
-@numba.njit(**_JIT)
-def quaternion_matrix(q):
-    """Rotation matrix (3, 3) of a unit quaternion q = (x, y, z, w)."""
-    x, y, z, w = q[0], q[1], q[2], q[3]
-    r = np.empty((3, 3))
-    r[0, 0] = 1.0 - 2.0 * (y * y + z * z)
-    r[0, 1] = 2.0 * (x * y - z * w)
-    r[0, 2] = 2.0 * (x * z + y * w)
-    r[1, 0] = 2.0 * (x * y + z * w)
-    r[1, 1] = 1.0 - 2.0 * (x * x + z * z)
-    r[1, 2] = 2.0 * (y * z - x * w)
-    r[2, 0] = 2.0 * (x * z - y * w)
-    r[2, 1] = 2.0 * (y * z + x * w)
-    r[2, 2] = 1.0 - 2.0 * (x * x + y * y)
-    return r
-
-
-@numba.njit(**_JIT)
-def _slerp(q0, q1, s):
-    """Spherical interpolation of unit quaternions along the shorter arc; exact at s = 0 and 1."""
-    if s == 0.0:
-        return q0.copy()
-    if s == 1.0:
-        return q1.copy()
-    dot = q0[0] * q1[0] + q0[1] * q1[1] + q0[2] * q1[2] + q0[3] * q1[3]
-    sign = 1.0
-    if dot < 0.0:
-        sign, dot = -1.0, -dot
-    if dot > 0.9995:  # nearly parallel: normalised linear interpolation
-        a, b = 1.0 - s, s * sign
-    else:
-        theta = math.acos(dot)
-        a = math.sin((1.0 - s) * theta) / math.sin(theta)
-        b = sign * math.sin(s * theta) / math.sin(theta)
-    q = a * q0 + b * q1
-    return q / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+#: The transforms the kernels below call, compiled (one implementation: :mod:`.transforms`).
+_quaternion_matrix = numba.njit(**_JIT)(transforms.quaternion_matrix)
+_quaternion_slerp = numba.njit(**_JIT)(transforms.quaternion_slerp)
 
 
 @numba.njit(**_JIT)
@@ -116,7 +90,7 @@ def _pose_at(p0, q0, p1, q1, s):
         return p0.copy(), q0.copy()
     if s == 1.0:
         return p1.copy(), q1.copy()
-    return (1.0 - s) * p0 + s * p1, _slerp(q0, q1, s)
+    return (1.0 - s) * p0 + s * p1, _quaternion_slerp(q0, q1, s)
 
 
 @numba.njit(**_JIT)
@@ -125,7 +99,7 @@ def _to_local_at(points, s, p0, q0, p1, q1):
     local = np.empty_like(points)
     for j in range(points.shape[0]):
         c, q = _pose_at(p0, q0, p1, q1, s[j])
-        r = quaternion_matrix(q)
+        r = _quaternion_matrix(q)
         for a in range(3):
             local[j, a] = ((points[j, 0] - c[0]) * r[0, a] + (points[j, 1] - c[1]) * r[1, a]
                            + (points[j, 2] - c[2]) * r[2, a])
@@ -160,17 +134,16 @@ class Pose:
 
     def __post_init__(self) -> None:
         position = np.array(self.position, dtype=np.float64).reshape(3)
-        orientation = np.array(self.orientation, dtype=np.float64).reshape(4)
-        norm = float(np.linalg.norm(orientation))
-        if not (np.all(np.isfinite(position)) and np.isfinite(norm)) or norm < 1e-9:
+        orientation = transforms.normalized_quaternion(self.orientation)
+        if orientation is None or not np.all(np.isfinite(position)):
             raise ToolConfigError(f'tool pose is not finite or has a zero quaternion: '
-                                  f'position {position}, orientation {orientation}')
+                                  f'position {position}, orientation {self.orientation}')
         object.__setattr__(self, 'position', position)
-        object.__setattr__(self, 'orientation', orientation / norm)
+        object.__setattr__(self, 'orientation', orientation)
 
     def rotation(self) -> np.ndarray:
         """(3, 3) float: columns are the tool frame's axes in the scene frame."""
-        return quaternion_matrix(self.orientation)
+        return _quaternion_matrix(self.orientation)
 
     def interpolate(self, other: Pose, s: float) -> Pose:
         """The pose a fraction ``s`` (0 to 1) of the way to ``other``: linear in position,
@@ -222,8 +195,10 @@ class Tool(Protocol):
         positions : (n, 3) particle positions, held still during the motion
         candidates : (k,) int, ascending indices of the particles that may touch the tool
         skin : m; particles within it outside the surface at pose_to count as touching
-        returns : indices (c,) int, ascending, of the particles touching the tool at pose_to;
-            their targets (c, 3) on the tool surface at pose_to; outward tool normals (c, 3)
+        returns : indices (c,) int, ascending, of the particles touching the tool at pose_to
+            (every candidate inside the tool at pose_to among them, and every one the tool
+            passed over); their targets (c, 3) on the tool surface at pose_to; outward tool
+            normals (c, 3)
         """
 
 
@@ -337,7 +312,7 @@ def _segment_sweep(positions, candidates, p0, q0, p1, q1, radius, length, boundi
     rotations = np.empty((n + 1, 3, 3))
     for k in range(n + 1):
         centres[k], q = _pose_at(p0, q0, p1, q1, k / n)
-        rotations[k] = quaternion_matrix(q)
+        rotations[k] = _quaternion_matrix(q)
     zero = np.zeros(3)
     count = 0
     for j in range(candidates.shape[0]):
@@ -352,16 +327,19 @@ def _segment_sweep(positions, candidates, p0, q0, p1, q1, radius, length, boundi
             d, sx, sy, sz, nx, ny, nz = _segment_closest(
                 px, py, pz, c[0], c[1], c[2], r[0, 2], r[1, 2], r[2, 2], r[0, 0], r[1, 0],
                 r[2, 0], radius, length)
-            if k == 0:  # touching at the start: slides on the surface, pushed by the tool
+            if k == 0:  # touching or inside at the start: slides on the surface from here on
                 held = d <= skin
-                if d < 0.0:
-                    px, py, pz = sx, sy, sz
                 continue
             if held or d >= 0.0:
                 if k < n:
                     if d < 0.0:
                         px, py, pz = sx, sy, sz
                     continue
+                if held and d > skin:  # the tool drew back from where it slid: is the
+                    # particle itself inside at the end (tissue that relaxed into the tool)?
+                    d, sx, sy, sz, nx, ny, nz = _segment_closest(
+                        positions[i, 0], positions[i, 1], positions[i, 2], c[0], c[1], c[2],
+                        r[0, 2], r[1, 2], r[2, 2], r[0, 0], r[1, 0], r[2, 0], radius, length)
                 if d > skin:
                     break
             else:  # met during the motion: carried with the tool from where it met it
@@ -369,14 +347,14 @@ def _segment_sweep(positions, candidates, p0, q0, p1, q1, radius, length, boundi
                 for _ in range(ENTRY_BISECTIONS):
                     mid = 0.5 * (lo + hi)
                     c, q = _pose_at(p0, q0, p1, q1, mid)
-                    r = quaternion_matrix(q)
+                    r = _quaternion_matrix(q)
                     if _segment_closest(px, py, pz, c[0], c[1], c[2], r[0, 2], r[1, 2], r[2, 2],
                                         r[0, 0], r[1, 0], r[2, 0], radius, length)[0] < 0.0:
                         hi = mid
                     else:
                         lo = mid
                 c, q = _pose_at(p0, q0, p1, q1, hi)
-                r = quaternion_matrix(q)
+                r = _quaternion_matrix(q)
                 d, sx, sy, sz, nx, ny, nz = _segment_closest(
                     px, py, pz, c[0], c[1], c[2], r[0, 2], r[1, 2], r[2, 2], r[0, 0], r[1, 0],
                     r[2, 0], radius, length)
@@ -563,9 +541,8 @@ class MeshTool:
             sd, surface, normals = self.signed_distance(pose, points[active],
                                                         limit=skin if k in (0, n) else 0.0)
             inside = sd < 0.0
-            if k == 0:
+            if k == 0:  # touching or inside at the start: slides on the surface from here on
                 held[active[sd <= skin]] = True
-                points[active[inside]] = surface[inside]
                 continue
             was_held = held[active]
             met = active[~was_held & inside]  # carried with the tool from where it met it
@@ -576,6 +553,15 @@ class MeshTool:
                 hit = (was_held | ~inside) & (sd <= skin)
                 found[active[hit]] = True
                 target[active[hit]], normal[active[hit]] = surface[hit], normals[hit]
+                # the tool drew back from where they slid: are the particles themselves inside
+                # (tissue relaxed into the tool)?
+                left = active[was_held & (sd > skin)]
+                if len(left):
+                    own_sd, own_surface, own_normal = self.signed_distance(
+                        pose, positions[index[left]], limit=skin)
+                    back = own_sd <= skin
+                    found[left[back]] = True
+                    target[left[back]], normal[left[back]] = own_surface[back], own_normal[back]
             else:
                 slide = was_held & inside
                 points[active[slide]] = surface[slide]

@@ -166,6 +166,38 @@ def test_contact_persists_slides_without_friction_and_releases():
     assert len(contact.update(x, pressed, above)[0]) == 0
 
 
+def test_tissue_that_moved_into_a_still_or_slowly_moving_tool_is_caught():
+    """Between two steps the tissue moves into the tool, 0.2 mm deep: the particles the tool held
+    and the free surface particles within 1.5 mm of it. The next query, with the tool still, lifting slowly or
+    moving sideways, returns every particle inside the tool at the new pose, at the closest
+    surface point there."""
+    block = block_model([0.02, 0.02, 0.01], 0.002, MATERIAL)
+    tool = SphereTool(0.003)
+    contact = ToolContact(block, tool)
+    x = block.rest_positions.copy()
+    pressed = Pose([0.0004, 0.0003, 0.0065])
+    index, target, normal = contact.update(x, Pose([0.0004, 0.0003, 0.009]), pressed)
+    x[index] = target - 2e-4 * normal
+    free = np.setdiff1d(contact.candidates, index)
+    sd, surface, normals = tool.signed_distance(pressed, x[free])
+    near = (sd > 0.0) & (sd < 1.5e-3)
+    assert near.sum() >= 6
+    x[free[near]] = surface[near] - 2e-4 * normals[near]
+    moved = np.union1d(index, free[near])
+    ends = {'still': pressed, 'lifting at 1 mm/s': Pose(pressed.position + [0, 0, 1e-6]),
+            'lifting at 0.1 m/s': Pose(pressed.position + [0, 0, 1e-4]),
+            'sideways at 0.1 m/s': Pose(pressed.position + [1e-4, 0, 0])}
+    for case, end in ends.items():
+        got, got_target, got_normal = contact.update(x, pressed, end)
+        inside, surface, normals = tool.project(end, x[contact.candidates])
+        expected = contact.candidates[inside]
+        assert np.isin(moved, expected).all(), case  # 0.2 mm deep, the tool moved 0.1 mm
+        assert np.isin(expected, got).all(), case
+        row = np.searchsorted(got, expected)
+        np.testing.assert_allclose(got_target[row], surface[inside], atol=1e-12, err_msg=case)
+        np.testing.assert_allclose(got_normal[row], normals[inside], atol=1e-12, err_msg=case)
+
+
 def test_tool_contact_is_deterministic(thin_block):
     rng = np.random.default_rng(3)
     x = thin_block.rest_positions + rng.normal(0, 1e-4, thin_block.rest_positions.shape)

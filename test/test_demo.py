@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -18,13 +19,14 @@ from test_simulator_node import TOOL_RADIUS, write_scene
 
 REPO = Path(__file__).resolve().parents[1]
 
-#: The virtual device presses the left block of the two-block scene. With config/bridge.yaml
-#: (scene = 2 x device + (0, 0, 0.03), no rotation) the tool centre touches the block's top
-#: (z = 0.02 m) at scene z = 0.028, device z = -0.001; it rests 1 cm above and presses 6 mm in.
+#: The virtual device presses the left block of the two-block scene from above (the demo places
+#: the target from the model); it rests 1 cm (scene) above and presses 6 mm in.
 PARAMS = f'''
+demo:
+  ros__parameters:
+    probe_organ: left
 virtual_device:
   ros__parameters:
-    target: [-0.015, 0.0, -0.001]
     press_direction: [0.0, 0.0, -1.0]
     approach: 0.005
     depth: 0.003
@@ -96,6 +98,10 @@ def test_demo_runs_the_workstation_and_prints_the_summary(scene):
     assert set(summary['cpu_percent']) == {'simulator', 'haptic_bridge', 'virtual_device',
                                            'demo'}
     assert summary['model_hash'] == model_for_scene(scene).hash
+    # the target: the tool centre touching the left block's top face from above
+    assert summary['probe']['organ'] == 'left'
+    x, y, z = summary['probe']['target_scene']
+    assert -0.05 < x < -0.01 and -0.02 < y < 0.02 and z == pytest.approx(0.02 + TOOL_RADIUS)
     assert_gone(children_of(err).values())
 
 
@@ -111,6 +117,9 @@ def test_a_child_that_dies_ends_the_demo_with_its_log(scene, tmp_path):
     children = children_of(err)
     assert set(children) == {'simulator', 'haptic_bridge', 'virtual_device'}
     assert_gone(children.values())
+    logs = Path(re.search(r'logs in (\S+)', err).group(1))     # kept for the user to read
+    assert (logs / 'haptic_bridge.log').is_file()
+    shutil.rmtree(logs)
 
 
 def test_ctrl_c_stops_every_child(scene):

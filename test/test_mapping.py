@@ -1,11 +1,12 @@
-"""Device -> scene mapping: round trips, rotation of force, workspace clamp, jump limit, clutch."""
+"""Device -> scene mapping: round trips, rotation of force, workspace clamp, jump limit, clutch
+(the quaternion functions it uses are tested in test_transforms.py)."""
 import math
 
 import numpy as np
 import pytest
 
-from haptic_bridge.mapping import (DeviceMapping, MappingError, quaternion_conjugate,
-                                   quaternion_from_rpy, quaternion_matrix, quaternion_multiply)
+from haptic_bridge.mapping import DeviceMapping, MappingError
+from soft_tissue_sim.transforms import quaternion_from_rpy, quaternion_matrix
 
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
 
@@ -13,21 +14,6 @@ IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
 def _random_unit_quaternion(rng):
     q = rng.normal(size=4)
     return q / np.linalg.norm(q)
-
-
-def test_quaternion_helpers_agree_with_rotation_matrices():
-    rng = np.random.default_rng(0)
-    for _ in range(20):
-        a, b = _random_unit_quaternion(rng), _random_unit_quaternion(rng)
-        np.testing.assert_allclose(quaternion_matrix(quaternion_multiply(a, b)),
-                                   quaternion_matrix(a) @ quaternion_matrix(b), atol=1e-12)
-        np.testing.assert_allclose(quaternion_matrix(quaternion_conjugate(a)),
-                                   quaternion_matrix(a).T, atol=1e-12)
-    # yaw 90 degrees about z takes x to y; roll 90 degrees about x takes y to z
-    np.testing.assert_allclose(quaternion_matrix(quaternion_from_rpy(0, 0, math.pi / 2))
-                               @ [1, 0, 0], [0, 1, 0], atol=1e-12)
-    np.testing.assert_allclose(quaternion_matrix(quaternion_from_rpy(math.pi / 2, 0, 0))
-                               @ [0, 1, 0], [0, 0, 1], atol=1e-12)
 
 
 def test_map_and_unmap_round_trip():

@@ -146,6 +146,51 @@ def test_mesh_tool_classifies_a_non_convex_torus():
     assert np.all(np.einsum('ij,ij->i', surface[inside] - core, normal[inside]) > 0)
 
 
+def _icosphere_tool(radius: float) -> MeshTool:
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=radius)
+    return MeshTool(mesh.vertices, mesh.faces)
+
+
+#: A sphere, a capsule whose tip hemisphere is that sphere (the shaft runs up, away from the
+#: particles) and a 1280-triangle mesh of it: the same contact below the reference point.
+ROUND_TOOLS = [SphereTool(0.006), CapsuleTool(0.006, 0.02), _icosphere_tool(0.006)]
+ROUND_IDS = ['sphere', 'capsule', 'mesh']
+
+
+@pytest.mark.parametrize('tool', ROUND_TOOLS, ids=ROUND_IDS)
+def test_sweep_keeps_particles_already_deep_inside_a_still_or_slowly_moving_tool(tool):
+    """Reported: moved 1 um, a 6 mm sphere returned only one of three particles 2-4 mm deep in
+    it (the others were set onto its surface at the start pose, which the tool then left). Every
+    particle inside the tool at the end pose is returned, at its closest surface point there."""
+    points = np.array([[0, 0, 0.0101], [0.003, 0, 0.0105], [0, 0.002, 0.012]])
+    start = Pose([0, 0, 0.012])
+    ends = [start, Pose([0, 0, 0.012 + 1e-6]), Pose([2e-5, -1e-5, 0.012 - 3e-5]),
+            Pose([0, 0, 0.012], _quaternion([1, 0, 0], 1e-3))]
+    for end in ends:
+        index, target, normal = tool.sweep(points, np.arange(3), start, end, 1e-9)
+        assert index.tolist() == [0, 1, 2]
+        inside, surface, normals = tool.project(end, points)
+        assert inside.all()
+        np.testing.assert_allclose(target, surface, atol=1e-12)
+        np.testing.assert_allclose(normal, normals, atol=1e-12)
+
+
+@pytest.mark.parametrize('tool', ROUND_TOOLS, ids=ROUND_IDS)
+def test_sweep_keeps_a_deep_particle_the_tool_draws_back_from_over_several_substeps(tool):
+    """The tool goes up 4 mm in one step (several sub-steps): a particle 1 mm below its centre
+    slides down off the surface it left behind, yet is still 1 mm deep at the end pose: kept,
+    on the bottom of the tool. One 2.5 mm below the centre is 0.5 mm out at the end: released."""
+    points = np.array([[0.0, 0.0, -0.001], [0.0, 0.0, -0.0025]])
+    start, end = Pose([0.0, 0.0, 0.0]), Pose([0.0, 0.0, 0.004])
+    index, target, normal = tool.sweep(points, np.arange(2), start, end, 1e-9)
+    assert index.tolist() == [0]
+    _, surface, normals = tool.project(end, points[:1])
+    np.testing.assert_allclose(target, surface, atol=1e-12)
+    np.testing.assert_allclose(normal, normals, atol=1e-12)
+    np.testing.assert_allclose(target, [[0.0, 0.0, -0.002]], atol=2e-4)  # mesh: its facets
+    assert normal[0] @ [0, 0, -1] > 0.99
+
+
 def test_non_watertight_or_bad_meshes_are_refused(tmp_path):
     mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.002)
     with pytest.raises(ToolConfigError, match='not watertight'):
