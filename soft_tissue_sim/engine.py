@@ -30,6 +30,11 @@ One :meth:`Engine.step` with the tool pose of this step (scene frame):
 F is the force the tissue exerts on the tool, which the device applies to the user's hand:
 pressing down into an organ gives an upward F.
 
+A step after which the tissue is exactly at rest (every velocity zero, zero total force on
+every particle not held, nothing held by the tool, nothing pushed out) is a fixed point: while
+the tool touches nothing, the next steps skip the force pass, the integrator and the push-out,
+which would leave every bit of the state as it is (the default scene before the first touch).
+
 The engine is deterministic: the same model, parameters and sequence of poses give bit-identical
 positions and forces (single-threaded kernels, sums in a fixed order). numba compiles its kernels
 once (``cache=True`` keeps them on disk); the constructor runs one step off the tissue so that no

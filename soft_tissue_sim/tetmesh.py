@@ -7,10 +7,12 @@ for VTK/VTU.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import threading
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -80,6 +82,24 @@ def check(positions: np.ndarray, tets: np.ndarray, name: str) -> None:
                            'zero volume')
 
 
+@contextlib.contextmanager
+def _gmsh(failure: str) -> Iterator:
+    """The gmsh API, initialised quiet for one caller at a time; its errors become
+    :class:`TetMeshError` with ``failure`` as the message."""
+    import gmsh
+    with _GMSH_LOCK:
+        gmsh.initialize(readConfigFiles=False)
+        try:
+            gmsh.option.setNumber('General.Terminal', 0)
+            yield gmsh
+        except TetMeshError:
+            raise
+        except Exception as exc:  # gmsh raises plain Exception
+            raise TetMeshError(f'{failure} ({exc})') from exc
+        finally:
+            gmsh.finalize()
+
+
 def _gmsh_tets() -> tuple[np.ndarray, np.ndarray]:
     """Nodes (n, 3) and linear tets (m, 4), as row indices, of the current gmsh model."""
     import gmsh
@@ -100,17 +120,9 @@ def read(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == '.msh':
-        import gmsh
-        with _GMSH_LOCK:
-            gmsh.initialize(readConfigFiles=False)
-            try:
-                gmsh.option.setNumber('General.Terminal', 0)
-                gmsh.open(str(path))
-                positions, tets = _gmsh_tets()
-            except Exception as exc:  # gmsh raises plain Exception
-                raise TetMeshError(f'{path}: gmsh cannot read it ({exc})') from exc
-            finally:
-                gmsh.finalize()
+        with _gmsh(f'{path}: gmsh cannot read it') as gmsh:
+            gmsh.open(str(path))
+            positions, tets = _gmsh_tets()
         if len(positions) == 0:
             raise TetMeshError(f'{path}: no nodes in the file')
     elif suffix in ('.vtk', '.vtu'):
@@ -138,33 +150,25 @@ def tetrahedralize(vertices: np.ndarray, faces: np.ndarray, edge_length: float,
     vertices : (v, 3) float, m; faces : (f, 3) int; edge_length : m
     returns : positions (n, 3) float, m; tets (m, 4) int, positively oriented
     """
-    import gmsh
-    with _GMSH_LOCK:
-        gmsh.initialize(readConfigFiles=False)
-        try:
-            gmsh.option.setNumber('General.Terminal', 0)
-            gmsh.option.setNumber('General.NumThreads', 1)
-            gmsh.model.add(name)
-            surface = gmsh.model.addDiscreteEntity(2)
-            gmsh.model.mesh.addNodes(2, surface, np.arange(1, len(vertices) + 1),
-                                     np.asarray(vertices, dtype=np.float64).ravel())
-            gmsh.model.mesh.addElementsByType(surface, 2, [], (np.asarray(faces) + 1).ravel())
-            gmsh.model.mesh.classifySurfaces(math.pi, True, True, math.pi)
-            gmsh.model.mesh.createGeometry()
-            loop = gmsh.model.geo.addSurfaceLoop([e[1] for e in gmsh.model.getEntities(2)])
-            gmsh.model.geo.addVolume([loop])
-            gmsh.model.geo.synchronize()
-            gmsh.option.setNumber('Mesh.MeshSizeMin', edge_length)
-            gmsh.option.setNumber('Mesh.MeshSizeMax', edge_length)
-            gmsh.option.setNumber('Mesh.MeshSizeFromCurvature', 0)
-            gmsh.option.setNumber('Mesh.Algorithm3D', 1)
-            gmsh.option.setNumber('Mesh.Optimize', 1)
-            gmsh.model.mesh.generate(3)
-            positions, tets = _gmsh_tets()
-        except Exception as exc:  # gmsh raises plain Exception
-            raise TetMeshError(f'{name}: gmsh could not tetrahedralise the surface ({exc})') from exc
-        finally:
-            gmsh.finalize()
+    with _gmsh(f'{name}: gmsh could not tetrahedralise the surface') as gmsh:
+        gmsh.option.setNumber('General.NumThreads', 1)
+        gmsh.model.add(name)
+        surface = gmsh.model.addDiscreteEntity(2)
+        gmsh.model.mesh.addNodes(2, surface, np.arange(1, len(vertices) + 1),
+                                 np.asarray(vertices, dtype=np.float64).ravel())
+        gmsh.model.mesh.addElementsByType(surface, 2, [], (np.asarray(faces) + 1).ravel())
+        gmsh.model.mesh.classifySurfaces(math.pi, True, True, math.pi)
+        gmsh.model.mesh.createGeometry()
+        loop = gmsh.model.geo.addSurfaceLoop([e[1] for e in gmsh.model.getEntities(2)])
+        gmsh.model.geo.addVolume([loop])
+        gmsh.model.geo.synchronize()
+        gmsh.option.setNumber('Mesh.MeshSizeMin', edge_length)
+        gmsh.option.setNumber('Mesh.MeshSizeMax', edge_length)
+        gmsh.option.setNumber('Mesh.MeshSizeFromCurvature', 0)
+        gmsh.option.setNumber('Mesh.Algorithm3D', 1)
+        gmsh.option.setNumber('Mesh.Optimize', 1)
+        gmsh.model.mesh.generate(3)
+        positions, tets = _gmsh_tets()
     if len(tets) == 0:
         raise TetMeshError(f'{name}: gmsh produced no tetrahedra from the surface')
     positions, tets = compact(positions, tets)
