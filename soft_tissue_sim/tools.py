@@ -320,10 +320,11 @@ def _segment_sweep(positions, candidates, p0, q0, p1, q1, radius, length, boundi
         px, py, pz = positions[i, 0], positions[i, 1], positions[i, 2]
         k_lo, k_hi = _sweep_window(px, py, pz, p0, p1, bounding_radius + skin, n)
         held = False
-        for k in range(k_lo, n + 1):
+        # k = n + 1 is the end pose again, for a held particle's own position (below)
+        for k in range(k_lo, n + 2):
             if not held and k > k_hi:
                 break
-            c, r = centres[k], rotations[k]
+            c, r = centres[min(k, n)], rotations[min(k, n)]
             d, sx, sy, sz, nx, ny, nz = _segment_closest(
                 px, py, pz, c[0], c[1], c[2], r[0, 2], r[1, 2], r[2, 2], r[0, 0], r[1, 0],
                 r[2, 0], radius, length)
@@ -335,12 +336,11 @@ def _segment_sweep(positions, candidates, p0, q0, p1, q1, radius, length, boundi
                     if d < 0.0:
                         px, py, pz = sx, sy, sz
                     continue
-                if held and d > skin:  # the tool drew back from where it slid: is the
-                    # particle itself inside at the end (tissue that relaxed into the tool)?
-                    d, sx, sy, sz, nx, ny, nz = _segment_closest(
-                        positions[i, 0], positions[i, 1], positions[i, 2], c[0], c[1], c[2],
-                        r[0, 2], r[1, 2], r[2, 2], r[0, 0], r[1, 0], r[2, 0], radius, length)
                 if d > skin:
+                    if k == n and held:  # the tool drew back from where it slid: is the
+                        # particle itself inside at the end (tissue that relaxed into the tool)?
+                        px, py, pz = positions[i, 0], positions[i, 1], positions[i, 2]
+                        continue
                     break
             else:  # met during the motion: carried with the tool from where it met it
                 lo, hi = (k - 1) / n, k / n
@@ -530,7 +530,7 @@ class MeshTool:
         near = k_lo <= k_hi
         index, k_lo, k_hi = candidates[near], k_lo[near], k_hi[near]
         points = positions[index]
-        held = np.zeros(len(index), dtype=bool)   # touching at the start: slides on the surface
+        held = np.zeros(len(index), dtype=bool)   # touching or inside at the start: slides
         found = np.zeros(len(index), dtype=bool)  # done: touching at the end
         target, normal = np.empty((len(index), 3)), np.empty((len(index), 3))
         for k in range(int(k_lo.min()) if len(index) else n + 1, n + 1):
@@ -554,7 +554,7 @@ class MeshTool:
                 found[active[hit]] = True
                 target[active[hit]], normal[active[hit]] = surface[hit], normals[hit]
                 # the tool drew back from where they slid: are the particles themselves inside
-                # (tissue relaxed into the tool)?
+                # at the end (tissue that relaxed into the tool)?
                 left = active[was_held & (sd > skin)]
                 if len(left):
                     own_sd, own_surface, own_normal = self.signed_distance(

@@ -138,7 +138,7 @@ def recovery(beta: float) -> np.ndarray:
     assert np.linalg.norm(engine.positions - model.rest_positions, axis=1).max() > 0.005
     trace = []
     for k in range(1000):
-        engine.step(Pose([0.0, 0.0, TOP + 0.002 + 0.0004 * k]))
+        engine.step(Pose([0.0, 0.0, TOP + 0.002 + 0.004 * k]))
         trace.append(np.linalg.norm(engine.positions - model.rest_positions, axis=1).max())
     return np.array(trace)
 
