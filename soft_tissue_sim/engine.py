@@ -281,12 +281,16 @@ class Engine:
         self._warm_up()
 
     def _warm_up(self) -> None:
-        """One step with the tool far from the tissue compiles (or loads) every kernel, and the
-        closest-point query of the tool the first contact will use."""
+        """A step with the tool far from the tissue, then one with the tool on a surface
+        particle, compile (or load from numba's cache) every kernel of the free and the contact
+        paths, so that none compiles while a user is touching the tissue; then back to rest."""
         x = self.model.rest_positions
         far = Pose(x.max(axis=0) + 10.0 * (self.tool.bounding_radius
                                            + float(np.ptp(x, axis=0).max())))
         self.step(far)
+        if len(self.contact.candidates):
+            self.reset()  # the contact step starts at its pose: no sweep in from far away
+            self.step(Pose(x[self.contact.candidates[0]]))
         self.tool.project(far, x[:1])
         self.reset()
 
