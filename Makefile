@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 
 DEPS := $(VENV)/.deps-installed
 SOURCES := $(shell find soft_tissue_sim haptic_bridge msgs_util config launch -type f \
-                 -not -name '*.pyc' 2>/dev/null)
+                 -not -path '*/__pycache__/*' 2>/dev/null)
 
 $(DEPS): requirements.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
