@@ -1,8 +1,9 @@
 """`haptic-anatomy`: the workstation's command-line tool.
 
 Each subcommand lives in the module that does its work; that module provides
-``add_arguments(parser)`` and ``run(args) -> int``. Bad input ends with its message on stderr and
-exit status 2, never a traceback.
+``add_arguments(parser)`` and ``run(args) -> int``; only the chosen subcommand's module is
+imported, so the core stays free of ROS unless a ROS subcommand (demo, replay, recover) is run.
+Bad input ends with its message on stderr and exit status 2, never a traceback.
 """
 from __future__ import annotations
 

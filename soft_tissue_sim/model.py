@@ -64,6 +64,8 @@ class InterfaceInfo:
     organs : names of the two organs; springs run from a particle of the first to one of the second
     capture_distance : m
     stiffness : N/m per spring
+    damping_ratio : dimensionless zeta of the springs' damping (as :class:`Material`)
+    bending_ratio : dimensionless beta of their bending term (as :class:`Material`)
     attached : True if the springs also pull (fused membrane), False for contact only
     """
 
