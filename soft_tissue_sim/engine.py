@@ -5,10 +5,10 @@ One :meth:`Engine.step` with the tool pose of this step (scene frame):
 1. Tool contact (patent step 3): the swept query of :class:`~.collision.ToolContact` over the
    tool's motion since the last step gives the surface particles the tool touches and their
    targets on the tool surface (no tunnelling). When the motion is short (one sub-step of the
-   sweep: no tool point moves more than a quarter of the tool's thickness), a particle inside
-   the tool goes to the closest point of the tool surface instead (**choice**: frictionless
-   contact, the tissue slides over the tool; the sweep carries particles along with the face
-   that met them, which suits fast strokes). A particle outside the tool but within the contact
+   sweep: no tool point moves more than a quarter of the tool's thickness), the query gives a
+   particle inside the tool the closest point of the tool surface (**choice**: frictionless
+   contact, the tissue slides over the tool; over longer motions the sweep carries particles
+   along with the face that met them, which suits fast strokes). A particle outside the tool but within the contact
    ``skin`` stays in contact only if it was held in the last step.
 2. Displacement-driven contact (step 4): those particles are set onto the tool surface, their
    velocity is their displacement over dt; they are held (not integrated) this step, like the
@@ -58,7 +58,7 @@ from .forces import (ForceField, elastic_energy, gravity_forces, kinetic_energy,
                      spring_jacobian)
 from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS
 from .model import TissueModel
-from .tools import Pose, Tool, substep_count
+from .tools import Pose, Tool
 
 _JIT = dict(cache=True, error_model='numpy', nogil=True)
 
@@ -313,8 +313,7 @@ class Engine:
         start = self._pose if self._pose is not None else pose
         contacts, targets, normals = self.contact.update(x, start, pose)
         if len(contacts):
-            held_contacts, released, normals = self._contact(x, v, start, pose, contacts,
-                                                             targets, normals)
+            held_contacts, released, normals = self._contact(x, v, contacts, targets, normals)
         else:
             held_contacts = released = self._none
         field = self.field
@@ -355,7 +354,7 @@ class Engine:
         return StepResult(self.time, self._model.force, self._model.torque, held_contacts,
                           released, self.integrator.iterations)
 
-    def _contact(self, x: np.ndarray, v: np.ndarray, start: Pose, pose: Pose,
+    def _contact(self, x: np.ndarray, v: np.ndarray,
                  contacts: np.ndarray, targets: np.ndarray, normals: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Steps 1-3 of the module docstring for the particles the tool query returned: place
@@ -364,12 +363,6 @@ class Engine:
         ones, (c, 3)."""
         contacts = np.asarray(contacts, dtype=np.int64)
         before = x[contacts]
-        if substep_count(start.position, start.orientation, pose.position, pose.orientation,
-                         self.tool.bounding_radius, self.tool.min_thickness) == 1:
-            # a short motion: frictionless contact, each particle slides to the closest point
-            inside, surface, normal = self.tool.project(pose, before)
-            targets = np.where(inside[:, None], surface, targets)
-            normals = np.where(inside[:, None], normal, normals)
         # a particle outside the tool (within the skin) stays in contact only if it was held
         pushed = np.einsum('ij,ij->i', targets - before, normals) > 0.0
         keep = pushed | self._was_held[contacts]

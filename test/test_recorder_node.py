@@ -34,14 +34,19 @@ RELIABLE = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 BEST_EFFORT = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
-@pytest.fixture(scope='module')
-def node():
+def _own_context_node(name: str):
+    """A node in a context of its own, shut down when the fixture ends."""
     context = rclpy.Context()
     rclpy.init(context=context)
-    test_node = rclpy.create_node('recorder_test_publisher', context=context)
+    test_node = rclpy.create_node(name, context=context)
     yield test_node
     test_node.destroy_node()
     rclpy.try_shutdown(context=context)
+
+
+@pytest.fixture(scope='module')
+def node():
+    yield from _own_context_node('recorder_test_publisher')
 
 
 def _fastdds_segments(pid: int) -> set[str]:
@@ -54,12 +59,7 @@ def _fastdds_segments(pid: int) -> set[str]:
 def private_node():
     """A participant of its own: one that talked to a SIGKILLed process keeps the dead shared-memory
     port mapped, and a new process reusing that port would never hear from it (Fast DDS)."""
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    test_node = rclpy.create_node('recorder_test_killer', context=context)
-    yield test_node
-    test_node.destroy_node()
-    rclpy.try_shutdown(context=context)
+    yield from _own_context_node('recorder_test_killer')
 
 
 @contextmanager

@@ -119,6 +119,15 @@ class Wall(Node):
         self.device_force.append((time.monotonic(), wrench_stamped_from_msg(msg)[0][1]))
 
 
+def close(executor: EventsExecutor, nodes: list[Node], context: Context) -> None:
+    """Remove and destroy the nodes, then end the executor and the context."""
+    for node in nodes:
+        executor.remove_node(node)
+        node.destroy_node()
+    executor.shutdown()
+    rclpy.shutdown(context=context)
+
+
 def test_virtual_device_plays_a_trajectory_open_loop(tmp_path):
     path = tmp_path / 'traj.csv'
     path.write_text(TRAJECTORY)
@@ -142,11 +151,7 @@ def test_virtual_device_plays_a_trajectory_open_loop(tmp_path):
         executor.add_node(device)
         spin_until(executor, lambda: len(poses) > 50 and poses[-1][0][0] >= 0.004, 5.0)
     finally:
-        for node in nodes:
-            executor.remove_node(node)
-            node.destroy_node()
-        executor.shutdown()
-        rclpy.shutdown(context=context)
+        close(executor, nodes, context)
     positions = np.array([p for p, _, _, _ in poses])
     assert {frame for _, _, _, frame in poses} == {'stylus'}
     # every pose lies on the two segments: down the z axis, then along x at z = 0
@@ -187,11 +192,7 @@ def test_closed_loop_through_the_hand_settles_at_the_analytic_equilibrium():
         spin_until(executor, lambda: False, 2.2)
         summary = device.latency_summary()
     finally:
-        for node in nodes:
-            executor.remove_node(node)
-            node.destroy_node()
-        executor.shutdown()
-        rclpy.shutdown(context=context)
+        close(executor, nodes, context)
     assert bridge.mapping.scale == 2.0               # config/bridge.yaml was loaded
     assert device.resets == 0
     assert summary['answered_fraction'] >= 0.8, summary
