@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench sample-session clean
 
 DEPS := $(VENV)/.deps-installed
 SOURCES := $(shell find soft_tissue_sim haptic_bridge msgs_util config launch -type f \
@@ -32,6 +32,12 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	for b in build physics collision convert latency sessions; do $(BIN)/python bench/$$b.py; done
+
+# bags/sample_session.mcap, recorded anew from a short demo (after a change of the physics or of
+# the model builder, whose forces it then no longer reproduces: test/test_resimulate.py says so).
+sample-session: $(STAMP)
+	rm -rf $(VENV)/sample && $(BIN)/haptic-anatomy demo --duration 3 --record $(VENV)/sample
+	mv $(VENV)/sample/session_*.mcap bags/sample_session.mcap && rm -rf $(VENV)/sample
 
 clean:
 	rm -rf $(VENV) build install log *.egg-info

@@ -7,7 +7,9 @@ session_recorder:
   ros__parameters:
     # Relative names resolve in the recorder's namespace; a topic is subscribed when it has a
     # publisher (its type comes from the graph), also if that publisher appears later.
-    topics: [measured_cp, servo_cf, tool_pose, feedback_wrench, joy, /diagnostics, particles]
+    topics: [measured_cp, servo_cf, tool_pose, feedback_wrench, physics_step, simulator_events, joy,
+             /diagnostics, particles, rest_particles, rest_surfaces]
+    parameter_nodes: [simulator, haptic_bridge]   # their parameters go into the file
     rate_limits: ['particles=10.0']     # 'topic=Hz': keep at most this rate, drop the rest
     output: ''                          # file to write; empty: <output_dir>/session_<id>.mcap
     output_dir: .

@@ -51,9 +51,8 @@ from msgs_util.convert import (pose_from_msg, pose_stamped, wrench_array, wrench
                                wrench_stamped_from_msg)
 from msgs_util.nodes import (EVENT_QOS, LATCHED_QOS, STREAM_QOS, declare, declare_vector,
                              run_node)
-from soft_tissue_sim.transforms import normalized_quaternion, quaternion_from_rpy
 
-from .mapping import UNIT_NORM_RANGE, DeviceMapping
+from .mapping import DeviceMapping, check_device_pose
 from .safety import SafetyFilter, SafetyLimits
 
 #: s between two warnings of the same kind
@@ -86,24 +85,24 @@ class HapticBridge(Node):
                                     'frame id of the device poses and wrenches')
         self.scene_frame = declare(self, 'scene_frame', 'scene',
                                    'frame id of the scene (tool pose, feedback)')
-        rpy = declare_vector(self, 'rotation_rpy', (0.0, 0.0, 0.0),
-                             'device -> scene rotation, fixed-axis roll pitch yaw', unit='rad')
-        self.mapping = DeviceMapping(
-            scale=declare(self, 'scale', 1.0, 'scene metres per device metre',
-                          low=1e-3, high=1e3),
-            rotation=quaternion_from_rpy(*rpy),
-            offset=declare_vector(self, 'offset', (0.0, 0.0, 0.0),
-                                  'scene position of the device origin', unit='m'),
-            workspace_min=declare_vector(self, 'workspace_min', (-0.5, -0.5, -0.5),
-                                         'workspace box, lower corner, scene frame', unit='m'),
-            workspace_max=declare_vector(self, 'workspace_max', (0.5, 0.5, 0.5),
-                                         'workspace box, upper corner, scene frame', unit='m'),
-            force_scale=declare(self, 'force_scale', 1.0,
-                                'device force per scene force (not tied to scale)',
-                                low=1e-3, high=1e3),
-            max_step=declare(self, 'max_step', 0.01,
-                             'largest tool move per device sample (pose jump limit), scene frame',
-                             low=1e-6, high=10.0, unit='m'))
+        self.mapping = DeviceMapping.from_parameters({
+            'rotation_rpy': declare_vector(self, 'rotation_rpy', (0.0, 0.0, 0.0),
+                                           'device -> scene rotation, fixed-axis roll pitch yaw',
+                                           unit='rad'),
+            'scale': declare(self, 'scale', 1.0, 'scene metres per device metre',
+                             low=1e-3, high=1e3),
+            'offset': declare_vector(self, 'offset', (0.0, 0.0, 0.0),
+                                     'scene position of the device origin', unit='m'),
+            'workspace_min': declare_vector(self, 'workspace_min', (-0.5, -0.5, -0.5),
+                                            'workspace box, lower corner, scene frame', unit='m'),
+            'workspace_max': declare_vector(self, 'workspace_max', (0.5, 0.5, 0.5),
+                                            'workspace box, upper corner, scene frame', unit='m'),
+            'force_scale': declare(self, 'force_scale', 1.0,
+                                   'device force per scene force (not tied to scale)',
+                                   low=1e-3, high=1e3),
+            'max_step': declare(self, 'max_step', 0.01,
+                                'largest tool move per device sample (pose jump limit), scene '
+                                'frame', low=1e-6, high=10.0, unit='m')})
         self.safety = SafetyFilter(SafetyLimits(
             peak_force=declare(self, 'peak_force', 3.3, 'device peak force limit',
                                low=0.01, high=100.0, unit='N'),
@@ -202,13 +201,9 @@ class HapticBridge(Node):
                      frame: str, now: float) -> np.ndarray | None:
         """Checks of one device pose: its unit quaternion, or None if refused (counted, warned)."""
         log = self.get_logger()
-        unit = normalized_quaternion(quaternion, *UNIT_NORM_RANGE)
-        if frame not in (self.device_frame, ''):
-            log.warning(f'device pose in frame {frame!r}, expected {self.device_frame!r}: '
-                        f'refused', throttle_duration_sec=WARN_PERIOD_S)
-        elif not np.isfinite(position).all() or unit is None:
-            log.warning('device pose with NaN/Inf or a non-unit quaternion: refused',
-                        throttle_duration_sec=WARN_PERIOD_S)
+        unit, problem = check_device_pose(position, quaternion, frame, self.device_frame)
+        if unit is None:
+            log.warning(f'device pose {problem}: refused', throttle_duration_sec=WARN_PERIOD_S)
         elif (stamp and self._last_stamp and stamp < self._last_stamp
               and self.safety.pose_age(now) <= self.safety.limits.pose_timeout):
             log.warning(f'device pose stamp went back {(self._last_stamp - stamp) / 1e6:.3f} ms: '

@@ -69,14 +69,16 @@ from soft_tissue_sim.builder import model_for_scene
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.model import TissueModel
 from soft_tissue_sim.simulator_node import default_scene, share_path
-from soft_tissue_sim.transforms import quaternion_from_rpy
 
 from .mapping import DeviceMapping
 
 #: (node name, module, parameter file in config/), in start order
-NODES = (('simulator', 'soft_tissue_sim.simulator_node', 'simulator.yaml'),
+NODES = (('session_recorder', 'msgs_util.recorder_node', 'recorder.yaml'),
+         ('simulator', 'soft_tissue_sim.simulator_node', 'simulator.yaml'),
          ('haptic_bridge', 'haptic_bridge.bridge_node', 'bridge.yaml'),
          ('virtual_device', 'haptic_bridge.virtual_device', 'virtual_device.yaml'))
+RECORDER, DEVICE = 'session_recorder', 'virtual_device'
+DEFAULT_RECORD_DIR = Path('sessions')
 DEFAULT_DURATION_S = 10.0
 STARTUP_TIMEOUT_S = 60.0
 #: s after SIGINT: SIGTERM to a child still running, then SIGKILL
@@ -108,13 +110,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--startup-timeout', type=float, default=STARTUP_TIMEOUT_S, metavar='S',
                         help=f'seconds for the nodes to close the loop (default '
                              f'{STARTUP_TIMEOUT_S:g})')
+    parser.add_argument('--record', type=Path, default=DEFAULT_RECORD_DIR, metavar='DIR',
+                        help=f'folder of the session recording (default {DEFAULT_RECORD_DIR}/)')
+    parser.add_argument('--no-record', action='store_const', const=None, dest='record',
+                        help='do not record the session')
     parser.add_argument('--json', action='store_true', help='print the summary as one JSON object')
 
 
 def run(args: argparse.Namespace) -> int:
     try:
         summary = run_workstation(args.scene, args.duration, args.params_files, args.domain_id,
-                                  args.startup_timeout)
+                                  args.startup_timeout, args.record)
     except DemoFailed as exc:
         print(f'haptic-anatomy demo: {exc}', file=sys.stderr)
         return 1
@@ -126,8 +132,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_workstation(scene: Path | None, duration: float, params_files: list[Path],
-                    domain_id: int | None, startup_timeout: float) -> dict:
-    """Run the three nodes and the monitor; returns the summary (see the module docstring).
+                    domain_id: int | None, startup_timeout: float,
+                    record: Path | None = None) -> dict:
+    """Run the nodes and the monitor; returns the summary (see the module docstring).
+
+    record : folder of the session file (None: no recorder)
 
     Raises InputError for a bad scene, duration or parameter file (before anything starts),
     DemoFailed if the run does not go through, KeyboardInterrupt on Ctrl-C or SIGTERM; the
@@ -139,9 +148,10 @@ def run_workstation(scene: Path | None, duration: float, params_files: list[Path
     if not 0 <= domain_id <= 232:
         raise InputError(f'--domain-id must be 0 to 232, got {domain_id}')
     scene = (scene or default_scene()).resolve()
-    configs = [share_path('config', name) for _, _, name in NODES]
-    configs.append(share_path('config', 'demo.yaml'))
-    for path in configs + list(params_files):
+    nodes = [node for node in NODES if record is not None or node[0] != RECORDER]
+    configs = [share_path('config', name) for _, _, name in nodes]
+    demo_config = share_path('config', 'demo.yaml')
+    for path in [*configs, demo_config, *params_files]:
         if not Path(path).is_file():
             raise InputError(f'{path}: no such parameter file')
     _log(f'model of {scene} ...')
@@ -150,18 +160,26 @@ def run_workstation(scene: Path | None, duration: float, params_files: list[Path
     _log(f'model {model.hash[:12]}: {model.n_particles} particles, '
          f'{", ".join(o.name for o in model.organs)} ({time.monotonic() - start:.1f} s)')
 
-    extra = [configs[3], *(Path(p).resolve() for p in params_files)]
+    extra = [demo_config, *(Path(p).resolve() for p in params_files)]
     overrides = {'simulator': {'scene': str(scene)}}
-    probe = probe_settings(model, node_parameters(configs[:3] + extra))
+    session = None
+    if record is not None:
+        session_id = time.strftime('%Y%m%dT%H%M%SZ', time.gmtime()) + f'-demo{os.getpid()}'
+        session = (record / f'session_{session_id}.mcap').resolve()
+        session.parent.mkdir(parents=True, exist_ok=True)
+        overrides[RECORDER] = {'output': str(session), 'session_id': session_id,
+                               'scene_path': str(scene), 'model_hash': model.hash,
+                               'discovery_period': 0.1}
+    probe = probe_settings(model, node_parameters(configs + extra))
     if probe is not None:
         overrides['virtual_device'] = {'target': probe['target_device']}
         _log(f'probing {probe["organ"]} at scene {probe["target_scene"]} m '
              f'(device {probe["target_device"]} m)')
     previous = signal.signal(signal.SIGTERM, _interrupt)
-    workstation = Workstation(domain_id, configs[:3], extra, overrides)
+    workstation = Workstation(domain_id, nodes, configs, extra, overrides)
     interrupted = False
     try:
-        workstation.start()
+        workstation.start([name for name, _, _ in nodes if name != DEVICE])
         pids = ', '.join(f'{name} (pid {child.pid})'
                          for name, child in workstation.children.items())
         _log(f'{pids} on ROS domain {domain_id} (localhost); logs in {workstation.log_dir}')
@@ -179,7 +197,8 @@ def run_workstation(scene: Path | None, duration: float, params_files: list[Path
         raise DemoFailed(f'nodes did not stop cleanly: {failed}\n{workstation.tails(failed)}')
     workstation.remove_logs()
     summary.update(scene=str(scene), model_hash=model.hash, particles=model.n_particles,
-                   domain_id=domain_id, probe=probe, exit_codes=exits)
+                   domain_id=domain_id, probe=probe, exit_codes=exits,
+                   session_file=str(session) if session else None)
     return summary
 
 
@@ -222,9 +241,7 @@ def probe_settings(model: TissueModel, params: dict[str, dict]) -> dict | None:
         return None
     try:
         bridge, device = params['haptic_bridge'], params['virtual_device']
-        mapping = DeviceMapping(scale=float(bridge['scale']),
-                                rotation=quaternion_from_rpy(*bridge['rotation_rpy']),
-                                offset=bridge['offset'])
+        mapping = DeviceMapping.from_parameters(bridge)
         direction = np.asarray(device['press_direction'], dtype=float)
         radius = float(params['simulator']['tool_radius'])
     except KeyError as exc:
@@ -291,14 +308,17 @@ class Workstation:
     """The node processes, each with its log file; :meth:`stop` always ends them.
 
     domain_id : their ROS domain
-    node_configs : the parameter file of each node of :data:`NODES`, in order
+    nodes : (name, module, parameter file name) of each node (of :data:`NODES`), in start order
+    node_configs : the parameter file of each node, in order
     extra_params : parameter files loaded after them by every node
     overrides : node name -> {parameter: value}, set last (``-p name:=value``)
     """
 
-    def __init__(self, domain_id: int, node_configs: list[Path], extra_params: list[Path],
+    def __init__(self, domain_id: int, nodes: list[tuple[str, str, str]],
+                 node_configs: list[Path], extra_params: list[Path],
                  overrides: dict[str, dict]) -> None:
         self.domain_id = domain_id
+        self.nodes = nodes
         self.node_configs = node_configs
         self.extra_params = extra_params
         self.overrides = overrides
@@ -315,9 +335,12 @@ class Workstation:
                                                       if p])
         return env
 
-    def start(self) -> None:
+    def start(self, names: list[str]) -> None:
+        """Start the named nodes (of ``nodes``)."""
         env = self.environment()
-        for (name, module, _), config in zip(NODES, self.node_configs):
+        for (name, module, _), config in zip(self.nodes, self.node_configs):
+            if name not in names:
+                continue
             # -P: the working folder does not shadow the code of this demo (PYTHONPATH)
             command = [sys.executable, '-P', '-m', module, '--ros-args', '--params-file',
                        str(config)]
@@ -427,6 +450,16 @@ def _monitor(workstation: Workstation, domain_id: int, duration: float,
         return True
 
     try:
+        if RECORDER in workstation.children:
+            # the device starts once the recorder takes the simulator's steps and the tool poses
+            # (as the simulator does): the session then holds every step and its pose
+            if not spin_while(lambda: not (monitor.count_subscribers('physics_step') >= 1 and
+                                           monitor.count_subscribers('tool_pose') >= 2),
+                              startup_timeout):
+                raise DemoFailed(f'the recorder did not subscribe within {startup_timeout:g} s\n'
+                                 f'{workstation.tails(workstation.children)}')
+        workstation.start([DEVICE])
+        _log(f'{DEVICE} (pid {workstation.children[DEVICE].pid}) started')
         if not spin_while(lambda: not (monitor.loop_closed and monitor.diagnostics),
                           startup_timeout):
             raise DemoFailed(f'the loop did not close within {startup_timeout:g} s (device poses '

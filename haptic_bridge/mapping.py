@@ -26,12 +26,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any, Mapping
 
 import numpy as np
 
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.transforms import (normalized_quaternion, quaternion_conjugate,
-                                        quaternion_matrix, quaternion_multiply)
+                                        quaternion_from_rpy, quaternion_matrix,
+                                        quaternion_multiply)
 
 
 class MappingError(InputError):
@@ -41,6 +43,25 @@ class MappingError(InputError):
 #: A quaternion from a device or a parameter is taken as a rotation only if its norm lies strictly
 #: between these: one far from unit length is a broken message or a typo, not a rotation.
 UNIT_NORM_RANGE = (0.5, 2.0)
+
+
+#: The bridge parameters that define the mapping (``haptic_bridge`` node, config/bridge.yaml).
+MAPPING_PARAMETERS = ('scale', 'rotation_rpy', 'offset', 'workspace_min', 'workspace_max',
+                      'force_scale', 'max_step')
+
+
+def check_device_pose(position: np.ndarray, quaternion: np.ndarray, frame: str,
+                      device_frame: str) -> tuple[np.ndarray | None, str]:
+    """Whether one device sample can drive the tool: (its unit quaternion, '') or (None, why not).
+
+    position : (3,) m; quaternion : (4,) x y z w; frame : its frame id ('' = ``device_frame``)
+    """
+    if frame not in (device_frame, ''):
+        return None, f'in frame {frame!r}, expected {device_frame!r}'
+    unit = normalized_quaternion(quaternion, *UNIT_NORM_RANGE)
+    if not np.isfinite(position).all() or unit is None:
+        return None, 'with NaN/Inf or a non-unit quaternion'
+    return unit, ''
 
 
 @dataclass
@@ -101,6 +122,15 @@ class DeviceMapping:
         self.anchor = np.array((0.0, 0.0, 0.0, 1.0))          # scene-frame orientation re-anchor
         self._tool: MappedPose | None = None                  # last tool pose
         self._held = False
+
+    @classmethod
+    def from_parameters(cls, values: Mapping[str, Any]) -> DeviceMapping:
+        """The mapping of the bridge parameters :data:`MAPPING_PARAMETERS` (``rotation_rpy`` in
+        rad, fixed-axis roll pitch yaw; the others as the constructor takes them)."""
+        return cls(scale=values['scale'], rotation=quaternion_from_rpy(*values['rotation_rpy']),
+                   offset=values['offset'], workspace_min=values['workspace_min'],
+                   workspace_max=values['workspace_max'], force_scale=values['force_scale'],
+                   max_step=values['max_step'])
 
     # --- the pure map ----------------------------------------------------------------------------
 

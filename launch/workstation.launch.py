@@ -1,9 +1,14 @@
-"""The workstation on a real ROS 2 Jazzy install: simulator, haptic_bridge and virtual_device.
+"""The workstation on a real ROS 2 Jazzy install: simulator, haptic_bridge, virtual_device and,
+with ``record:=true``, the session_recorder.
 
     ros2 launch haptic_anatomy workstation.launch.py [scene:=/path/scene.yaml]
         [virtual_device:=false]   # with a real device driver publishing measured_cp
+        [record:=true] [sessions:=/path/folder]
 
-Parameters come from the package share (config/bridge.yaml, config/virtual_device.yaml). A real
+Parameters come from the package share (config/simulator.yaml, config/bridge.yaml,
+config/virtual_device.yaml, config/recorder.yaml). The recorder records the simulator's model
+hash from the simulator's parameters; the session re-simulates exactly when the recorder is up
+before the first tool pose (``haptic-anatomy resimulate`` says when it is not). A real
 driver connects by remapping its topics onto measured_cp (PoseStamped in) and servo_cf
 (WrenchStamped out), e.g. ``device_pose:=/touch/measured_cp``.
 """
@@ -34,6 +39,16 @@ def generate_launch_description() -> LaunchDescription:
                               description='topic of the device pose (PoseStamped)'),
         DeclareLaunchArgument('device_wrench', default_value='servo_cf',
                               description='topic of the device wrench (WrenchStamped)'),
+        DeclareLaunchArgument('record', default_value='false',
+                              description='record the session (session_recorder)'),
+        DeclareLaunchArgument('sessions', default_value='.',
+                              description='folder of the session files'),
+        Node(package=PACKAGE, executable='session_recorder', name='session_recorder',
+             output='screen', parameters=[os.path.join(config, 'recorder.yaml'),
+                                          {'scene_path': scene,
+                                           'output_dir': LaunchConfiguration('sessions')}],
+             remappings=[('measured_cp', device_pose), ('servo_cf', device_wrench)],
+             condition=IfCondition(LaunchConfiguration('record'))),
         Node(package=PACKAGE, executable='simulator', name='simulator', output='screen',
              parameters=[os.path.join(config, 'simulator.yaml'), {'scene': scene}]),
         Node(package=PACKAGE, executable='haptic_bridge', name='haptic_bridge', output='screen',

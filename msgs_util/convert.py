@@ -114,35 +114,41 @@ def wrench_array(force: np.ndarray, torque: np.ndarray | None = None) -> Float64
 
 # --- particle clouds -----------------------------------------------------------------------------
 
-#: PointCloud2 layout of the particle cloud: float32 x y z (m), uint32 organ_id; 16 bytes a point.
+#: PointCloud2 layout of the particle cloud: float32 x y z (m), uint16 organ_id, uint8 contact
+#: (1: the tool holds the particle), one pad byte; 16 bytes a point.
 CLOUD_FIELDS = (
     PointField(name='x', offset=0, datatype=PointField.FLOAT32, count=1),
     PointField(name='y', offset=4, datatype=PointField.FLOAT32, count=1),
     PointField(name='z', offset=8, datatype=PointField.FLOAT32, count=1),
-    PointField(name='organ_id', offset=12, datatype=PointField.UINT32, count=1),
+    PointField(name='organ_id', offset=12, datatype=PointField.UINT16, count=1),
+    PointField(name='contact', offset=14, datatype=PointField.UINT8, count=1),
 )
-_CLOUD_STEP = 16
-
+_CLOUD_DTYPE = np.dtype({'names': ['xyz', 'organ_id', 'contact'],
+                         'formats': [('<f4', 3), '<u2', 'u1'], 'offsets': [0, 12, 14],
+                         'itemsize': 16})
 _FIELD_DTYPES = {PointField.INT8: 'i1', PointField.UINT8: 'u1', PointField.INT16: 'i2',
                  PointField.UINT16: 'u2', PointField.INT32: 'i4', PointField.UINT32: 'u4',
                  PointField.FLOAT32: 'f4', PointField.FLOAT64: 'f8'}
 
 
-def point_cloud(positions: np.ndarray, organ_ids: np.ndarray, stamp: int,
-                frame_id: str) -> PointCloud2:
+def point_cloud(positions: np.ndarray, organ_ids: np.ndarray, stamp: int, frame_id: str,
+                contact: np.ndarray | None = None) -> PointCloud2:
     """PointCloud2 (one row, :data:`CLOUD_FIELDS`) of the particles.
 
     positions : (n, 3) float, m, in ``frame_id`` (sent as float32)
-    organ_ids : (n,) int >= 0, organ index of each particle
+    organ_ids : (n,) int in [0, 65535], organ index of each particle
     stamp : int, ns
+    contact : (n,) bool, particles the tool holds (None: none)
     """
     positions = np.asarray(positions)
     n = len(positions)
-    buffer = np.empty((n, 4), dtype='<f4')
-    buffer[:, :3] = positions
-    buffer.view('<u4')[:, 3] = organ_ids
+    buffer = np.zeros(n, dtype=_CLOUD_DTYPE)
+    buffer['xyz'] = positions
+    buffer['organ_id'] = organ_ids
+    if contact is not None:
+        buffer['contact'] = contact
     msg = PointCloud2(height=1, width=n, fields=list(CLOUD_FIELDS), is_bigendian=False,
-                      point_step=_CLOUD_STEP, row_step=_CLOUD_STEP * n,
+                      point_step=_CLOUD_DTYPE.itemsize, row_step=_CLOUD_DTYPE.itemsize * n,
                       is_dense=bool(np.isfinite(positions.sum())))  # a sum is finite iff all are
     msg.header.stamp = time_msg(stamp)
     msg.header.frame_id = frame_id
@@ -166,11 +172,14 @@ def point_cloud_fields(msg: PointCloud2) -> np.ndarray:
     return rows[:, :msg.width * msg.point_step].copy().view(dtype).reshape(-1)
 
 
-def point_cloud_arrays(msg: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
-    """(positions (n, 3) float64 m, organ_ids (n,) int64) of a particle cloud."""
+def point_cloud_arrays(msg: PointCloud2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(positions (n, 3) float64 m, organ_ids (n,) int64, contact (n,) bool) of a particle
+    cloud of :func:`point_cloud` (contact all False if the cloud has no ``contact`` field)."""
     fields = point_cloud_fields(msg)
     positions = np.stack([fields['x'], fields['y'], fields['z']], axis=1).astype(np.float64)
-    return positions, fields['organ_id'].astype(np.int64)
+    contact = (fields['contact'] != 0 if 'contact' in fields.dtype.names
+               else np.zeros(len(fields), bool))
+    return positions, fields['organ_id'].astype(np.int64), contact
 
 
 # --- organ surfaces ------------------------------------------------------------------------------

@@ -52,6 +52,18 @@ EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                        reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
 
+#: A stream a recording must hold in full (the feedback of each physics step, which re-simulation
+#: replays): reliable, with a second of history at 1 kHz for a subscriber that falls behind, and
+#: transient local, so that a recorder that joins up to a second late still gets every message.
+RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                        reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+#: A log of rare events that a late subscriber (the recorder) still needs in full.
+EVENT_LOG_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                           reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
 #: How long spin_once() waits: also the longest delay before a signal is acted on.
 SPIN_TIMEOUT_S = 0.05
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import heapq
 import io
 import itertools
+import json
 import mmap
 import os
 import struct
@@ -22,7 +23,7 @@ import zlib
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, NamedTuple
+from typing import Any, Callable, Iterable, Iterator, NamedTuple
 
 import lz4.frame
 import yaml
@@ -35,7 +36,8 @@ from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkInde
 
 from soft_tissue_sim.errors import InputError
 
-from .recording import MAGIC, PROFILE, WORKSTATION_TOPICS
+from .recording import (MAGIC, PARAMETERS_METADATA, PROFILE, SESSION_FORMAT, SESSION_METADATA,
+                        WORKSTATION_TOPICS)
 
 _RECORD_HEADER = struct.Struct('<BQ')
 _MESSAGE_FIELDS = struct.Struct('<HIQQ')
@@ -267,6 +269,62 @@ def read_attachment(summary: Summary, index: AttachmentIndex) -> Attachment:
             return _decode(opcode, buf[start:stop])
         except _Damaged as exc:
             raise RecordingFileError(f'{summary.path}: attachment {index.name!r}: {exc}') from None
+
+
+def session_metadata(summary: Summary) -> dict[str, str]:
+    """The ``haptic_anatomy_session`` record of a workstation session of this software's
+    ``session_format``; RecordingFileError for a file without one (not recorded by the
+    ``session_recorder``) or of another format (an older or newer version)."""
+    session = summary.metadata.get(SESSION_METADATA)
+    if session is None:
+        raise RecordingFileError(f'{summary.path}: not a workstation session (no '
+                                 f'{SESSION_METADATA!r} metadata: not recorded by the '
+                                 f'session_recorder)')
+    found = session.get('session_format')
+    if found != SESSION_FORMAT:
+        version = session.get('software_version', 'unknown')
+        raise RecordingFileError(
+            f'{summary.path}: session format {found or "absent"} (recorded by haptic_anatomy '
+            f'{version}); this software reads session format {SESSION_FORMAT} only: the file '
+            'lacks what re-simulation and grading need (older recordings can still be replayed)')
+    return session
+
+
+def recorded_parameters(summary: Summary, node: str) -> dict[str, Any]:
+    """Parameters a session recorded of the node whose name (last component) is ``node``
+    (name -> value); RecordingFileError if there are none or several such nodes."""
+    found = [name for name in summary.metadata if name.startswith(PARAMETERS_METADATA)
+             and name.rsplit('/', 1)[-1] == node]
+    if len(found) != 1:
+        raise RecordingFileError(
+            f'{summary.path}: {"no" if not found else "several"} recorded parameters of a node '
+            f'{node!r} ({", ".join(found) or "the recorder did not see it: was it running?"})')
+    try:
+        return {name: json.loads(text) for name, text in summary.metadata[found[0]].items()}
+    except json.JSONDecodeError as exc:
+        raise RecordingFileError(f'{summary.path}: metadata {found[0]!r} is not JSON '
+                                 f'({exc})') from None
+
+
+def topic_channels(summary: Summary, names: Iterable[str],
+                   optional: Iterable[str] = ()) -> dict[str, Channel]:
+    """name -> channel of each of ``names`` and of those of ``optional`` that are recorded,
+    matched by the topic's last name component (so that a namespaced workstation matches);
+    RecordingFileError naming the topics of ``names`` that are not recorded."""
+    by_name: dict[str, list[Channel]] = {}
+    for channel in summary.channels.values():
+        by_name.setdefault(channel.topic.rsplit('/', 1)[-1], []).append(channel)
+    names = list(names)
+    missing = [n for n in names if n not in by_name]
+    if missing:
+        present = sorted(c.topic for c in summary.channels.values())
+        raise RecordingFileError(f'{summary.path}: the topics {", ".join(missing)} are not in '
+                                 f'the recording (it has {", ".join(present) or "none"})')
+    names += [n for n in optional if n in by_name]
+    several = [n for n in names if len(by_name[n]) > 1]
+    if several:
+        raise RecordingFileError(f'{summary.path}: several topics named {", ".join(several)}')
+    return {n: by_name[n][0] for n in names}
 
 
 def offered_qos(summary: Summary, channel: Channel) -> list[dict]:

@@ -19,7 +19,10 @@ batch is taken; the reader history (``history_depth``) holds what arrives in bet
 which 2-4.6 % is Fast DDS's receive thread and 2.5 % this Python code (about 12 us a message).
 
 Each file starts with a ``haptic_anatomy_session`` metadata record (session id, scene path and
-hash, model hash, every parameter, software version) and the scene file as an attachment.
+hash, model hash, the recorder's parameters, software version, ``session_format``) and the scene
+file as an attachment. The parameters of the nodes of ``parameter_nodes`` (the simulator and the
+bridge: what re-simulation needs) follow, one metadata record ``parameters:<node>`` each (name ->
+JSON value), fetched through the node's parameter services as soon as they appear.
 SIGINT/SIGTERM close the file properly; after SIGKILL or power loss everything up to the last chunk
 (``chunk_period``, 1 s) is on disk and ``haptic-anatomy recover`` completes it. A failed write (disk
 full, file-size limit) stops the recording with an error in the log, leaves a valid file and ends
@@ -43,14 +46,18 @@ import rclpy
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+from rclpy.client import Client
+from rclpy.parameter import parameter_value_to_python
 from rclpy.subscription import Subscription
+from rcl_interfaces.srv import GetParameters, ListParameters
 
 from soft_tissue_sim import __version__
 
 from .convert import NS_PER_S
 from .nodes import ParameterError, declare, run_node
-from .recording import (COMPRESSIONS, SESSION_METADATA, WORKSTATION_TOPICS, DefinitionError,
-                        RecordingStopped, SessionWriter, message_class, qos_profiles_yaml)
+from .recording import (COMPRESSIONS, PARAMETERS_METADATA, SESSION_FORMAT, SESSION_METADATA,
+                        WORKSTATION_NODES, WORKSTATION_TOPICS, DefinitionError, RecordingStopped,
+                        SessionWriter, cpu_name, message_class, qos_profiles_yaml)
 
 
 
@@ -80,6 +87,15 @@ class _Tap:
     kept: int = 0
 
 
+@dataclass
+class _ParameterSnapshot:
+    """The parameters of one node, fetched once (list, then get) into a metadata record."""
+    node: str                   # fully qualified name
+    names: Client               # rcl_interfaces/srv/ListParameters
+    values: Client              # rcl_interfaces/srv/GetParameters
+    requested: bool = False
+
+
 def _parse_rate_limits(node: Node, entries: Sequence[str]) -> dict[str, float]:
     limits = {}
     for entry in entries:
@@ -105,6 +121,8 @@ class SessionRecorder(Node):
         p = self._param
         topics = p('topics', list(WORKSTATION_TOPICS), 'topics to record (relative names resolve '
                    'in the node namespace); each is subscribed when a publisher appears')
+        parameter_nodes = p('parameter_nodes', list(WORKSTATION_NODES), 'nodes whose parameters '
+                            'are recorded (relative names resolve in the node namespace)')
         rate_limits = p('rate_limits', ['particles=10.0'],
                         "'topic=Hz': keep at most this many messages a second (drop the rest)")
         output = p('output', '', 'session file to write (empty: '
@@ -163,6 +181,7 @@ class SessionRecorder(Node):
             self._write_session_header(scene, model_hash)
         except RecordingStopped as exc:
             raise ParameterError(f'{name}: {exc}') from None
+        self._snapshots = [self._snapshot(n) for n in parameter_nodes]
         self._discover()
         self._poll_timer = self.create_timer(poll_period, self._poll)
         self._discovery_timer = self.create_timer(discovery_period, self._discover)
@@ -184,6 +203,17 @@ class SessionRecorder(Node):
             raise ParameterError(f'{self.get_name()}: parameter {parameter}: {topic!r} is not a '
                                  f'valid topic name ({reason})') from None
 
+    def _snapshot(self, node: str) -> _ParameterSnapshot:
+        try:
+            name = self.resolve_service_name(node)
+        except RuntimeError as exc:  # rclpy's RCLError
+            reason = str(exc).removeprefix('failed to resolve name: ').split(', at ')[0]
+            raise ParameterError(f'{self.get_name()}: parameter parameter_nodes: {node!r} is not '
+                                 f'a valid node name ({reason})') from None
+        return _ParameterSnapshot(
+            name, self.create_client(ListParameters, f'{name}/list_parameters'),
+            self.create_client(GetParameters, f'{name}/get_parameters'))
+
     def _read_scene(self, scene_path: str) -> tuple[Path, bytes] | None:
         if not scene_path:
             return None
@@ -203,6 +233,7 @@ class SessionRecorder(Node):
                 'scene_sha256': hashlib.sha256(scene[1]).hexdigest() if scene else '',
                 'started_at_ns': str(now), 'node': self.get_fully_qualified_name(),
                 'ros_distro': os.environ.get('ROS_DISTRO', 'jazzy'),
+                'session_format': SESSION_FORMAT, 'cpu': cpu_name(),
                 'parameters': json.dumps(self._values, sort_keys=True)}
         self.writer.add_metadata(SESSION_METADATA, info)
         if scene:
@@ -212,9 +243,15 @@ class SessionRecorder(Node):
     # -- topics ---------------------------------------------------------------------------------
 
     def _discover(self) -> None:
-        """Subscribe each configured topic that has publishers and is not recorded yet."""
+        """Subscribe each configured topic that has publishers and is not recorded yet; ask each
+        node of ``parameter_nodes`` that has appeared for its parameters."""
         if self.writer.closed:
             return
+        for snapshot in self._snapshots:
+            if not snapshot.requested and snapshot.names.service_is_ready():
+                snapshot.requested = True
+                snapshot.names.call_async(ListParameters.Request()).add_done_callback(
+                    lambda future, snapshot=snapshot: self._on_parameter_names(snapshot, future))
         recorded = {tap.topic for tap in self._taps}
         for topic in self._topics:
             if topic in recorded or topic in self._failed_topics:
@@ -257,6 +294,24 @@ class SessionRecorder(Node):
                                    self._period_ns.get(topic, 0)))
             self.get_logger().info(f'recording {topic} ({types[0]}, {len(infos)} publisher(s), '
                                    f'{qos.reliability.name.lower()})')
+
+    def _on_parameter_names(self, snapshot: _ParameterSnapshot, future) -> None:
+        names = list(future.result().result.names)
+        snapshot.values.call_async(GetParameters.Request(names=names)).add_done_callback(
+            lambda values: self._on_parameter_values(snapshot, names, values))
+
+    def _on_parameter_values(self, snapshot: _ParameterSnapshot, names: list[str],
+                             future) -> None:
+        values = {name: json.dumps(parameter_value_to_python(value))
+                  for name, value in zip(names, future.result().values)}
+        if self.writer.closed:
+            return
+        try:
+            self.writer.add_metadata(PARAMETERS_METADATA + snapshot.node, values)
+        except RecordingStopped as exc:
+            self._stop(exc)
+            return
+        self.get_logger().info(f'recorded the {len(values)} parameters of {snapshot.node}')
 
     # -- recording ------------------------------------------------------------------------------
 

@@ -33,8 +33,10 @@ from __future__ import annotations
 
 import errno
 import functools
+import hashlib
 import importlib
 import os
+import platform
 import re
 import struct
 import sys
@@ -68,13 +70,21 @@ ROSBAG2_METADATA = 'rosbag2'
 ROSBAG2_VERSION = 9
 #: Name of this workstation's metadata record: session id, scene, model hash, parameters, version.
 SESSION_METADATA = 'haptic_anatomy_session'
+#: Its ``session_format``: what the file holds (topics, metadata), for the tools that read it.
+SESSION_FORMAT = '1'
+#: Metadata record of a node's parameters: this prefix + the node's name (name -> JSON value).
+PARAMETERS_METADATA = 'parameters:'
 #: Writer identification in the MCAP header, in the form of rosbag2's ``libmcap 1.4.0``.
 LIBRARY = f'haptic_anatomy {__version__}, mcap-python {_package_version("mcap")}'
 COMPRESSIONS = ('zstd', 'lz4', 'none')
 #: What the workstation records by default (relative names resolve in the recorder's namespace):
-#: device pose and wrench (CRTK names), tool pose, feedback, buttons, diagnostics, particles.
-WORKSTATION_TOPICS = ('measured_cp', 'servo_cf', 'tool_pose', 'feedback_wrench', 'joy',
-                      '/diagnostics', 'particles')
+#: device pose and wrench (CRTK names), tool pose, feedback (per pose and per physics step),
+#: simulator events, buttons, diagnostics, particles, the rest state.
+WORKSTATION_TOPICS = ('measured_cp', 'servo_cf', 'tool_pose', 'feedback_wrench', 'physics_step',
+                      'simulator_events', 'joy', '/diagnostics', 'particles', 'rest_particles',
+                      'rest_surfaces')
+#: Nodes whose parameters a session records (re-simulation needs them).
+WORKSTATION_NODES = ('simulator', 'haptic_bridge')
 #: rmw's RMW_DURATION_INFINITE as rosbag2 writes it (sec, nsec).
 INFINITE_DURATION = (9223372036, 854775807)
 
@@ -96,6 +106,24 @@ _PRIMITIVE_TYPES = frozenset({'bool', 'byte', 'char', 'float32', 'float64', 'int
                               'int16', 'uint16', 'int32', 'uint32', 'int64', 'uint64', 'string'})
 _MAX_DEPTH = 50
 DEFINITION_SEPARATOR = '=' * 80
+
+
+def cpu_name() -> str:
+    """The processor: model name, architecture and a hash of its feature flags (``/proc/cpuinfo``;
+    the architecture alone where that is absent). Floating-point results are reproducible bit for
+    bit on one such processor (the vector instructions used depend on the flags)."""
+    fields: dict[str, str] = {}
+    try:
+        with open('/proc/cpuinfo') as info:
+            for line in info:
+                key, _, value = line.partition(':')
+                fields.setdefault(key.strip(), value.strip())
+    except OSError:
+        pass
+    if 'model name' not in fields:
+        return platform.machine()
+    flags = hashlib.sha256(fields.get('flags', '').encode()).hexdigest()[:8]
+    return f'{fields["model name"]} ({platform.machine()}, flags {flags})'
 
 
 def share_directories() -> list[Path]:

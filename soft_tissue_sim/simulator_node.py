@@ -20,22 +20,29 @@ Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`; frame = the
   scene frame.
 - out ``feedback_wrench`` (geometry_msgs/WrenchStamped, scene frame, N and N m; best effort): the
   force of the tissue on the tool (= on the user's hand: pressing down into an organ gives an
-  upward force). Published (1) on every tool pose, at once, from the executor thread: the last
+  upward force), published on every tool pose, at once, from the executor thread: the last
   step's linear contact model (:meth:`~.engine.LinearContactModel.force_at`) evaluated at the new
-  pose, and (2) after every physics step, from the physics thread, the same model of that step at
-  the latest pose. Each message carries the stamp of the tool pose it answers, so round trips can
-  be matched. (1) gives the lowest pose -> wrench latency (nothing waits for a step: the answer
-  costs tens of microseconds whatever the scene size: about 0.5 ms p50 from another process at
-  1 kHz on this 2-core machine, physics thread running) and renders the force at the pose rate
-  when the physics runs slower than the poses (multirate, as SOFA's LCPForceFeedback);
-  (2) brings in the tissue's own motion between poses. A lock keeps the two in order (a later
-  message never answers an earlier pose).
-- out ``particles`` (sensor_msgs/PointCloud2: x y z float32 m, organ_id uint32) at
-  ``particles_rate``; out ``organ_surfaces`` (visualization_msgs/MarkerArray: one TRIANGLE_LIST
+  pose, stamped with the pose's stamp so that round trips can be matched. Nothing waits for a
+  step: the answer costs tens of microseconds whatever the scene size, and renders the force at
+  the pose rate when the physics runs slower than the poses (multirate, as SOFA's
+  LCPForceFeedback).
+- out ``physics_step`` (geometry_msgs/WrenchStamped, scene frame; reliable, a second of history:
+  a recording must hold every one): the feedback of each physics step (the force and torque of
+  :class:`~.engine.StepResult`), stamped with the stamp of the tool pose the step used. Its
+  publisher's sequence number (which a recording keeps) is the step's index since the node
+  started, counting from 1. ``haptic-anatomy resimulate`` replays a recording by it.
+- out ``simulator_events`` (std_msgs/String; reliable, transient local, the last 100): a JSON
+  object ``{"event": E, "steps": N}`` when E (``reset``, ``failure``, ``pause``, ``resume``)
+  happens after N physics steps; ``reset`` and ``failure`` put the tissue back to rest.
+- out ``particles`` (sensor_msgs/PointCloud2: x y z float32 m, organ_id uint16, contact uint8: 1
+  for the particles the tool holds) at ``particles_rate``, stamped like the step's
+  ``physics_step``; out ``organ_surfaces`` (visualization_msgs/MarkerArray: one TRIANGLE_LIST
   per organ, namespace = organ name, the organ's colour) at ``surfaces_rate``; both from the
   physics thread, so each shows the state of one step.
-- out ``rest_surfaces`` (MarkerArray of the organs at rest) and ``hard_tissue`` (MarkerArray of
-  the rigid surfaces, if any), once, reliable and transient local: late subscribers get them.
+- out ``rest_particles`` (PointCloud2 of the rest positions, same layout), ``rest_surfaces``
+  (MarkerArray of the organs at rest: marker id = organ index, namespace = organ name) and
+  ``hard_tissue`` (MarkerArray of the rigid surfaces, if any), once, reliable and transient
+  local: late subscribers get them.
 - out ``/diagnostics`` (diagnostic_msgs/DiagnosticArray) at ``diagnostics_rate``: physics rate
   reached, step time, real-time factor, overruns, contacts, force, contact time per organ
   (wall-clock seconds during which the tool held particles of that organ), model hash and scene
@@ -60,11 +67,13 @@ resets the tissue to rest (logged, counted, diagnostics ERROR) and the loop goes
 """
 from __future__ import annotations
 
+import json
 import math
 import threading
 import time
 import traceback
 from pathlib import Path
+from typing import Any, Mapping
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -72,18 +81,20 @@ from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from msgs_util.convert import MarkerArrayEncoder, point_cloud, pose_from_msg, wrench_stamped
-from msgs_util.nodes import EVENT_QOS, LATCHED_QOS, STREAM_QOS, ParameterError, declare, run_node
+from msgs_util.nodes import (EVENT_LOG_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS,
+                             ParameterError, declare, run_node)
 from msgs_util.recording import share_directories
 
 from .builder import model_for_scene
 from .engine import Engine
 from .errors import InputError
 from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS
-from .tools import Pose, tool_from_config
+from .tools import Pose, Tool, tool_from_config
 
 PACKAGE = 'haptic_anatomy'
 TOOL_SHAPES = ('sphere', 'capsule', 'mesh')
@@ -169,18 +180,11 @@ class Simulator(Node):
                                    'rate of /diagnostics (0: none)', low=0.0, high=100.0,
                                    unit='Hz')
 
-        if shape not in TOOL_SHAPES:
-            raise ParameterError(f'{self.get_name()}: parameter tool_shape must be one of '
-                                 f'{", ".join(TOOL_SHAPES)}, got {shape!r}')
-        if shape == 'mesh' and not mesh:
-            raise ParameterError(f'{self.get_name()}: parameter tool_mesh must name a closed '
-                                 f'mesh file when tool_shape is mesh')
+        tool = tool_for_parameters({'tool_shape': shape, 'tool_radius': radius,
+                                    'tool_length': length, 'tool_mesh': mesh,
+                                    'tool_mesh_units': mesh_units}, self.get_name())
         self.scene_path = Path(scene).resolve() if scene else default_scene()
         model = model_for_scene(self.scene_path)
-        tool = tool_from_config({'sphere': {'shape': shape, 'radius': radius},
-                                 'capsule': {'shape': shape, 'radius': radius, 'length': length},
-                                 'mesh': {'shape': shape, 'path': mesh, 'units': mesh_units},
-                                 }[shape], where='tool')
         self.engine = Engine(model, tool, integrator, dt)
         self.model_hash = model.hash
         self.frame_id = model.frame_id
@@ -195,6 +199,9 @@ class Simulator(Node):
         self.poses = self.refused_poses = 0
         self._pose: Pose | None = None           # latest accepted tool pose
         self._stamp = 0                          # ns, its stamp
+        self._steps = 0                          # physics_step messages published
+        self._step_stamp = 0                     # ns, stamp of the last step's pose
+        self._held = np.zeros(model.n_particles, bool)  # particles held in the last step
         self._paused = False
         self._stats = _Stats(len(model.organs))
         self._failures_reported = 0              # failed steps at the last diagnostics
@@ -204,6 +211,8 @@ class Simulator(Node):
         self._stop = threading.Event()
 
         self._feedback_pub = self.create_publisher(WrenchStamped, 'feedback_wrench', STREAM_QOS)
+        self._step_pub = self.create_publisher(WrenchStamped, 'physics_step', RECORD_QOS)
+        self._events_pub = self.create_publisher(String, 'simulator_events', EVENT_LOG_QOS)
         self._cloud_pub = self.create_publisher(PointCloud2, 'particles', STREAM_QOS)
         self._surfaces_pub = self.create_publisher(MarkerArray, 'organ_surfaces', STREAM_QOS)
         self._surfaces = MarkerArrayEncoder(
@@ -295,7 +304,8 @@ class Simulator(Node):
         while paused or before the first tool pose."""
         engine, stats = self.engine, self._stats
         with self._engine_lock:      # pause takes it too: no step starts after pause returned
-            pose = self._pose
+            with self._answer_lock:
+                pose, stamp = self._pose, self._stamp
             if self._paused or pose is None:
                 return
             start = time.perf_counter()
@@ -306,15 +316,21 @@ class Simulator(Node):
                     else 'the state went non-finite'
             except Exception:   # an engine bug must not end the node: log it, start afresh
                 failure = traceback.format_exc()
-            if failure is not None:
+            if failure is None:
+                self._steps += 1
+                self._step_pub.publish(wrench_stamped(result.force, result.torque, stamp,
+                                                      self.frame_id))
+                self._step_stamp = stamp
+                self._held[:] = False
+                self._held[result.contacts] = True
+            else:
                 engine.reset()
+                self._held[:] = False
+                self._publish_event('failure')
             elapsed = time.perf_counter() - start
         if failure is not None:
             self.get_logger().error(f'physics step failed, tissue reset to rest: {failure}',
                                     throttle_duration_sec=WARN_PERIOD_S)
-        with self._answer_lock:
-            if self._pose is not None:
-                self._answer()
         with stats.lock:
             stats.steps += 1
             stats.simulated += engine.dt
@@ -331,9 +347,13 @@ class Simulator(Node):
                                    minlength=len(stats.contact_time)) > 0
                 stats.contact_time[held] += min(time.monotonic() - last_step, MAX_CONTACT_GAP_S)
 
+    def _publish_event(self, event: str) -> None:
+        """One ``simulator_events`` message (hold ``_engine_lock``: the step count is exact)."""
+        self._events_pub.publish(String(data=json.dumps({'event': event, 'steps': self._steps})))
+
     def _publish_particles(self) -> None:
         self._cloud_pub.publish(point_cloud(self.engine.positions, self._organ_of,
-                                            self.get_clock().now().nanoseconds, self.frame_id))
+                                            self._step_stamp, self.frame_id, self._held))
 
     def _publish_surfaces(self) -> None:
         self._surfaces_pub.publish(self._surfaces.encode(self.engine.positions,
@@ -342,6 +362,10 @@ class Simulator(Node):
     def _publish_static(self) -> None:
         """The rest surfaces and the hard tissue, once, on latched topics."""
         model, stamp = self.engine.model, self.get_clock().now().nanoseconds
+        self._rest_particles_pub = self.create_publisher(PointCloud2, 'rest_particles',
+                                                         LATCHED_QOS)
+        self._rest_particles_pub.publish(point_cloud(model.rest_positions, self._organ_of, stamp,
+                                                     self.frame_id))
         self._rest_pub = self.create_publisher(MarkerArray, 'rest_surfaces', LATCHED_QOS)
         self._rest_pub.publish(self._surfaces.encode(model.rest_positions, stamp))
         if model.hard_names:
@@ -356,6 +380,8 @@ class Simulator(Node):
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         with self._engine_lock:
             self.engine.reset()
+            self._held[:] = False
+            self._publish_event('reset')
         self.get_logger().info('reset: tissue back to rest')
         response.success, response.message = True, 'tissue back to rest, time 0'
         return response
@@ -364,6 +390,8 @@ class Simulator(Node):
         response.success = True
         response.message = 'was paused' if self._paused else 'paused: last force held'
         with self._engine_lock:      # a step under way ends first
+            if not self._paused:
+                self._publish_event('pause')
             self._paused = True
         self.get_logger().info('paused')
         return response
@@ -372,7 +400,10 @@ class Simulator(Node):
                    response: Trigger.Response) -> Trigger.Response:
         response.success = True
         response.message = 'resumed' if self._paused else 'was running'
-        self._paused = False
+        with self._engine_lock:
+            if self._paused:
+                self._publish_event('resume')
+            self._paused = False
         self.get_logger().info('resumed')
         return response
 
@@ -456,6 +487,28 @@ class Simulator(Node):
     def destroy_node(self) -> None:
         self.stop_physics()
         super().destroy_node()
+
+
+def tool_for_parameters(values: Mapping[str, Any], node: str = 'simulator') -> Tool:
+    """The tool of the simulator parameters ``tool_shape``, ``tool_radius``, ``tool_length``,
+    ``tool_mesh``, ``tool_mesh_units`` (also those a session recorded: re-simulation).
+
+    Raises ParameterError for a shape that is not one of :data:`TOOL_SHAPES` or a mesh shape
+    without a mesh, InputError (from :func:`~.tools.tool_from_config`) for a bad value.
+    """
+    shape = values['tool_shape']
+    if shape not in TOOL_SHAPES:
+        raise ParameterError(f'{node}: parameter tool_shape must be one of '
+                             f'{", ".join(TOOL_SHAPES)}, got {shape!r}')
+    if shape == 'mesh' and not values['tool_mesh']:
+        raise ParameterError(f'{node}: parameter tool_mesh must name a closed mesh file when '
+                             f'tool_shape is mesh')
+    radius = values['tool_radius']
+    return tool_from_config({'sphere': {'shape': shape, 'radius': radius},
+                             'capsule': {'shape': shape, 'radius': radius,
+                                         'length': values['tool_length']},
+                             'mesh': {'shape': shape, 'path': values['tool_mesh'],
+                                      'units': values['tool_mesh_units']}}[shape], where='tool')
 
 
 def _period(rate: float) -> float:

@@ -60,19 +60,26 @@ def test_point_cloud_round_trip_and_layout():
     rng = np.random.default_rng(0)
     positions = rng.normal(size=(5000, 3)) * 0.1
     ids = rng.integers(0, 4, size=5000)
-    msg = point_cloud(positions, ids, 5_000_000_123, 'scene')
+    contact = rng.random(5000) < 0.01
+    msg = point_cloud(positions, ids, 5_000_000_123, 'scene', contact)
     wire = _wire(msg)
     assert isinstance(wire, PointCloud2)
     assert (wire.height, wire.width, wire.point_step, wire.row_step) == (1, 5000, 16, 80000)
-    assert [f.name for f in wire.fields] == ['x', 'y', 'z', 'organ_id']
+    assert [f.name for f in wire.fields] == ['x', 'y', 'z', 'organ_id', 'contact']
     assert wire.is_dense and stamp_ns(wire.header.stamp) == 5_000_000_123
-    p2, ids2 = point_cloud_arrays(wire)
+    p2, ids2, contact2 = point_cloud_arrays(wire)
     np.testing.assert_allclose(p2, positions, atol=1e-7)     # float32 on the wire
     np.testing.assert_array_equal(ids2, ids)
-    # an independent reading of the bytes: little-endian float32 x y z, uint32 id, 16 bytes a point
-    raw = np.frombuffer(bytes(wire.data), dtype=np.dtype([('xyz', '<f4', 3), ('id', '<u4')]))
+    np.testing.assert_array_equal(contact2, contact)
+    # an independent reading of the bytes: little-endian float32 x y z, uint16 id, uint8 contact,
+    # one pad byte, 16 bytes a point
+    raw = np.frombuffer(bytes(wire.data), dtype=np.dtype(
+        [('xyz', '<f4', 3), ('id', '<u2'), ('contact', 'u1'), ('pad', 'u1')]))
     np.testing.assert_array_equal(raw['xyz'], positions.astype(np.float32))
     np.testing.assert_array_equal(raw['id'], ids)
+    np.testing.assert_array_equal(raw['contact'], contact)
+    assert not raw['pad'].any()
+    assert not point_cloud_arrays(point_cloud(positions, ids, 0, 'scene'))[2].any()
 
 
 def test_point_cloud_with_nan_is_not_dense():
@@ -84,7 +91,8 @@ def test_point_cloud_with_nan_is_not_dense():
 def test_point_cloud_fields_reads_foreign_layouts():
     msg = point_cloud(np.arange(6.0).reshape(2, 3), np.array([3, 4]), 0, 'scene')
     msg.is_bigendian = True                       # reinterpret: the reader must honour the flag
-    msg.data = np.frombuffer(bytes(msg.data), '<u4').astype('>u4').tobytes()
+    raw = np.frombuffer(bytes(msg.data), np.dtype([('xyz', '<f4', 3), ('id', '<u2'), ('c', 'u2')]))
+    msg.data = raw.astype([('xyz', '>f4', 3), ('id', '>u2'), ('c', '>u2')]).tobytes()
     fields = point_cloud_fields(msg)
     np.testing.assert_array_equal(fields['x'], [0.0, 3.0])
     np.testing.assert_array_equal(fields['organ_id'], [3, 4])

@@ -1,5 +1,6 @@
-"""``haptic-anatomy demo`` end to end: three node processes over real DDS and the summary; a child
-that dies and a Ctrl-C both end the run with every child stopped."""
+"""``haptic-anatomy demo`` end to end: the node processes over real DDS, the summary and the session
+recording, which re-simulates exactly; a child that dies and a Ctrl-C both end the run with every
+child stopped (and the recording closed)."""
 from __future__ import annotations
 
 import json
@@ -14,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+from msgs_util import reading
+from msgs_util.resimulate import resimulate
 from soft_tissue_sim.builder import model_for_scene
 from test_simulator_node import TOOL_RADIUS, write_scene
 
@@ -77,12 +80,13 @@ def _state(pid: int) -> str:
     return stat[stat.rindex(')') + 2]
 
 
-def test_demo_runs_the_workstation_and_prints_the_summary(scene):
-    process = demo(scene, '--duration', '3', '--json')
+def test_demo_runs_the_workstation_and_prints_the_summary(scene, tmp_path):
+    process = demo(scene, '--duration', '3', '--json', '--record', str(tmp_path))
     out, err = process.communicate(timeout=120)
     assert process.returncode == 0, err
     summary = json.loads(out)
-    assert summary['exit_codes'] == {'simulator': 0, 'haptic_bridge': 0, 'virtual_device': 0}
+    assert summary['exit_codes'] == {'session_recorder': 0, 'simulator': 0, 'haptic_bridge': 0,
+                                     'virtual_device': 0}
     assert summary['duration_s'] == pytest.approx(3.0, abs=0.5)
     assert summary['physics_hz'] > 0.0 and summary['physics_target_hz'] == 1000.0
     assert 0.0 < summary['real_time_factor'] <= 1.05
@@ -95,20 +99,26 @@ def test_demo_runs_the_workstation_and_prints_the_summary(scene):
     assert summary['contact_time_s']['right'] == 0.0
     assert 0.0 < summary['force_mean_N'] <= summary['force_peak_N'] < 3.0   # 6 mm in 10 kPa
     assert 0.0 < summary['device_force_peak_N'] <= 3.3 + 1e-9          # the bridge's clamp
-    assert set(summary['cpu_percent']) == {'simulator', 'haptic_bridge', 'virtual_device',
-                                           'demo'}
+    assert set(summary['cpu_percent']) == {'session_recorder', 'simulator', 'haptic_bridge',
+                                           'virtual_device', 'demo'}
     assert summary['model_hash'] == model_for_scene(scene).hash
     # the target: the tool centre touching the left block's top face from above
     assert summary['probe']['organ'] == 'left'
     x, y, z = summary['probe']['target_scene']
     assert -0.05 < x < -0.01 and -0.02 < y < 0.02 and z == pytest.approx(0.02 + TOOL_RADIUS)
     assert_gone(children_of(err).values())
+    # the session: recorded from before the first step, so it re-simulates bit for bit
+    session = Path(summary['session_file'])
+    assert session.parent == tmp_path and list(tmp_path.iterdir()) == [session]
+    result = resimulate(session)
+    assert result.steps > 300 and result.missing_steps == 0
+    assert result.exact and result.max_force_diff == 0.0, result
 
 
 def test_a_child_that_dies_ends_the_demo_with_its_log(scene, tmp_path):
     bad = tmp_path / 'bad.yaml'
     bad.write_text('haptic_bridge:\n  ros__parameters:\n    peak_force: 500.0\n')
-    process = demo(scene, '--duration', '30', '--params-file', str(bad))
+    process = demo(scene, '--duration', '30', '--params-file', str(bad), '--no-record')
     out, err = process.communicate(timeout=120)
     assert process.returncode == 1, err
     assert 'haptic_bridge ended early (exit status 2)' in err
@@ -122,8 +132,8 @@ def test_a_child_that_dies_ends_the_demo_with_its_log(scene, tmp_path):
     shutil.rmtree(logs)
 
 
-def test_ctrl_c_stops_every_child(scene):
-    process = demo(scene, '--duration', '30')
+def test_ctrl_c_stops_every_child_and_closes_the_recording(scene, tmp_path):
+    process = demo(scene, '--duration', '30', '--record', str(tmp_path))
     err = ''
     deadline = time.monotonic() + 60.0
     while 'probing for' not in err:
@@ -134,3 +144,5 @@ def test_ctrl_c_stops_every_child(scene):
     assert process.returncode == 130, err + rest
     assert 'interrupted' in rest
     assert_gone(children_of(err).values())
+    summary = reading.read_summary(next(tmp_path.glob('session_*.mcap')))   # closed: complete
+    assert summary.message_counts()['/physics_step'] > 0

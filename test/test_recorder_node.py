@@ -9,6 +9,7 @@ import resource
 import signal
 import subprocess
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
+import rclpy.executors
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
@@ -27,7 +29,8 @@ from sensor_msgs.msg import PointCloud2
 
 from msgs_util import reading, recover as recover_mod
 from msgs_util.convert import point_cloud, pose_stamped, wrench_stamped
-from msgs_util.recording import SESSION_METADATA, share_directories
+from msgs_util.recording import (PARAMETERS_METADATA, SESSION_FORMAT, SESSION_METADATA,
+                                 share_directories)
 
 REPO = Path(__file__).resolve().parents[1]
 RELIABLE = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -101,30 +104,44 @@ def stop(proc: subprocess.Popen, sig: int = signal.SIGINT) -> str:
 
 def test_records_what_is_published_as_rosbag2_would(node, tmp_path):
     output = tmp_path / 'session.mcap'
-    with recorder(output, 'scene_path:=config/scenes/default.yaml', 'model_hash:=sha-xyz',
-                  'chunk_period:=0.3', 'session_id:=s-42') as proc:
-        # published after the recorder started: picked up when they appear
-        poses = node.create_publisher(PoseStamped, 'measured_cp', RELIABLE)
-        wrenches = node.create_publisher(WrenchStamped, 'servo_cf', BEST_EFFORT)
-        clouds = node.create_publisher(PointCloud2, 'particles', RELIABLE)
-        wait_matched([poses, wrenches, clouds])
-        sent_at = []
-        rng = np.random.default_rng(1)
-        start = time.monotonic()
-        for k in range(300):
-            before = time.time_ns()
-            poses.publish(pose_stamped(np.array([k * 1e-3, 0.0, 0.0]), np.array([0, 0, 0, 1.0]),
-                                       before, 'device'))
-            sent_at.append((before, time.time_ns()))
-            wrenches.publish(wrench_stamped(np.array([0.0, 0.0, k]), np.zeros(3), before, 'device'))
-            if k % 8 == 0:  # about 60 Hz
-                clouds.publish(point_cloud(rng.normal(size=(5000, 3)), np.zeros(5000, int),
-                                           before, 'scene'))
-            time.sleep(max(0.0, start + (k + 1) * 0.002 - time.monotonic()))
-        published_clouds = len(range(0, 300, 8))
-        span = time.monotonic() - start
-        time.sleep(0.3)
-        log = stop(proc)
+    if not node.has_parameter('gain'):
+        node.declare_parameter('gain', 2.5)
+    # the node answers the recorder's parameter requests meanwhile
+    executor = rclpy.executors.SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    try:
+        with recorder(output, 'scene_path:=config/scenes/default.yaml', 'model_hash:=sha-xyz',
+                      'chunk_period:=0.3', 'session_id:=s-42',
+                      'parameter_nodes:=[recorder_test_publisher, absent_node]') as proc:
+            # published after the recorder started: picked up when they appear
+            poses = node.create_publisher(PoseStamped, 'measured_cp', RELIABLE)
+            wrenches = node.create_publisher(WrenchStamped, 'servo_cf', BEST_EFFORT)
+            clouds = node.create_publisher(PointCloud2, 'particles', RELIABLE)
+            wait_matched([poses, wrenches, clouds])
+            sent_at = []
+            rng = np.random.default_rng(1)
+            start = time.monotonic()
+            for k in range(300):
+                before = time.time_ns()
+                poses.publish(pose_stamped(np.array([k * 1e-3, 0.0, 0.0]),
+                                           np.array([0, 0, 0, 1.0]), before, 'device'))
+                sent_at.append((before, time.time_ns()))
+                wrenches.publish(wrench_stamped(np.array([0.0, 0.0, k]), np.zeros(3), before,
+                                                'device'))
+                if k % 8 == 0:  # about 60 Hz
+                    clouds.publish(point_cloud(rng.normal(size=(5000, 3)), np.zeros(5000, int),
+                                               before, 'scene'))
+                time.sleep(max(0.0, start + (k + 1) * 0.002 - time.monotonic()))
+            published_clouds = len(range(0, 300, 8))
+            span = time.monotonic() - start
+            time.sleep(0.3)
+            log = stop(proc)
+    finally:
+        executor.shutdown()
+        spinner.join()
+        executor.remove_node(node)
     assert proc.returncode == 0 and 'Traceback' not in log, log
     for publisher in (poses, wrenches, clouds):
         node.destroy_publisher(publisher)
@@ -171,6 +188,11 @@ def test_records_what_is_published_as_rosbag2_would(node, tmp_path):
     summary = reading.read_summary(output)
     session = summary.metadata[SESSION_METADATA]
     assert session['session_id'] == 's-42' and session['model_hash'] == 'sha-xyz'
+    assert session['session_format'] == SESSION_FORMAT
+    # the parameters of the nodes named: of those that were there
+    recorded = summary.metadata[PARAMETERS_METADATA + '/recorder_test_publisher']
+    assert json.loads(recorded['gain']) == 2.5 and json.loads(recorded['use_sim_time']) is False
+    assert PARAMETERS_METADATA + '/absent_node' not in summary.metadata
     assert session['scene_attachment'] == 'default.yaml' and session['software_version']
     parameters = json.loads(session['parameters'])
     assert parameters['chunk_period'] == 0.3 and parameters['rate_limits'] == ['particles=10.0']

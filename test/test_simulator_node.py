@@ -2,6 +2,7 @@
 and a probe in one executor) and across processes (the node as a child process)."""
 from __future__ import annotations
 
+import json
 import math
 import signal
 import subprocess
@@ -21,12 +22,14 @@ from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from msgs_util.convert import (point_cloud_arrays, pose_stamped, stamp_ns,
                                wrench_stamped_from_msg)
-from msgs_util.nodes import EVENT_QOS, LATCHED_QOS, STREAM_QOS, ParameterError, spin_until
+from msgs_util.nodes import (EVENT_LOG_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS,
+                             ParameterError, spin_until)
 from soft_tissue_sim.builder import model_for_scene
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.simulator_node import Simulator, default_scene
@@ -91,8 +94,13 @@ class Probe(Node):
         self.clouds: list[PointCloud2] = []
         self.surfaces: list[MarkerArray] = []
         self.diagnostics: list[dict[str, str]] = []
+        self.steps: list[tuple[np.ndarray, int]] = []     # physics_step: (force, stamp)
+        self.events: list[dict] = []
         self.create_subscription(WrenchStamped, 'feedback_wrench', self._on_feedback,
                                  STREAM_QOS)
+        self.create_subscription(WrenchStamped, 'physics_step', self._on_step, RECORD_QOS)
+        self.create_subscription(String, 'simulator_events',
+                                 lambda m: self.events.append(json.loads(m.data)), EVENT_LOG_QOS)
         self.create_subscription(PointCloud2, 'particles', self.clouds.append, STREAM_QOS)
         self.create_subscription(MarkerArray, 'organ_surfaces', self.surfaces.append,
                                  STREAM_QOS)
@@ -105,6 +113,11 @@ class Probe(Node):
         force, _, stamp, frame = wrench_stamped_from_msg(msg)
         self.feedback.setdefault(stamp, []).append((force, frame))
         self.last_feedback = (force, stamp)
+
+    def _on_step(self, msg: WrenchStamped) -> None:
+        force, _, stamp, frame = wrench_stamped_from_msg(msg)
+        assert frame == 'scene'
+        self.steps.append((force, stamp))
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         for status in msg.status:
@@ -154,7 +167,7 @@ def call(executor, probe: Probe, name: str) -> Trigger.Response:
     return future.result()
 
 
-def next_cloud(executor, probe: Probe) -> tuple[np.ndarray, np.ndarray]:
+def next_cloud(executor, probe: Probe) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     count = len(probe.clouds)
     assert spin_until(executor, lambda: len(probe.clouds) > count, 2.0)
     return point_cloud_arrays(probe.clouds[-1])
@@ -204,6 +217,30 @@ def test_pressing_down_pushes_the_tool_up_and_out_of_contact_the_force_is_zero(g
     assert {frame for replies in probe.feedback.values() for _, frame in replies} == {'scene'}
 
 
+def test_each_physics_step_is_published_with_the_stamp_of_its_pose(graph):
+    executor, simulator, probe, model = graph
+    probe.steps.clear()
+    probe.clouds.clear()
+    sent = set()
+    for position in (ABOVE, PRESSED):
+        start = len(probe.steps)
+        forces = move(executor, probe, ABOVE, position, 0.4)
+        sent |= set(probe.feedback)
+        steps = probe.steps[start:]
+        assert len(steps) > 50                                # the physics ran meanwhile
+        assert {stamp for _, stamp in steps} <= sent          # each step names a pose sent
+        if position is ABOVE:
+            assert all(not f.any() for f, _ in steps)         # exactly zero out of contact
+    assert steps[-1][0][2] > 0.1                              # the last press pushes up
+    np.testing.assert_allclose(steps[-1][0], forces[-1], rtol=0.3, atol=0.02)
+    # the particles show the step of a pose, and which particles the tool holds: of the left block
+    positions, organs, held = next_cloud(executor, probe)
+    assert stamp_ns(probe.clouds[-1].header.stamp) in {stamp for _, stamp in probe.steps}
+    assert held.sum() >= 3 and set(organs[held]) == {0}
+    distance = np.linalg.norm(positions[held] - PRESSED, axis=1)
+    np.testing.assert_allclose(distance, TOOL_RADIUS, atol=1e-5)   # on the tool's surface
+
+
 def steady(forces: list[np.ndarray]) -> np.ndarray:
     """Mean of the last fifth of a press's forces (held still; the contact set flickers)."""
     return np.mean(forces[-max(1, len(forces) // 5):], axis=0)
@@ -227,7 +264,8 @@ def test_bad_tool_poses_change_nothing(graph):
     assert simulator.tool_pose is tool           # the tool stays where it was
     spin_until(executor, lambda: False, 0.1)     # the physics goes on at the last valid pose
     assert not set(bad) & set(probe.feedback)    # no answer to a refused pose
-    assert probe.last_feedback[1] == max(probe.feedback)   # the physics answered the last pose
+    assert probe.last_feedback[1] == max(probe.feedback)
+    assert probe.steps[-1][1] == max(probe.feedback)    # the physics goes on at the last one
     after = steady(move(executor, probe, PRESSED, PRESSED, 0.3))
     np.testing.assert_allclose(after, before, rtol=0.25, atol=0.02)
 
@@ -237,7 +275,7 @@ def test_pause_holds_the_force_reset_goes_back_to_rest_resume_goes_on(graph):
     pressed = steady(move(executor, probe, ABOVE, PRESSED, 0.8))
     assert call(executor, probe, 'pause').success and simulator.paused
     held = exchange(executor, probe, PRESSED)
-    deformed, organs = next_cloud(executor, probe)
+    deformed, organs, _ = next_cloud(executor, probe)
     # while paused: nothing moves, and every pose gets the force of the last step, even away
     np.testing.assert_allclose(held, pressed, rtol=0.25, atol=0.02)
     away = move(executor, probe, PRESSED, ABOVE, 0.2)
@@ -254,6 +292,9 @@ def test_pause_holds_the_force_reset_goes_back_to_rest_resume_goes_on(graph):
     spin_until(executor, lambda: False, 0.2)
     assert not np.array_equal(next_cloud(executor, probe)[0], rest)
     assert not exchange(executor, probe, ABOVE).any()
+    events = [e['event'] for e in probe.events]
+    assert events[-3:] == ['pause', 'reset', 'resume'], probe.events
+    assert probe.events[-3]['steps'] == probe.events[-1]['steps'] > 0   # no step while paused
 
 
 def test_particles_and_surfaces_have_the_model_sizes_and_organ_ids(graph):
@@ -262,7 +303,8 @@ def test_particles_and_surfaces_have_the_model_sizes_and_organ_ids(graph):
     probe.surfaces.clear()
     spin_until(executor, lambda: False, 0.5)
     assert len(probe.clouds) >= 15 and len(probe.surfaces) >= 5    # about 60 Hz and 20 Hz
-    positions, organs = point_cloud_arrays(probe.clouds[-1])
+    positions, organs, held = point_cloud_arrays(probe.clouds[-1])
+    assert not held.any()                                          # the tool is above
     assert probe.clouds[-1].header.frame_id == 'scene'
     assert positions.shape == (model.n_particles, 3)
     np.testing.assert_array_equal(organs, model.particle_organ)
@@ -308,10 +350,16 @@ def test_rest_topology_reaches_a_late_subscriber(graph):
     late = Node('late', context=probe.context)
     received = []
     late.create_subscription(MarkerArray, 'rest_surfaces', received.append, LATCHED_QOS)
+    clouds = []
+    late.create_subscription(PointCloud2, 'rest_particles', clouds.append, LATCHED_QOS)
     executor.add_node(late)
     try:
-        assert spin_until(executor, lambda: received, 10.0)
+        assert spin_until(executor, lambda: received and clouds, 10.0)
         check_surfaces(received[0], model, model.rest_positions, atol=0.0)
+        positions, organs, held = point_cloud_arrays(clouds[0])
+        np.testing.assert_allclose(positions, model.rest_positions, atol=1e-7)
+        np.testing.assert_array_equal(organs, model.particle_organ)
+        assert not held.any()
     finally:
         executor.remove_node(late)
         late.destroy_node()

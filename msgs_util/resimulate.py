@@ -1,0 +1,312 @@
+"""Re-simulation of a recorded session: the same poses through the same mapping and engine, offline.
+
+``haptic-anatomy resimulate FILE [--scene SCENE.yaml] [--json]`` rebuilds what the workstation
+computed during a session from what the recording holds, with no ROS graph and as fast as the
+machine allows, and compares it with what was recorded:
+
+1. the device poses (``measured_cp``) and buttons (``joy``), in receive order, go through the
+   bridge's checks (:func:`haptic_bridge.mapping.check_device_pose`, and a stamp earlier than the
+   last accepted one is refused until poses have been stale for ``pose_timeout``, measured in
+   receive time) and its mapping (:class:`~haptic_bridge.mapping.DeviceMapping` with the clutch),
+   built from the bridge parameters the session recorded: this gives the tool pose of each device
+   stamp, compared with the recorded ``tool_pose``;
+2. the engine is built from the simulator parameters and the scene the session recorded (the file
+   at the recorded scene path if its content is unchanged, else the attached copy) and must give
+   the recorded model hash;
+3. each recorded physics step (``physics_step``: its sequence number is the step's index since the
+   simulator started, its stamp names the tool pose it used) is stepped again at that pose, with
+   the resets of ``simulator_events`` at the recorded step counts, and its force and torque are
+   compared with the recorded ones.
+
+The engine is deterministic (bit-identical on the same machine, whatever the thread count), so with
+the same software and scene every difference is exactly zero: that proves the recording intact and
+its grade reproducible. A step whose device pose was not recorded (a best-effort sample the
+recorder missed) falls back to the recorded tool pose of that stamp; steps missing from the
+recording (a gap in the sequence numbers) are stepped at the last known pose and reported, and
+the comparison is then no longer exact.
+
+Exit status: 0 when every recorded step is reproduced exactly, 1 when some differ, 2 when the file
+cannot be re-simulated (not a workstation session, an older session format, a model that this
+software builds differently, a recording that starts after the physics did).
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from geometry_msgs.msg import PoseStamped, WrenchStamped
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import Joy
+from std_msgs.msg import String
+
+from haptic_bridge.mapping import MAPPING_PARAMETERS, DeviceMapping, check_device_pose
+from soft_tissue_sim.builder import model_for_scene
+from soft_tissue_sim.engine import Engine
+from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.simulator_node import tool_for_parameters
+from soft_tissue_sim.tools import Pose
+
+from . import reading
+from .convert import NS_PER_S, pose_from_msg, wrench_stamped_from_msg
+from .recording import cpu_name
+
+#: Recorded topics re-simulation reads (matched by their last name component), and those it reads
+#: if they are recorded (no buttons, no events: none happened).
+TOPICS, OPTIONAL_TOPICS = ('measured_cp', 'tool_pose', 'physics_step'), ('joy', 'simulator_events')
+#: Events of ``simulator_events`` after which the tissue is back at rest.
+RESET_EVENTS = ('reset', 'failure')
+
+
+@dataclass
+class Resimulation:
+    """What a re-simulation found (SI units; differences are of recomputed minus recorded).
+
+    steps : physics steps re-run; simulated_s : their simulated time, s; wall_s : time it took, s
+    session_s : s of the session the steps span (receive times of the first and last step)
+    max_force_diff, rms_force_diff : N, over the steps, of |F_recomputed - F_recorded|
+    max_torque_diff : N m, likewise
+    identical_steps : steps whose force and torque are bit-identical to the recorded ones
+    max_tool_pose_diff : m, largest distance between a mapped and the recorded tool pose
+    device_poses, refused_device_poses : device poses read, and those the bridge checks refuse
+    poses_from_tool_pose : steps whose device pose is not recorded (the recorded tool pose used)
+    missing_steps : steps absent from the recording (gaps in the sequence numbers)
+    resets : resets and failures replayed
+    problems : what makes the comparison inexact, or parts of the file that could not be read
+    """
+
+    file: str
+    session_id: str
+    model_hash: str
+    steps: int = 0
+    simulated_s: float = 0.0
+    session_s: float = 0.0
+    wall_s: float = 0.0
+    max_force_diff: float = 0.0
+    rms_force_diff: float = 0.0
+    max_torque_diff: float = 0.0
+    identical_steps: int = 0
+    max_tool_pose_diff: float = 0.0
+    device_poses: int = 0
+    refused_device_poses: int = 0
+    poses_from_tool_pose: int = 0
+    missing_steps: int = 0
+    resets: int = 0
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def exact(self) -> bool:
+        """Every recorded step reproduced bit for bit."""
+        return self.steps > 0 and self.identical_steps == self.steps and not self.missing_steps
+
+    @property
+    def realtime_factor(self) -> float:
+        """Seconds of the session re-simulated per second (5: a 10-minute session in 2)."""
+        return self.session_s / self.wall_s if self.wall_s > 0 else math.inf
+
+
+@dataclass
+class _Recorded:
+    """The arrays of a session that re-simulation needs, in receive order."""
+    tool_poses: dict[int, np.ndarray]               # device stamp ns -> (7,) mapped pose
+    recorded_tool: dict[int, np.ndarray]            # tool_pose stamp ns -> (7,) pose
+    steps: list[tuple[int, int, np.ndarray]]        # (sequence, stamp ns, (6,) force torque)
+    span: list[int]                                 # receive times ns of the first, last step
+    resets: list[int]                               # step counts at which the tissue was reset
+
+
+def scene_file(summary: reading.Summary, session: dict[str, str], folder: Path) -> Path:
+    """The session's scene: the recorded scene path if its content is still what was recorded,
+    else the attached copy written into ``folder`` (InputError if the session has neither)."""
+    recorded = Path(session.get('scene_path') or '')
+    if session.get('scene_path') and recorded.is_file() and \
+            hashlib.sha256(recorded.read_bytes()).hexdigest() == session.get('scene_sha256'):
+        return recorded
+    name = session.get('scene_attachment', '')
+    for index in summary.attachment_indexes:
+        if name and index.name == name:
+            path = folder / Path(name).name
+            path.write_bytes(reading.read_attachment(summary, index).data)
+            return path
+    raise InputError(f'{summary.path}: the scene of the session is neither at its recorded path '
+                     f'({session.get("scene_path") or "none"}) with the recorded content nor '
+                     'attached: give it with --scene')
+
+
+def _read(summary: reading.Summary, bridge: dict[str, Any],
+          on_problem: Callable[[str], None], result: Resimulation) -> _Recorded:
+    """One pass over the recording: device poses mapped as the bridge did, tool poses, steps,
+    resets."""
+    channels = reading.topic_channels(summary, TOPICS, OPTIONAL_TOPICS)
+    kinds = {channel.id: name for name, channel in channels.items()}
+    mapping = DeviceMapping.from_parameters(bridge)
+    device_frame, clutch_button = bridge['device_frame'], bridge['clutch_button']
+    pose_timeout_ns = bridge['pose_timeout'] * NS_PER_S
+    clutch = False
+    last_stamp, last_accepted = 0, -math.inf        # ns: stamp and receive time of the last pose
+    recorded = _Recorded({}, {}, [], [math.inf, -math.inf], [])
+    for message in reading.iter_messages(summary, kinds, on_problem):
+        kind = kinds[message.channel_id]
+        if kind == 'measured_cp':
+            result.device_poses += 1
+            position, quaternion, stamp, frame = pose_from_msg(
+                deserialize_message(message.data, PoseStamped))
+            unit, _ = check_device_pose(position, quaternion, frame, device_frame)
+            if unit is None or (stamp and last_stamp and stamp < last_stamp
+                                and message.log_time - last_accepted <= pose_timeout_ns):
+                result.refused_device_poses += 1
+                continue
+            last_stamp, last_accepted = stamp or last_stamp, message.log_time
+            tool = mapping.update(position, unit, clutch)
+            recorded.tool_poses[stamp] = np.concatenate([tool.position, tool.quaternion])
+        elif kind == 'joy':
+            buttons = deserialize_message(message.data, Joy).buttons
+            if 0 <= clutch_button < len(buttons):
+                clutch = bool(buttons[clutch_button])
+        elif kind == 'tool_pose':
+            position, quaternion, stamp, _ = pose_from_msg(
+                deserialize_message(message.data, PoseStamped))
+            recorded.recorded_tool[stamp] = np.concatenate([position, quaternion])
+        elif kind == 'physics_step':
+            force, torque, stamp, _ = wrench_stamped_from_msg(
+                deserialize_message(message.data, WrenchStamped))
+            recorded.steps.append((message.sequence, stamp, np.concatenate([force, torque])))
+            recorded.span = [min(recorded.span[0], message.log_time),
+                             max(recorded.span[1], message.log_time)]
+        else:
+            event = json.loads(deserialize_message(message.data, String).data)
+            if event.get('event') in RESET_EVENTS:
+                recorded.resets.append(int(event['steps']))
+    recorded.steps.sort(key=lambda step: step[0])
+    return recorded
+
+
+def resimulate(path: str | Path, scene: str | Path | None = None) -> Resimulation:
+    """Re-run the session of ``path`` (module docstring); InputError if it cannot be."""
+    summary = reading.read_summary(path)
+    session = reading.session_metadata(summary)
+    simulator = reading.recorded_parameters(summary, 'simulator')
+    bridge = reading.recorded_parameters(summary, 'haptic_bridge')
+    missing = [n for n in (*MAPPING_PARAMETERS, 'device_frame', 'clutch_button', 'pose_timeout')
+               if n not in bridge] + [n for n in ('integrator', 'dt', 'tool_shape')
+                                      if n not in simulator]
+    if missing:
+        raise reading.RecordingFileError(f'{summary.path}: the recorded parameters lack '
+                                         f'{", ".join(missing)}')
+    result = Resimulation(str(summary.path), session.get('session_id', ''),
+                          session.get('model_hash') or simulator.get('model_hash', ''))
+    reported: set[str] = set()
+
+    def on_problem(problem: str) -> None:
+        if problem not in reported:
+            reported.add(problem)
+            result.problems.append(problem)
+
+    with tempfile.TemporaryDirectory(prefix='resimulate_') as folder:
+        model = model_for_scene(Path(scene) if scene else
+                                scene_file(summary, session, Path(folder)))
+    if model.hash != result.model_hash:
+        raise InputError(
+            f'{summary.path}: recorded with model {result.model_hash[:12] or "(none)"} (software '
+            f'{session.get("software_version", "unknown")}); this software builds model '
+            f'{model.hash[:12]} from its scene, so a re-simulation would not be the session')
+    if session.get('cpu') != cpu_name():
+        on_problem(f'recorded on the CPU {session.get("cpu") or "(not recorded)"}, re-simulated '
+                   f'on {cpu_name()}: floating-point results may differ in the last bits')
+    engine = Engine(model, tool_for_parameters(simulator), simulator['integrator'],
+                    simulator['dt'])
+    recorded = _read(summary, bridge, on_problem, result)
+    if not recorded.steps:
+        raise InputError(f'{summary.path}: no physics step is recorded (the tool never moved, or '
+                         'the recording holds no physics_step)')
+    first = recorded.steps[0][0]
+    if first != 1:
+        raise InputError(f'{summary.path}: the recording starts at physics step {first}: the '
+                         'recorder started after the physics, so the tissue state at its start '
+                         'is unknown and the session cannot be re-simulated')
+    for stamp, pose in recorded.recorded_tool.items():
+        mapped = recorded.tool_poses.get(stamp)
+        if mapped is not None:
+            result.max_tool_pose_diff = max(result.max_tool_pose_diff,
+                                            float(np.linalg.norm(mapped[:3] - pose[:3])))
+    resets = sorted(recorded.resets)
+    squares, done, pose = 0.0, 0, None
+    start = time.perf_counter()
+    for sequence, stamp, wrench in recorded.steps:
+        while done < sequence:
+            while resets and resets[0] <= done:
+                engine.reset()
+                result.resets += 1
+                resets.pop(0)
+            if done + 1 < sequence:                 # a step the recorder did not keep
+                result.missing_steps += 1
+            else:
+                values = recorded.tool_poses.get(stamp)
+                if values is None:
+                    values = recorded.recorded_tool.get(stamp)
+                    result.poses_from_tool_pose += 1
+                if values is None:
+                    on_problem(f'step {sequence}: neither the device pose nor the tool pose of '
+                               f'stamp {stamp} ns is recorded; stepped at the previous pose')
+                else:
+                    pose = Pose(values[:3], values[3:])
+            if pose is None:
+                raise InputError(f'{summary.path}: no pose is recorded for the first steps')
+            step = engine.step(pose)
+            done += 1
+        difference = np.concatenate([step.force, step.torque]) - wrench
+        result.identical_steps += not difference.any()
+        force_diff = float(np.linalg.norm(difference[:3]))
+        squares += force_diff ** 2
+        result.max_force_diff = max(result.max_force_diff, force_diff)
+        result.max_torque_diff = max(result.max_torque_diff,
+                                     float(np.linalg.norm(difference[3:])))
+        result.steps += 1
+    result.wall_s = time.perf_counter() - start
+    result.simulated_s = done * engine.dt
+    result.session_s = (recorded.span[1] - recorded.span[0]) / NS_PER_S
+    result.rms_force_diff = math.sqrt(squares / result.steps)
+    if result.missing_steps:
+        on_problem(f'{result.missing_steps} physics steps are not in the recording (gaps in the '
+                   'sequence numbers): stepped at the last known pose, so what follows them is '
+                   'not compared exactly')
+    return result
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('file', type=Path, help='session file (.mcap)')
+    parser.add_argument('--scene', type=Path,
+                        help='scene YAML to use instead of the recorded one (its model must be '
+                             'the recorded model)')
+    parser.add_argument('--json', action='store_true', help='print the result as JSON')
+
+
+def run(args: argparse.Namespace) -> int:
+    result = resimulate(args.file, args.scene)
+    if args.json:
+        print(json.dumps(asdict(result) | {'exact': result.exact,
+                                          'realtime_factor': result.realtime_factor}, indent=2))
+    else:
+        for problem in result.problems:
+            print(f'resimulate: {problem}', file=sys.stderr)
+        print(f'{result.file}: session {result.session_id}, model {result.model_hash[:12]}')
+        print(f'  {result.steps} physics steps ({result.simulated_s:.3f} s simulated, '
+              f'{result.session_s:.3f} s of session) in {result.wall_s:.2f} s: '
+              f'{result.realtime_factor:.1f}x real time')
+        print(f'  feedback difference: max {result.max_force_diff:.3g} N, RMS '
+              f'{result.rms_force_diff:.3g} N, torque max {result.max_torque_diff:.3g} N m; '
+              f'{result.identical_steps} of {result.steps} steps identical')
+        print(f'  tool poses: {result.device_poses} device poses mapped '
+              f'({result.refused_device_poses} refused), largest difference from the recorded '
+              f'tool pose {result.max_tool_pose_diff:.3g} m')
+        print('  exact: the recording reproduces its forces' if result.exact
+              else '  NOT exact: the recomputed forces differ from the recorded ones')
+    return 0 if result.exact else 1

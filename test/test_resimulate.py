@@ -1,0 +1,185 @@
+"""Re-simulation of recorded sessions: the sample session (bags/, recorded from the demo) is
+reproduced bit for bit; altered copies of it (a force changed, a step dropped, a late start, an
+older format, another model) are told apart with the right exit status and message."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import WrenchStamped
+from rclpy.serialization import deserialize_message, serialize_message
+
+from msgs_util import reading
+from msgs_util.reading import Message
+from msgs_util.recording import SESSION_METADATA, SessionWriter, cpu_name
+from msgs_util.resimulate import resimulate
+from soft_tissue_sim.cli import main as cli
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = REPO / 'bags' / 'sample_session.mcap'
+REGENERATE = 'regenerate it with `make sample-session`'
+
+
+def rewrite(source: Path, target: Path,
+            edit: Callable[[str, Message], Message | None] = lambda topic, m: m,
+            metadata: Callable[[str, dict], dict] = lambda name, data: data) -> Path:
+    """Copy a complete session, passing each message (topic, message) and each metadata record
+    (name, data) through an edit; a message edited to None is dropped."""
+    summary = reading.read_summary(source)
+    with SessionWriter(target) as writer:
+        channels = {}
+        for cid, channel in summary.channels.items():
+            schema = summary.schemas[channel.schema_id]
+            channels[cid] = writer.add_channel(
+                channel.topic, writer.add_schema(schema.name, schema.encoding, schema.data),
+                channel.metadata, channel.message_encoding)
+        for name, data in summary.metadata.items():
+            if name != 'rosbag2':
+                writer.add_metadata(name, metadata(name, dict(data)))
+        for index in summary.attachment_indexes:
+            attachment = reading.read_attachment(summary, index)
+            writer.add_attachment(attachment.name, attachment.media_type, attachment.data,
+                                  log_time=attachment.log_time)
+        for message in reading.iter_messages(summary):
+            edited = edit(summary.channels[message.channel_id].topic, message)
+            if edited is not None:
+                writer.add_message(channels[edited.channel_id], edited.log_time,
+                                   edited.publish_time, edited.data, edited.sequence)
+    return target
+
+
+@pytest.fixture(scope='module')
+def sample() -> Path:
+    assert SAMPLE.is_file(), f'{SAMPLE} is missing: {REGENERATE}'
+    return SAMPLE
+
+
+@pytest.fixture(scope='module')
+def sample_result(sample):
+    return resimulate(sample)
+
+
+def test_the_sample_session_is_reproduced_exactly(sample, sample_result):
+    result = sample_result
+    summary = reading.read_summary(sample)
+    session = summary.metadata[SESSION_METADATA]
+    assert result.session_id == session['session_id'] and result.steps > 500
+    assert result.steps == summary.message_counts()['/physics_step']
+    assert result.missing_steps == 0
+    # the device poses of the first steps can precede the recorder's subscription to them (it
+    # subscribes once the device appears): the recorded tool poses stand in for those
+    assert result.poses_from_tool_pose < 0.2 * result.steps
+    assert result.max_tool_pose_diff == 0.0      # the bridge mapping, replayed, gives its poses
+    if session['cpu'] != cpu_name():
+        pytest.skip(f'the sample was recorded on {session["cpu"]}, this is {cpu_name()}: '
+                    f'floating-point results may differ in the last bits ({REGENERATE})')
+    assert result.exact, (f'the sample session is no longer reproduced (max difference '
+                          f'{result.max_force_diff} N): the physics or the model builder '
+                          f'changed; {REGENERATE}')
+    assert result.max_force_diff == 0.0 and result.problems == []
+
+
+def test_the_sample_session_touches_the_liver(sample):
+    """The sample is worth re-simulating: the tool was in contact, so the forces are not zero."""
+    summary = reading.read_summary(sample)
+    channel = reading.topic_channels(summary, ['physics_step'])['physics_step']
+    forces = [np.linalg.norm(np.array([w.wrench.force.x, w.wrench.force.y, w.wrench.force.z]))
+              for w in (deserialize_message(m.data, WrenchStamped)
+                        for m in reading.iter_messages(summary, [channel.id]))]
+    assert sum(f > 0 for f in forces) > 200 and 0.05 < max(forces) < 3.3
+
+
+def test_the_command_prints_the_comparison_and_exits_0(sample, sample_result, capsys):
+    if not sample_result.exact:
+        pytest.skip('the sample is not reproduced here (see the test above)')
+    assert cli(['resimulate', str(sample), '--json']) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out['exact'] is True and out['steps'] == sample_result.steps
+    assert out['realtime_factor'] > 0 and out['max_force_diff'] == 0.0
+
+
+def _changed_force(step: int):
+    def edit(topic: str, message: Message) -> Message:
+        if topic == '/physics_step' and message.sequence == step:
+            wrench = deserialize_message(message.data, WrenchStamped)
+            wrench.wrench.force.z += 1e-3
+            return message._replace(data=serialize_message(wrench))
+        return message
+    return edit
+
+
+def test_an_altered_force_is_found(sample, sample_result, tmp_path, capsys):
+    altered = rewrite(sample, tmp_path / 'altered.mcap', _changed_force(300))
+    result = resimulate(altered)
+    assert result.identical_steps == sample_result.identical_steps - 1
+    assert result.max_force_diff == pytest.approx(max(1e-3, sample_result.max_force_diff))
+    assert not result.exact
+    assert cli(['resimulate', str(altered)]) == 1
+    assert 'NOT exact' in capsys.readouterr().out
+
+
+def test_a_step_missing_from_the_recording_is_reported(sample, tmp_path):
+    dropped = rewrite(sample, tmp_path / 'gap.mcap',
+                      lambda topic, m: None if topic == '/physics_step' and m.sequence == 400
+                      else m)
+    result = resimulate(dropped)
+    assert result.missing_steps == 1 and not result.exact
+    assert any('not in the recording' in p for p in result.problems)
+
+
+def test_a_recording_that_starts_after_the_physics_is_refused(sample, tmp_path, capsys):
+    late = rewrite(sample, tmp_path / 'late.mcap',
+                   lambda topic, m: None if topic == '/physics_step' and m.sequence < 10 else m)
+    assert cli(['resimulate', str(late)]) == 2
+    assert 'starts at physics step 10' in capsys.readouterr().err
+
+
+def test_an_older_session_format_is_refused(sample, tmp_path, capsys):
+    def older(name: str, data: dict) -> dict:
+        if name == SESSION_METADATA:
+            del data['session_format']
+        return data
+    old = rewrite(sample, tmp_path / 'old.mcap', metadata=older)
+    assert cli(['resimulate', str(old)]) == 2
+    err = capsys.readouterr().err
+    assert 'session format absent' in err and 'Traceback' not in err
+
+
+def test_another_model_is_refused(sample, tmp_path, capsys):
+    def other_model(name: str, data: dict) -> dict:
+        if name == SESSION_METADATA:
+            data['model_hash'] = '0' * 64
+        return data
+    changed = rewrite(sample, tmp_path / 'model.mcap', metadata=other_model)
+    assert cli(['resimulate', str(changed)]) == 2
+    assert 'recorded with model 000000000000' in capsys.readouterr().err
+
+
+def test_missing_parameters_and_topics_are_named(sample, tmp_path, capsys):
+    no_bridge = rewrite(sample, tmp_path / 'nobridge.mcap',
+                        metadata=lambda name, data: {} if name.endswith('haptic_bridge')
+                        else data)
+    assert cli(['resimulate', str(no_bridge)]) == 2
+    assert 'lack' in capsys.readouterr().err
+    no_steps = rewrite(sample, tmp_path / 'nosteps.mcap',
+                       lambda topic, m: None if topic == '/physics_step' else m)
+    assert cli(['resimulate', str(no_steps)]) == 2
+    assert 'no physics step is recorded' in capsys.readouterr().err
+
+
+def test_a_truncated_or_foreign_file_is_refused_without_a_traceback(sample, tmp_path):
+    truncated = tmp_path / 'cut.mcap'
+    truncated.write_bytes(sample.read_bytes()[:sample.stat().st_size // 2])
+    foreign = tmp_path / 'notes.mcap'
+    foreign.write_text('not a recording\n')
+    for path, text in ((truncated, 'haptic-anatomy recover'), (foreign, 'not an MCAP file'),
+                       (tmp_path / 'absent.mcap', 'absent.mcap')):
+        run = subprocess.run([sys.executable, '-m', 'soft_tissue_sim.cli', 'resimulate',
+                              str(path)], cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert run.returncode == 2 and text in run.stderr and 'Traceback' not in run.stderr, \
+            run.stderr
