@@ -21,6 +21,8 @@ SUBCOMMANDS = {
              'scene and print a summary'),
     'replay': ('msgs_util.replay', 'publish a session file on the ROS graph, as ros2 bag play'),
     'recover': ('msgs_util.recover', 'rewrite a cut-off or damaged session file as a complete one'),
+    'resimulate': ('msgs_util.resimulate', 're-run a session offline and compare its forces'),
+    'grade': ('msgs_util.grade', 'grade session files: JSON, HTML report, CSV'),
 }
 
 
