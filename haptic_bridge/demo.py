@@ -46,7 +46,6 @@ import math
 import os
 import shutil
 import signal
-import struct
 import subprocess
 import sys
 import tempfile
@@ -64,6 +63,8 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
+from msgs_util import grade
+from msgs_util.convert import pose_stamped_arrays, wrench_stamped_arrays
 from msgs_util.nodes import EVENT_QOS
 from soft_tissue_sim.builder import model_for_scene
 from soft_tissue_sim.errors import InputError
@@ -196,10 +197,26 @@ def run_workstation(scene: Path | None, duration: float, params_files: list[Path
     if failed:
         raise DemoFailed(f'nodes did not stop cleanly: {failed}\n{workstation.tails(failed)}')
     workstation.remove_logs()
+    if session is not None:
+        summary['grade'] = grade_recording(session)
     summary.update(scene=str(scene), model_hash=model.hash, particles=model.n_particles,
                    domain_id=domain_id, probe=probe, exit_codes=exits,
                    session_file=str(session) if session else None)
     return summary
+
+
+def grade_recording(session: Path) -> dict:
+    """Grade the session file with the default rubric; its reports go beside it. Returns
+    {'passed', 'items', 'report', 'data'} (a failure to grade is logged and returns the reason)."""
+    try:
+        graded = grade.grade(session, grade.load_rubric(grade.default_rubric_path()))
+        data, report = grade.write_reports(graded, session.parent)
+    except InputError as exc:
+        _log(f'the session could not be graded: {exc}')
+        return {'error': str(exc)}
+    return {'passed': graded.report['passed'],
+            'items': f'{graded.report["items_passed"]}/{graded.report["items_evaluated"]}',
+            'report': str(report), 'data': str(data)}
 
 
 def _interrupt(signum, frame) -> None:
@@ -483,18 +500,8 @@ def _monitor(workstation: Workstation, domain_id: int, duration: float,
     return monitor.summary(wall) | {'cpu_percent': {k: round(v, 1) for k, v in cpu.items()}}
 
 
-def _stamp_and_force(data: bytes) -> tuple[int, float]:
-    """(header stamp ns, |force| N) of a serialised little-endian geometry_msgs/WrenchStamped,
-    or of a PoseStamped (its force is then meaningless): CDR = 4-byte encapsulation, stamp
-    (int32 s, uint32 ns), frame id (uint32 length with the NUL, bytes), then doubles aligned to 8
-    bytes from the end of the encapsulation."""
-    sec, nanosec, length = _STAMP.unpack_from(data, 4)
-    at = 4 + ((12 + length + 7) & ~7)
-    fx, fy, fz = _FORCE.unpack_from(data, at) if len(data) >= at + 24 else (0.0, 0.0, 0.0)
-    return sec * 1_000_000_000 + nanosec, math.sqrt(fx * fx + fy * fy + fz * fz)
-
-
-_STAMP, _FORCE = struct.Struct('<iII'), struct.Struct('<3d')
+#: Bulk CDR decoding of each stream's type.
+_ARRAYS = {PoseStamped: pose_stamped_arrays, WrenchStamped: wrench_stamped_arrays}
 
 
 class Monitor(Node):
@@ -502,8 +509,9 @@ class Monitor(Node):
 
     The three streams are raw subscriptions of a second node that no executor spins, with a deep
     queue, emptied by a timer (as the session recorder does): no message is lost to this
-    process's own scheduling, none is deserialised into Python, and each gets the middleware's
-    receive time, so a late poll does not count as latency.
+    process's own scheduling, none is deserialised into Python objects (each poll's batch is
+    decoded with numpy), and each gets the middleware's receive time, so a late poll does not
+    count as latency.
     """
 
     def __init__(self, context) -> None:
@@ -547,10 +555,17 @@ class Monitor(Node):
     def _poll(self) -> None:
         for subscription, msg_type, handler in self._streams:
             handle = subscription.handle
+            taken = []
             with handle:
-                while (taken := handle.take_message(msg_type, True)) is not None:
-                    data, info = taken
-                    stamp, force = _stamp_and_force(data)
+                while (message := handle.take_message(msg_type, True)) is not None:
+                    taken.append(message)
+            if not taken:
+                continue
+            decoded = _ARRAYS[msg_type]([data for data, _ in taken])
+            forces = np.linalg.norm(decoded.values[:, :3], axis=1)   # of wrenches
+            for (_, info), stamp, force, valid in zip(taken, decoded.stamps.tolist(),
+                                                      forces.tolist(), decoded.valid):
+                if valid:
                     handler(stamp, force, info['received_timestamp'] or time.time_ns())
 
     def _on_pose(self, stamp: int, _force: float, _received: int) -> None:
@@ -660,6 +675,13 @@ def format_summary(s: dict) -> str:
            if s.get('probe') else ''),
         f'  CPU               {cpu}',
     ]
+    if s.get('session_file'):
+        graded = s.get('grade', {})
+        lines.append(f'  session           {s["session_file"]}')
+        lines.append(f'  grade             ' + (
+            f'{"passed" if graded["passed"] else "failed"} ({graded["items"]} rubric items); '
+            f'report {graded["report"]}' if 'report' in graded
+            else f'not graded: {graded.get("error", "no recording")}'))
     return '\n'.join(lines)
 
 

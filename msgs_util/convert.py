@@ -15,7 +15,7 @@ RViz2, Foxglove, rosbag2) decodes as a ``visualization_msgs/MarkerArray``.
 from __future__ import annotations
 
 import struct
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -110,6 +110,79 @@ def wrench_array(force: np.ndarray, torque: np.ndarray | None = None) -> Float64
     msg = Float64MultiArray(data=values)
     msg.layout.dim = [MultiArrayDimension(label='wrench', size=len(values), stride=len(values))]
     return msg
+
+
+# --- stamped messages in bulk ---------------------------------------------------------------------------
+
+class StampedArrays(NamedTuple):
+    """Messages of a stamped type decoded together.
+
+    stamps : (n,) int64, header stamps, ns
+    values : (n, k) float64, the message's k float64 fields in order (SI units)
+    valid : (n,) bool, False for bytes that are not a well-formed CDR message of the type
+        (their stamp and values are 0)
+    frame_ids : distinct header frame ids of the valid messages, sorted
+    """
+    stamps: np.ndarray
+    values: np.ndarray
+    valid: np.ndarray
+    frame_ids: tuple[str, ...]
+
+
+def _decode_stamped(datas: Sequence[bytes], k: int) -> StampedArrays:
+    """CDR (XCDR1, either byte order) of ``std_msgs/Header`` followed by k float64, with numpy.
+
+    Layout after the 4-byte encapsulation header (alignment counts from its end): int32 sec,
+    uint32 nanosec, uint32 frame id length L (with its NUL), L bytes, padding to 8, k float64.
+    Messages are grouped by byte length; within a group the string length is read per message
+    and the message is valid if its length is exactly the one the layout gives.
+    """
+    n = len(datas)
+    stamps, values = np.zeros(n, np.int64), np.zeros((n, k))
+    valid = np.zeros(n, bool)
+    frames: set[bytes] = set()
+    lengths = np.fromiter(map(len, datas), dtype=np.int64, count=n)
+    for length in np.unique(lengths).tolist():
+        if length < 4 + 12 + 1 + 8 * k:
+            continue
+        members = np.flatnonzero(lengths == length)
+        rows = np.frombuffer(b''.join([datas[i] for i in members.tolist()]),
+                             np.uint8).reshape(len(members), length)
+        for flag, order in ((1, '<'), (0, '>')):  # encapsulation 00 01: CDR_LE, 00 00: CDR_BE
+            sel = np.flatnonzero((rows[:, 0] == 0) & (rows[:, 1] == flag))
+            if not len(sel):
+                continue
+            part = rows[sel]
+            strlen = part[:, 12:16].copy().view(order + 'u4').ravel().astype(np.int64)
+            good = (strlen >= 1) & (4 + (12 + strlen + 7) // 8 * 8 + 8 * k == length)
+            good[good] = part[good, 16 + strlen[good] - 1] == 0  # the string's NUL
+            part, strlen, rows_at = part[good], strlen[good], members[sel[good]]
+            if not len(part):
+                continue
+            sec = part[:, 4:8].copy().view(order + 'i4').ravel().astype(np.int64)
+            nanosec = part[:, 8:12].copy().view(order + 'u4').ravel().astype(np.int64)
+            stamps[rows_at] = sec * NS_PER_S + nanosec
+            values[rows_at] = part[:, length - 8 * k:].copy().view(order + 'f8')
+            valid[rows_at] = True
+            for size in np.unique(strlen).tolist():
+                names = part[strlen == size, 16:16 + size - 1]
+                first = names[0]
+                frames.add(first.tobytes())
+                others = names[(names != first).any(axis=1)]
+                if len(others):
+                    frames.update(r.tobytes() for r in np.unique(others, axis=0))
+    return StampedArrays(stamps, values, valid,
+                         tuple(sorted(f.decode('utf-8', 'replace') for f in frames)))
+
+
+def pose_stamped_arrays(datas: Sequence[bytes]) -> StampedArrays:
+    """CDR bytes of n ``geometry_msgs/PoseStamped``: values (n, 7) = x y z (m), qx qy qz qw."""
+    return _decode_stamped(datas, 7)
+
+
+def wrench_stamped_arrays(datas: Sequence[bytes]) -> StampedArrays:
+    """CDR bytes of n ``geometry_msgs/WrenchStamped``: values (n, 6) = force (N), torque (N m)."""
+    return _decode_stamped(datas, 6)
 
 
 # --- particle clouds -----------------------------------------------------------------------------

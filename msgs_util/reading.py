@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, NamedTuple
 
 import lz4.frame
+import numpy as np
 import yaml
 import zstandard
 from mcap.data_stream import ReadDataStream
@@ -113,9 +114,9 @@ def _decode(opcode: int, body: bytes) -> McapRecord:
 _MAX_CHUNK_BYTES = 1 << 30
 
 
-def _chunk_content(chunk: Chunk) -> tuple[list[McapRecord], list[Message]]:
-    """(schema and channel records, messages) inside a chunk; _Damaged if it does not decode or
-    its CRC (when set) does not match."""
+def _decompressed(chunk: Chunk) -> bytes:
+    """The content of a chunk; _Damaged if it does not decompress or its CRC (when set) does not
+    match."""
     if chunk.uncompressed_size > _MAX_CHUNK_BYTES:
         raise _Damaged(f'chunk claims {chunk.uncompressed_size} bytes uncompressed')
     try:
@@ -134,6 +135,17 @@ def _chunk_content(chunk: Chunk) -> tuple[list[McapRecord], list[Message]]:
         raise _Damaged(f'decompressed to {len(content)} bytes, not {chunk.uncompressed_size}')
     if chunk.uncompressed_crc and zlib.crc32(content) != chunk.uncompressed_crc:
         raise _Damaged('CRC mismatch')
+    return content
+
+
+def _chunk_content(chunk: Chunk) -> tuple[list[McapRecord], list[Message]]:
+    """(schema and channel records, messages) inside a chunk; _Damaged if it does not decode or
+    its CRC (when set) does not match."""
+    return _records(_decompressed(chunk))
+
+
+def _records(content: bytes) -> tuple[list[McapRecord], list[Message]]:
+    """(schema and channel records, messages) of a chunk's content, record by record."""
     records: list[McapRecord] = []
     messages: list[Message] = []
     position, end = 0, len(content)
@@ -318,8 +330,8 @@ def topic_channels(summary: Summary, names: Iterable[str],
     missing = [n for n in names if n not in by_name]
     if missing:
         present = sorted(c.topic for c in summary.channels.values())
-        raise RecordingFileError(f'{summary.path}: the topics {", ".join(missing)} are not in '
-                                 f'the recording (it has {", ".join(present) or "none"})')
+        raise RecordingFileError(f'{summary.path}: no topic {", ".join(missing)} in the '
+                                 f'recording (it has {", ".join(present) or "no topics"})')
     names += [n for n in optional if n in by_name]
     several = [n for n in names if len(by_name[n]) > 1]
     if several:
@@ -361,6 +373,17 @@ def select_channels(summary: Summary, topics: Iterable[str] | None = None) -> di
     return dict(summary.channels)
 
 
+def _unreadable(summary: Summary, index: ChunkIndex, exc: Exception,
+                on_problem: Callable[[str], None] | None) -> None:
+    """Report a chunk that does not decode to ``on_problem``; RecordingFileError without one."""
+    problem = (f'{summary.path}: chunk at byte {index.chunk_start_offset} (log times '
+               f'{index.message_start_time}..{index.message_end_time} ns) is unreadable ({exc}); '
+               'its messages are skipped')
+    if on_problem is None:
+        raise RecordingFileError(problem) from None
+    on_problem(problem)
+
+
 def iter_messages(summary: Summary, channel_ids: Iterable[int] | None = None,
                   on_problem: Callable[[str], None] | None = None) -> Iterator[Message]:
     """Messages of a complete recording in log-time order (file order among equal times).
@@ -391,18 +414,120 @@ def iter_messages(summary: Summary, channel_ids: Iterable[int] | None = None,
                         raise _Damaged('no chunk record there')
                     _, messages = _chunk_content(_decode(opcode, buf[start:stop]))
                 except _Damaged as exc:
-                    problem = (f'{summary.path}: chunk at byte {index.chunk_start_offset} '
-                               f'(log times {index.message_start_time}..{index.message_end_time}'
-                               f' ns) is unreadable ({exc}); its messages are skipped')
-                    if on_problem is None:
-                        raise RecordingFileError(problem) from None
-                    on_problem(problem)
+                    _unreadable(summary, index, exc, on_problem)
                     continue
                 for message in messages:
                     if message.channel_id in wanted:
                         heapq.heappush(heap, (message.log_time, next(order), message))
             if heap:
                 yield heapq.heappop(heap)[2]
+
+
+class ChannelMessages(NamedTuple):
+    """The messages of one channel in log-time order (file order among equal times): log and
+    publish times (n,) int64 ns, sequence numbers (n,) int64, and their CDR bytes."""
+    log_times: np.ndarray
+    publish_times: np.ndarray
+    sequences: np.ndarray
+    data: list[bytes]
+
+
+#: The fixed fields of a message record (opcode, length, channel, sequence, log and publish
+#: times), as numpy reads them.
+_MESSAGE_RECORD = np.dtype([('opcode', 'u1'), ('length', '<u8'), ('channel', '<u2'),
+                            ('sequence', '<u4'), ('log_time', '<u8'), ('publish_time', '<u8')])
+
+
+def _indexed(buf, index: ChunkIndex, content: bytes, channel_ids: list[int]
+             ) -> dict[int, tuple[np.ndarray, list[bytes]]] | None:
+    """channel -> (record fields (n,) _MESSAGE_RECORD, data) of a chunk's messages of these
+    channels, found through its message indexes; None if it has none, or if one does not point
+    at message records of its channel."""
+    if not index.message_index_offsets:
+        return None
+    records = np.frombuffer(content, np.uint8)
+    columns = np.arange(_MESSAGE_RECORD.itemsize)
+    out = {}
+    for channel_id in channel_ids:
+        if channel_id not in index.message_index_offsets:
+            out[channel_id] = (np.zeros(0, _MESSAGE_RECORD), [])
+            continue
+        try:
+            opcode, start, stop = _frame(buf, index.message_index_offsets[channel_id], len(buf))
+        except _Damaged:
+            return None
+        if opcode != Opcode.MESSAGE_INDEX or stop - start < 6:
+            return None
+        channel, length = struct.unpack_from('<HI', buf, start)
+        if channel != channel_id or length % 16 or start + 6 + length != stop:
+            return None
+        entries = np.frombuffer(buf[start + 6:stop], '<u8').reshape(-1, 2)
+        offsets = entries[np.argsort(entries[:, 0], kind='stable'), 1]
+        if len(offsets) and offsets.max() > len(content) - _MESSAGE_RECORD.itemsize:
+            return None
+        offsets = offsets.astype(np.int64)
+        head = records[offsets[:, None] + columns].view(_MESSAGE_RECORD).ravel()
+        ends = offsets + 9 + head['length'].astype(np.int64)
+        if ((head['opcode'] != Opcode.MESSAGE) | (head['channel'] != channel_id)
+                | (head['length'] < _MESSAGE_FIELDS.size) | (ends > len(content))).any():
+            return None
+        starts = offsets + _MESSAGE_RECORD.itemsize
+        out[channel_id] = (head, [content[a:b] for a, b in zip(starts.tolist(), ends.tolist())])
+    return out
+
+
+def read_channels(summary: Summary, channel_ids: Iterable[int],
+                  on_problem: Callable[[str], None] | None = None) -> dict[int, ChannelMessages]:
+    """The messages of some channels of a complete recording, channel by channel: for analyses
+    of long sessions (several times faster than :func:`iter_messages` for millions of messages).
+
+    The message indexes of each chunk locate these channels' records, which numpy reads; a
+    chunk without usable indexes is parsed record by record. on_problem: as for
+    :func:`iter_messages` (a chunk that does not decode is skipped and reported, or raises
+    RecordingFileError).
+    """
+    wanted = sorted(set(channel_ids))
+    parts: dict[int, list[tuple[np.ndarray, list[bytes]]]] = {c: [] for c in wanted}
+    chunks = sorted((c for c in summary.chunk_indexes
+                     if not c.message_index_offsets or set(wanted) & set(c.message_index_offsets)),
+                    key=lambda c: (c.message_start_time, c.chunk_start_offset))
+    with _mapped(summary.path) as buf:
+        for index in chunks:
+            try:
+                opcode, start, stop = _frame(buf, index.chunk_start_offset, len(buf))
+                if opcode != Opcode.CHUNK:
+                    raise _Damaged('no chunk record there')
+                content = _decompressed(_decode(opcode, buf[start:stop]))
+            except _Damaged as exc:
+                _unreadable(summary, index, exc, on_problem)
+                continue
+            found = _indexed(buf, index, content, wanted)
+            if found is None:
+                try:
+                    _, messages = _records(content)
+                except _Damaged as exc:
+                    _unreadable(summary, index, exc, on_problem)
+                    continue
+                found = {}
+                for channel_id in wanted:
+                    mine = [m for m in messages if m.channel_id == channel_id]
+                    head = np.zeros(len(mine), _MESSAGE_RECORD)
+                    for name in ('sequence', 'log_time', 'publish_time'):
+                        head[name] = [getattr(m, name) for m in mine]
+                    found[channel_id] = (head, [m.data for m in mine])
+            for channel_id, part in found.items():
+                parts[channel_id].append(part)
+    result = {}
+    for channel_id, pieces in parts.items():
+        head = np.concatenate([h for h, _ in pieces]) if pieces else np.zeros(0, _MESSAGE_RECORD)
+        data = [d for _, ds in pieces for d in ds]
+        order = np.argsort(head['log_time'], kind='stable')
+        if np.any(np.diff(order) != 1):
+            head, data = head[order], [data[i] for i in order.tolist()]
+        result[channel_id] = ChannelMessages(head['log_time'].astype(np.int64),
+                                             head['publish_time'].astype(np.int64),
+                                             head['sequence'].astype(np.int64), data)
+    return result
 
 
 # --- damaged files -------------------------------------------------------------------------------

@@ -10,6 +10,7 @@ from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import Marker, MarkerArray
 
 from msgs_util.convert import (MarkerArrayEncoder, point_cloud, point_cloud_arrays,
+                               pose_stamped_arrays, wrench_stamped_arrays,
                                point_cloud_fields, pose_from_msg, pose_stamped, stamp_ns,
                                time_msg, wrench, wrench_array, wrench_from_msg, wrench_stamped,
                                wrench_stamped_from_msg)
@@ -182,3 +183,37 @@ def test_marker_array_of_a_model_published_as_bytes_arrives_as_a_message():
     np.testing.assert_array_equal(corners, moved[model.surface_triangles.reshape(-1)])
     np.testing.assert_allclose([marker.color.r, marker.color.g, marker.color.b],
                                model.organs[0].color, atol=1e-6)
+
+
+# --- stamped messages in bulk ------------------------------------------------------------------------------------
+
+def test_fast_decoders_give_what_rclpy_deserialises():
+    rng = np.random.default_rng(3)
+    poses, wrenches = [], []
+    for k in range(200):
+        frame = 'f' * int(rng.integers(0, 13))  # every alignment of the values
+        stamp = 1_700_000_000_000_000_000 + int(rng.integers(0, 10 ** 12))
+        poses.append(bytes(serialize_message(pose_stamped(rng.normal(size=3), rng.normal(size=4),
+                                                          stamp, frame))))
+        wrenches.append(bytes(serialize_message(wrench_stamped(rng.normal(size=3),
+                                                               rng.normal(size=3), stamp,
+                                                               frame))))
+    poses.append(poses[0][:-3])  # cut off
+    unterminated = bytearray(serialize_message(wrench_stamped(np.ones(3), np.ones(3), 0, 'abc')))
+    unterminated[16 + 3] = ord('x')  # the frame id's NUL
+    wrenches.append(bytes(unterminated))
+    got_poses, got_wrenches = pose_stamped_arrays(poses), wrench_stamped_arrays(wrenches)
+    assert got_poses.valid[:-1].all() and not got_poses.valid[-1]
+    assert got_wrenches.valid[:-1].all() and not got_wrenches.valid[-1]
+    assert got_poses.frame_ids == tuple(sorted({deserialize_message(p, PoseStamped)
+                                               .header.frame_id for p in poses[:-1]}))
+    for k in range(200):
+        pose, wrench = (deserialize_message(poses[k], PoseStamped),
+                        deserialize_message(wrenches[k], WrenchStamped))
+        p, q = pose.pose.position, pose.pose.orientation
+        assert got_poses.stamps[k] == pose.header.stamp.sec * 10 ** 9 + pose.header.stamp.nanosec
+        assert got_poses.values[k].tolist() == [p.x, p.y, p.z, q.x, q.y, q.z, q.w]
+        f, t = wrench.wrench.force, wrench.wrench.torque
+        assert got_wrenches.stamps[k] == (wrench.header.stamp.sec * 10 ** 9
+                                          + wrench.header.stamp.nanosec)
+        assert got_wrenches.values[k].tolist() == [f.x, f.y, f.z, t.x, t.y, t.z]

@@ -413,3 +413,40 @@ def test_full_disk_stops_with_a_clear_error_and_leaves_a_valid_file(tmp_path,
     with AnyReader([path]) as reader:
         assert reader.message_count == result['kept']
         assert sum(1 for _ in reader.messages()) == result['kept']
+
+
+def test_read_channels_gives_what_iter_messages_gives(recorded, tmp_path):
+    path, messages = recorded
+    summary = reading.read_summary(path)
+    ids = sorted(summary.channels)
+    expected = {c: [m for m in reading.iter_messages(summary) if m.channel_id == c] for c in ids}
+
+    def same(got):
+        for c in ids:
+            assert got[c].data == [m.data for m in expected[c]]
+            assert got[c].log_times.tolist() == [m.log_time for m in expected[c]]
+            assert got[c].publish_times.tolist() == [m.publish_time for m in expected[c]]
+            assert got[c].sequences.tolist() == [m.sequence for m in expected[c]]
+
+    same(reading.read_channels(summary, ids))
+    # a damaged message index: that chunk is parsed record by record instead
+    data = bytearray(path.read_bytes())
+    chunk = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)[1]
+    at = next(iter(chunk.message_index_offsets.values()))
+    data[at + 9] ^= 0xFF  # its channel id
+    damaged = tmp_path / 'index.mcap'
+    damaged.write_bytes(bytes(data))
+    same(reading.read_channels(reading.read_summary(damaged), ids))
+    # a corrupt chunk: skipped and reported, as iter_messages does
+    data = bytearray(path.read_bytes())
+    spot = chunk.chunk_start_offset + chunk.chunk_length // 2
+    data[spot:spot + 16] = bytes(16)
+    bad = tmp_path / 'bad.mcap'
+    bad.write_bytes(bytes(data))
+    problems = []
+    got = reading.read_channels(reading.read_summary(bad), ids, problems.append)
+    survivors = list(reading.iter_messages(reading.read_summary(bad), on_problem=lambda _: None))
+    assert len(problems) == 1 and 'unreadable' in problems[0]
+    assert sum(len(v.data) for v in got.values()) == len(survivors)
+    with pytest.raises(RecordingFileError, match='unreadable'):
+        reading.read_channels(reading.read_summary(bad), ids)
