@@ -1,12 +1,18 @@
-"""Session benchmark: the recorder under the workstation's load.
+"""Session benchmark: the recorder under the workstation's load, grading, re-simulation.
 
-A load process publishes device poses (measured_cp, PoseStamped) and wrenches (servo_cf,
-WrenchStamped) at 1 kHz, best effort, and a 5000-point particle cloud (particles, PointCloud2) at
-60 Hz; session_recorder records them with its default parameters (particles kept at 10 Hz, zstd
-chunks of 1 s). Prints one JSON object: recorder_cpu_percent (of one core, user + system, all its
-threads including Fast DDS's, over the measured window), mb_per_minute (file size over recorded
-duration), recorded_hz per topic (did it keep up), and grade_s_per_10min and resim_realtime_factor
-as null until grading and re-simulation exist. Noisy: 2 cores shared with whatever else runs.
+1. Recording: a load process publishes device poses (measured_cp, PoseStamped) and wrenches
+   (servo_cf, WrenchStamped) at 1 kHz, best effort, and a 5000-point particle cloud (particles,
+   PointCloud2) at 60 Hz; session_recorder records them with its default parameters (particles
+   kept at 10 Hz, zstd chunks of 1 s): recorder_cpu_percent (of one core, user + system, all its
+   threads including Fast DDS's, over the measured window), mb_per_minute (file size over
+   recorded duration), recorded_hz per topic (did it keep up).
+2. Grading: a synthetic 10-minute session (five 1 kHz streams, 10 Hz particle frames of 5306
+   points, as the recorder lays them out) graded with the default rubric: grade_s_per_10min
+   (reading and metrics, :func:`msgs_util.grade.grade_session`), report_s (JSON + HTML).
+3. Re-simulation of bags/sample_session.mcap: resim_realtime_factor (seconds of session per
+   second), resim_steps_per_s, resim_exact.
+
+Noisy: 2 cores shared with whatever else runs.
 
 Run: .venv/bin/python bench/sessions.py [SECONDS]   (default 20 s measured after a 3 s warm-up)
 """
@@ -22,14 +28,24 @@ from pathlib import Path
 import numpy as np
 import rclpy
 from geometry_msgs.msg import PoseStamped, WrenchStamped
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import PointCloud2
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from msgs_util.convert import point_cloud, pose_stamped, wrench_stamped  # noqa: E402
+from msgs_util import grade  # noqa: E402
+from msgs_util.convert import (NS_PER_S, MarkerArrayEncoder, point_cloud,  # noqa: E402
+                               pose_stamped, wrench_stamped)
 from msgs_util.nodes import STREAM_QOS  # noqa: E402
 from msgs_util.reading import read_summary  # noqa: E402
+from msgs_util.recording import (INFINITE_DURATION, SESSION_FORMAT,  # noqa: E402
+                                 SESSION_METADATA, SessionWriter, qos_profiles_yaml)
+from msgs_util.resimulate import resimulate  # noqa: E402
+from soft_tissue_sim.creation import box_tetmesh  # noqa: E402
+from soft_tissue_sim.tetmesh import boundary_triangles  # noqa: E402
+
+SAMPLE = REPO / 'bags' / 'sample_session.mcap'
 
 
 def publish_load(seconds: float) -> None:
@@ -60,10 +76,131 @@ def publish_load(seconds: float) -> None:
     rclpy.try_shutdown()
 
 
+T0 = 1_700_000_000_000_000_000
+INF = INFINITE_DURATION
+QOS = qos_profiles_yaml([{'history': 'keep_last', 'depth': 1, 'reliability': 'reliable',
+                          'durability': 'volatile', 'deadline': INF, 'lifespan': INF,
+                          'liveliness': 'automatic', 'liveliness_lease_duration': INF,
+                          'avoid_ros_namespace_conventions': False}])
+
+
+def patched(template: bytes, stamps: np.ndarray, values: np.ndarray) -> list[bytes]:
+    """One message per stamp: the template's stamp and trailing float64 values replaced."""
+    n = len(stamps)
+    rows = np.tile(np.frombuffer(template, np.uint8), (n, 1))
+    sec, nsec = np.divmod(stamps, NS_PER_S)
+    rows[:, 4:8] = sec.astype('<i4').view(np.uint8).reshape(n, 4)
+    rows[:, 8:12] = nsec.astype('<u4').view(np.uint8).reshape(n, 4)
+    k = values.shape[1]
+    rows[:, -8 * k:] = np.ascontiguousarray(values, '<f8').view(np.uint8).reshape(n, 8 * k)
+    return [bytes(r) for r in rows]
+
+
+def write_synthetic_session(path: Path, minutes: float = 10.0, edge: float = 0.0062) -> int:
+    """A synthetic session of ``minutes``: 1 kHz measured_cp, servo_cf, tool_pose,
+    feedback_wrench, physics_step (the CDR of one rclpy-serialised message per type, patched with
+    numpy: fast to build); 10 Hz particles (three organ boxes of tets of ``edge`` m, with noise, so
+    that they compress like real data); rest particles and surfaces; session metadata; 1 s
+    chunks. Returns its number of particles."""
+    n = int(minutes * 60 * 1000)
+    rng = np.random.default_rng(0)
+    t = np.arange(n) * 1e-3
+    stamps = T0 + np.arange(n, dtype=np.int64) * 1_000_000
+    parts, triangles, offsets, start = [], [], [0], 0
+    for extents, centre in (((0.12, 0.08, 0.08), (0.04, 0.04, 0.04)),
+                            ((0.04, 0.03, 0.03), (0.04, 0.04, 0.11)),
+                            ((0.05, 0.05, 0.08), (0.16, 0.04, 0.04))):
+        p, tets = box_tetmesh(np.array(extents), edge, np.array(centre))
+        parts.append(p)
+        triangles.append(boundary_triangles(tets) + start)
+        start += len(p)
+        offsets.append(offsets[-1] + len(triangles[-1]))
+    rest = np.concatenate(parts)
+    organ = np.concatenate([np.full(len(p), o) for o, p in enumerate(parts)])
+    surfaces = MarkerArrayEncoder(np.concatenate(triangles), np.array(offsets),
+                                  np.array([[0.55, 0.2, 0.15], [0.35, 0.55, 0.2],
+                                            [0.6, 0.25, 0.3]]),
+                                  ['liver', 'gallbladder', 'kidney'], 'scene')
+    position = np.stack([0.04 + 0.03 * np.sin(0.5 * t), 0.1 - 0.01 * np.abs(np.sin(0.3 * t)),
+                         0.04 + 0.02 * np.cos(0.7 * t)], axis=1)
+    force = np.zeros((n, 6))
+    touching = np.sin(0.3 * t) > 0.5
+    force[touching, 1] = 2 * (np.sin(0.3 * t[touching]) - 0.5)
+    pose = np.hstack([position, np.tile([0, 0, 0, 1.0], (n, 1))])
+    template = {frame: (bytes(serialize_message(pose_stamped(np.zeros(3), np.zeros(4), 0,
+                                                             frame))),
+                        bytes(serialize_message(wrench_stamped(np.zeros(3), np.zeros(3), 0,
+                                                               frame))))
+                for frame in ('scene', 'device')}
+    streams = {
+        '/measured_cp': ('geometry_msgs/msg/PoseStamped',
+                         patched(template['device'][0], stamps, pose)),
+        '/servo_cf': ('geometry_msgs/msg/WrenchStamped',
+                      patched(template['device'][1], stamps, force)),
+        '/tool_pose': ('geometry_msgs/msg/PoseStamped',
+                       patched(template['scene'][0], stamps, pose)),
+        '/feedback_wrench': ('geometry_msgs/msg/WrenchStamped',
+                             patched(template['scene'][1], stamps, force)),
+        '/physics_step': ('geometry_msgs/msg/WrenchStamped',
+                          patched(template['scene'][1], stamps, force)),
+    }
+    with SessionWriter(path, fsync=False) as writer:
+        channel = {topic: writer.add_topic(topic, type_name, QOS)
+                   for topic, (type_name, _) in streams.items()}
+        for topic, type_name in (('/particles', 'sensor_msgs/msg/PointCloud2'),
+                                 ('/rest_particles', 'sensor_msgs/msg/PointCloud2'),
+                                 ('/rest_surfaces', 'visualization_msgs/msg/MarkerArray')):
+            channel[topic] = writer.add_topic(topic, type_name, QOS)
+        writer.add_metadata(SESSION_METADATA, {'session_id': 'synthetic', 'session_format': SESSION_FORMAT})
+        writer.add_metadata('parameters:/simulator', {'dt': '0.001'})
+        writer.add_message(channel['/rest_particles'], T0, T0, bytes(serialize_message(
+            point_cloud(rest, organ, T0, 'scene'))))
+        writer.add_message(channel['/rest_surfaces'], T0, T0, surfaces.encode(rest, T0))
+        for k in range(n):
+            s = int(stamps[k])
+            for j, (topic, (_, data)) in enumerate(streams.items()):
+                writer.add_message(channel[topic], s + 100_000 + j * 1000, s, data[k], k + 1)
+            if k % 100 == 0:
+                contact = np.zeros(len(rest), bool)
+                contact[:20] = touching[k]
+                p = rest + rng.normal(scale=1e-5, size=rest.shape)
+                p[contact, 1] -= 0.002
+                writer.add_message(channel['/particles'], s + 300_000, s, bytes(
+                    serialize_message(point_cloud(p, organ, s, 'scene', contact))), k + 1)
+            if k % 1000 == 999:
+                writer.flush_chunk()
+    return len(rest)
+
+
 def cpu_seconds(pid: int) -> float:
     with open(f'/proc/{pid}/stat') as f:
         fields = f.read().rsplit(')', 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def bench_grading() -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / 'ten_minutes.mcap'
+        particles = write_synthetic_session(path, 10.0)
+        start = time.perf_counter()
+        grade.grade_session(path)
+        graded_s = time.perf_counter() - start
+        start = time.perf_counter()
+        graded = grade.grade(path, grade.load_rubric(grade.default_rubric_path()))
+        grade.write_reports(graded, Path(tmp))
+        total_s = time.perf_counter() - start
+        size = path.stat().st_size
+    return {'grade_s_per_10min': round(graded_s, 2),
+            'grade_and_report_s_per_10min': round(total_s, 2),
+            'grade_input': f'synthetic 10 min, {size / 1e6:.0f} MB, {particles} particles'}
+
+
+def bench_resimulation() -> dict:
+    result = resimulate(SAMPLE)
+    return {'resim_realtime_factor': round(result.realtime_factor, 2),
+            'resim_steps_per_s': round(result.steps / result.wall_s, 1),
+            'resim_exact': result.exact, 'resim_steps': result.steps,
+            'resim_session_s': round(result.session_s, 2)}
 
 
 def main() -> None:
@@ -99,12 +236,11 @@ def main() -> None:
     print(json.dumps({
         'recorder_cpu_percent': round(100 * (cpu1 - cpu0) / (wall1 - wall0), 2),
         'mb_per_minute': round(size / 1e6 / (duration / 60), 2),
-        'grade_s_per_10min': None, 'resim_realtime_factor': None,
+        **bench_grading(), **bench_resimulation(),
         'recorded_hz': hz, 'recorded_s': round(duration, 2), 'file_mb': round(size / 1e6, 2),
         'load': '1 kHz PoseStamped + 1 kHz WrenchStamped (best effort) + 58.8 Hz 5000-point '
                 'PointCloud2 (recorder keeps 10 Hz)',
-        'note': 'grade_s_per_10min and resim_realtime_factor: null until grading and '
-                're-simulation exist (issue 5, later). CPU of one core, noisy shared machine.',
+        'note': 'CPU of one core; noisy shared machine',
     }))
 
 
