@@ -151,7 +151,8 @@ def write_synthetic_session(path: Path, minutes: float = 10.0, edge: float = 0.0
                                  ('/rest_particles', 'sensor_msgs/msg/PointCloud2'),
                                  ('/rest_surfaces', 'visualization_msgs/msg/MarkerArray')):
             channel[topic] = writer.add_topic(topic, type_name, QOS)
-        writer.add_metadata(SESSION_METADATA, {'session_id': 'synthetic', 'session_format': SESSION_FORMAT})
+        writer.add_metadata(SESSION_METADATA, {'session_id': 'synthetic',
+                                               'session_format': SESSION_FORMAT})
         writer.add_metadata('parameters:/simulator', {'dt': '0.001'})
         writer.add_message(channel['/rest_particles'], T0, T0, bytes(serialize_message(
             point_cloud(rest, organ, T0, 'scene'))))

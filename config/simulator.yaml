@@ -11,6 +11,9 @@ simulator:
                                 # 1 / physics_rate, the real-time factor drops below 1, the
                                 # diagnostics warn, and the force between steps comes from the
                                 # last step's linear contact model (still answered on every pose)
+    physics_nice: 10            # nice value of the physics thread (Linux, 0-19): when the CPU is
+                                # short, the pose answers and the bridge and device processes run
+                                # first, and the physics slows down instead
     tool_shape: sphere          # sphere, capsule or mesh
     tool_radius: 0.005          # m (sphere, capsule)
     tool_length: 0.02           # m (capsule: along the tool's +z, toward the hand)

@@ -47,8 +47,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker
 
-from msgs_util.convert import (pose_from_msg, pose_stamped, wrench_array, wrench_stamped,
-                               wrench_stamped_from_msg)
+from msgs_util.convert import StampedCodec, wrench, wrench_array
 from msgs_util.nodes import (EVENT_QOS, LATCHED_QOS, STREAM_QOS, declare, declare_vector,
                              run_node)
 
@@ -156,8 +155,14 @@ class HapticBridge(Node):
                             if wrench_adapter else None)
         self._array_pub = (self.create_publisher(Float64MultiArray, 'servo_cf_array', STREAM_QOS)
                            if self._array_components else None)
-        self.create_subscription(PoseStamped, 'measured_cp', self._on_pose, STREAM_QOS)
-        self.create_subscription(WrenchStamped, 'feedback_wrench', self._on_feedback, STREAM_QOS)
+        # CDR bytes in and out of the haptic-rate topics (msgs_util.convert.StampedCodec)
+        self._device_pose = StampedCodec(PoseStamped, self.device_frame)
+        self._feedback = StampedCodec(WrenchStamped, self.scene_frame)
+        self._tool_pose = StampedCodec(PoseStamped, self.scene_frame)
+        self._servo = StampedCodec(WrenchStamped, self.device_frame)
+        self.create_subscription(PoseStamped, 'measured_cp', self._on_pose, STREAM_QOS, raw=True)
+        self.create_subscription(WrenchStamped, 'feedback_wrench', self._on_feedback, STREAM_QOS,
+                                 raw=True)
         if self.clutch_button >= 0:
             self.create_subscription(Joy, 'joy', self._on_joy, BUTTON_QOS)
         self.create_service(Trigger, '~/emergency_stop', self._on_emergency_stop)
@@ -175,11 +180,12 @@ class HapticBridge(Node):
 
     # --- device poses ----------------------------------------------------------------------------
 
-    def _on_pose(self, msg: PoseStamped) -> None:
+    def _on_pose(self, data: bytes) -> None:
         now = time.monotonic()
         self.poses += 1
-        position, quaternion, stamp, frame = pose_from_msg(msg)
-        quaternion = self._accept_pose(position, quaternion, stamp, frame, now)
+        pose, stamp, frame = self._device_pose.decode(data)
+        position = pose[:3]
+        quaternion = self._accept_pose(position, pose[3:], stamp, frame, now)
         if quaternion is not None:
             tool = self.mapping.update(position, quaternion, self.clutch)
             if tool.clamped:
@@ -191,8 +197,8 @@ class HapticBridge(Node):
                 self.get_logger().warning(f'device pose jumped more than '
                                           f'{self.mapping.max_step} m: tool slowed down',
                                           throttle_duration_sec=WARN_PERIOD_S)
-            self._tool_pub.publish(pose_stamped(tool.position, tool.quaternion,
-                                                stamp or time.time_ns(), self.scene_frame))
+            self._tool_pub.publish(self._tool_pose.encode(stamp or time.time_ns(),
+                                                          (*tool.position, *tool.quaternion)))
         self._ramping = False
         force, torque = self.safety.output(now, engaged=not self.clutch)
         self._publish_wrench(force, torque, stamp)
@@ -220,8 +226,9 @@ class HapticBridge(Node):
 
     # --- feedback, clutch, services --------------------------------------------------------------
 
-    def _on_feedback(self, msg: WrenchStamped) -> None:
-        force, torque, _, frame = wrench_stamped_from_msg(msg)
+    def _on_feedback(self, data: bytes) -> None:
+        wrench, _, frame = self._feedback.decode(data)
+        force, torque = wrench[:3], wrench[3:]
         if frame not in (self.scene_frame, ''):
             self.refused_feedback += 1
             self.get_logger().warning(f'feedback wrench in frame {frame!r}, expected '
@@ -262,10 +269,9 @@ class HapticBridge(Node):
 
     def _publish_wrench(self, force: np.ndarray, torque: np.ndarray, stamp: int) -> None:
         """servo_cf (and the adapters): force (3,) N, torque (3,) N m, device frame; stamp ns."""
-        msg = wrench_stamped(force, torque, stamp, self.device_frame)
-        self._servo_pub.publish(msg)
+        self._servo_pub.publish(self._servo.encode(stamp, (*force, *torque)))
         if self._wrench_pub is not None:
-            self._wrench_pub.publish(msg.wrench)
+            self._wrench_pub.publish(wrench(force, torque))
         if self._array_pub is not None:
             self._array_pub.publish(
                 wrench_array(force, torque if self._array_components == 6 else None))

@@ -33,7 +33,7 @@ import numpy as np
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.node import Node
 
-from msgs_util.convert import pose_stamped, wrench_stamped_from_msg
+from msgs_util.convert import StampedCodec
 from msgs_util.nodes import STREAM_QOS, declare, declare_vector, run_node
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.trajectory import UNITS, Trajectory, read_trajectory
@@ -244,8 +244,10 @@ class VirtualDevice(Node):
         self._sent: dict[int, None] = {}             # stamps (ns) of recent poses, oldest first
         self._latency = np.zeros(LATENCY_SAMPLES)    # s, ring buffer of round trips
         self._t0: float | None = None
+        self._pose = StampedCodec(PoseStamped, self.device_frame)       # CDR bytes out and in
+        self._wrench = StampedCodec(WrenchStamped, self.device_frame)
         self._pose_pub = self.create_publisher(PoseStamped, 'measured_cp', STREAM_QOS)
-        self.create_subscription(WrenchStamped, 'servo_cf', self._on_wrench, STREAM_QOS)
+        self.create_subscription(WrenchStamped, 'servo_cf', self._on_wrench, STREAM_QOS, raw=True)
         self.create_timer(self._dt, self._on_tick)
         source = (f'trajectory {trajectory}' if trajectory else
                   f'probing {self.pattern.target} along {self.pattern.direction}')
@@ -271,15 +273,16 @@ class VirtualDevice(Node):
                 self.hand.reset(setpoint)
                 position = setpoint
         stamp = time.time_ns()
-        self._pose_pub.publish(pose_stamped(position, orientation, stamp, self.device_frame))
+        self._pose_pub.publish(self._pose.encode(stamp, (*position, *orientation)))
         self.published += 1
         self._sent[stamp] = None
         if len(self._sent) > 1000:                   # replies older than a second are lost
             del self._sent[next(iter(self._sent))]
 
-    def _on_wrench(self, msg: WrenchStamped) -> None:
+    def _on_wrench(self, data: bytes) -> None:
         received = time.time_ns()
-        force, _, stamp, frame = wrench_stamped_from_msg(msg)
+        wrench, stamp, frame = self._wrench.decode(data)
+        force = wrench[:3]
         if stamp in self._sent:
             del self._sent[stamp]
             self._latency[self.answered % LATENCY_SAMPLES] = (received - stamp) * 1e-9

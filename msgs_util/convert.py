@@ -20,7 +20,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Point, PoseStamped, Wrench, WrenchStamped
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Float64MultiArray, MultiArrayDimension
 from visualization_msgs.msg import Marker, MarkerArray
@@ -112,7 +112,64 @@ def wrench_array(force: np.ndarray, torque: np.ndarray | None = None) -> Float64
     return msg
 
 
-# --- stamped messages in bulk ---------------------------------------------------------------------------
+# --- stamped messages as CDR bytes, one at a time ------------------------------------------------
+
+#: float64 payload of each stamped type, in order: PoseStamped x y z (m) qx qy qz qw; WrenchStamped
+#: force x y z (N), torque x y z (N m).
+_PAYLOAD = {PoseStamped: lambda m: (m.pose.position.x, m.pose.position.y, m.pose.position.z,
+                                    m.pose.orientation.x, m.pose.orientation.y,
+                                    m.pose.orientation.z, m.pose.orientation.w),
+            WrenchStamped: lambda m: (m.wrench.force.x, m.wrench.force.y, m.wrench.force.z,
+                                      m.wrench.torque.x, m.wrench.torque.y, m.wrench.torque.z)}
+_HEADER_STAMP = struct.Struct('<iI')    # after the 4-byte encapsulation
+
+
+class StampedCodec:
+    """CDR bytes <-> values of one stamped type (PoseStamped, WrenchStamped) in one frame, for the
+    topics at haptic rate.
+
+    Building a message object and letting rclpy serialise it costs about 40 us of Python; this
+    fills in a serialised template instead (the stamp and the float64 payload; the frame id is
+    fixed at construction), a few microseconds. :meth:`decode` reads a message of that frame id
+    in little-endian CDR by offsets, and lets rclpy deserialise any other (another frame id or
+    byte order), so every valid message reads the same. Publish the bytes with
+    ``publisher.publish(data)``; take them with ``create_subscription(..., raw=True)``.
+
+    values : PoseStamped (7,) x y z (m) qx qy qz qw; WrenchStamped (6,) force (N), torque (N m)
+    """
+
+    def __init__(self, msg_type: type, frame_id: str) -> None:
+        self.msg_type = msg_type
+        self.frame_id = frame_id
+        message = msg_type()
+        message.header.frame_id = frame_id
+        self._payload = _PAYLOAD[msg_type]
+        self._template = bytes(serialize_message(message))
+        self._values = struct.Struct(f'<{len(self._payload(message))}d')
+        self._at = len(self._template) - self._values.size
+        self._frame_end = 16 + len(frame_id.encode()) + 1    # length, bytes, NUL
+
+    def encode(self, stamp: int, values: Sequence[float]) -> bytes:
+        """CDR of the message; stamp : int ns; values : the payload (module of the class)."""
+        data = bytearray(self._template)
+        _HEADER_STAMP.pack_into(data, 4, *divmod(int(stamp), NS_PER_S))
+        self._values.pack_into(data, self._at, *values)
+        return bytes(data)
+
+    def decode(self, data: bytes) -> tuple[np.ndarray, int, str]:
+        """(payload (k,) float64, stamp ns, frame id) of a serialised message."""
+        template = self._template
+        if (len(data) == len(template) and data[:4] == template[:4]
+                and data[12:self._frame_end] == template[12:self._frame_end]):
+            sec, nanosec = _HEADER_STAMP.unpack_from(data, 4)
+            return (np.array(self._values.unpack_from(data, self._at)),
+                    sec * NS_PER_S + nanosec, self.frame_id)
+        message = deserialize_message(data, self.msg_type)
+        return (np.array(self._payload(message)), stamp_ns(message.header.stamp),
+                message.header.frame_id)
+
+
+# --- stamped messages in bulk --------------------------------------------------------------------
 
 class StampedArrays(NamedTuple):
     """Messages of a stamped type decoded together.

@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import threading
 import time
 import traceback
@@ -85,7 +86,7 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from msgs_util.convert import MarkerArrayEncoder, point_cloud, pose_from_msg, wrench_stamped
+from msgs_util.convert import MarkerArrayEncoder, StampedCodec, point_cloud
 from msgs_util.nodes import (EVENT_LOG_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS,
                              ParameterError, declare, run_node)
 from msgs_util.recording import share_directories
@@ -164,6 +165,10 @@ class Simulator(Node):
         self.physics_rate = declare(self, 'physics_rate', 1000.0,
                                     'physics steps per second of wall time (dt each)',
                                     low=1.0, high=10000.0, unit='Hz')
+        self.physics_nice = declare(self, 'physics_nice', 10,
+                                    'nice value of the physics thread (Linux): it yields the CPU '
+                                    'to the pose answers and the other haptic-rate processes',
+                                    low=0, high=19)
         shape = declare(self, 'tool_shape', 'sphere', 'tool shape: sphere, capsule or mesh')
         radius = declare(self, 'tool_radius', 0.005, 'sphere or capsule radius',
                          low=1e-4, high=0.1, unit='m')
@@ -210,6 +215,9 @@ class Simulator(Node):
         self._answer_lock = threading.Lock()     # latest pose + feedback publication, in order
         self._stop = threading.Event()
 
+        # CDR bytes in and out of the haptic-rate topics (msgs_util.convert.StampedCodec)
+        self._tool_pose = StampedCodec(PoseStamped, self.frame_id)
+        self._wrench = StampedCodec(WrenchStamped, self.frame_id)
         self._feedback_pub = self.create_publisher(WrenchStamped, 'feedback_wrench', STREAM_QOS)
         self._step_pub = self.create_publisher(WrenchStamped, 'physics_step', RECORD_QOS)
         self._events_pub = self.create_publisher(String, 'simulator_events', EVENT_LOG_QOS)
@@ -221,7 +229,7 @@ class Simulator(Node):
         self._visuals = [(self._publish_particles, _period(particles_rate)),
                          (self._publish_surfaces, _period(surfaces_rate))]
         self._publish_static()
-        self.create_subscription(PoseStamped, 'tool_pose', self._on_pose, STREAM_QOS)
+        self.create_subscription(PoseStamped, 'tool_pose', self._on_pose, STREAM_QOS, raw=True)
         self.create_service(Trigger, '~/reset', self._on_reset)
         self.create_service(Trigger, '~/pause', self._on_pause)
         self.create_service(Trigger, '~/resume', self._on_resume)
@@ -239,9 +247,10 @@ class Simulator(Node):
 
     # --- tool poses (executor thread) ------------------------------------------------------------
 
-    def _on_pose(self, msg: PoseStamped) -> None:
+    def _on_pose(self, data: bytes) -> None:
         self.poses += 1
-        position, quaternion, stamp, frame = pose_from_msg(msg)
+        pose, stamp, frame = self._tool_pose.decode(data)
+        position, quaternion = pose[:3], pose[3:]
         log = self.get_logger()
         if frame not in (self.frame_id, ''):
             self.refused_poses += 1
@@ -266,8 +275,7 @@ class Simulator(Node):
         """Publish the feedback at the latest pose (hold ``_answer_lock``)."""
         model = self.engine.contact_model()
         force = model.force if self._paused else model.force_at(self._pose.position)
-        self._feedback_pub.publish(wrench_stamped(force, model.torque, self._stamp,
-                                                  self.frame_id))
+        self._feedback_pub.publish(self._wrench.encode(self._stamp, (*force, *model.torque)))
 
     # --- the physics thread ----------------------------------------------------------------------
 
@@ -276,6 +284,10 @@ class Simulator(Node):
         (the previous one overran) counts as an overrun and starts at once, and the schedule
         restarts from there: missed periods are not made up in a burst."""
         period, stats = 1.0 / self.physics_rate, self._stats
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.physics_nice)
+        except (AttributeError, OSError) as exc:    # not Linux, or not allowed
+            self.get_logger().warning(f'physics thread priority unchanged: {exc}')
         deadline = last_step = stats.started = time.monotonic()
         visuals = [[publish, interval, deadline] for publish, interval in self._visuals if interval]
         while not self._stop.is_set():
@@ -318,8 +330,8 @@ class Simulator(Node):
                 failure = traceback.format_exc()
             if failure is None:
                 self._steps += 1
-                self._step_pub.publish(wrench_stamped(result.force, result.torque, stamp,
-                                                      self.frame_id))
+                self._step_pub.publish(self._wrench.encode(stamp,
+                                                           (*result.force, *result.torque)))
                 self._step_stamp = stamp
                 self._held[:] = False
                 self._held[result.contacts] = True
@@ -481,8 +493,7 @@ class Simulator(Node):
         self.stop_physics()
         with self._answer_lock:
             if self._pose is not None:
-                self._feedback_pub.publish(wrench_stamped(np.zeros(3), np.zeros(3), self._stamp,
-                                                          self.frame_id))
+                self._feedback_pub.publish(self._wrench.encode(self._stamp, (0.0,) * 6))
 
     def destroy_node(self) -> None:
         self.stop_physics()

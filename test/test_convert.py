@@ -9,7 +9,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import Marker, MarkerArray
 
-from msgs_util.convert import (MarkerArrayEncoder, point_cloud, point_cloud_arrays,
+from msgs_util.convert import (MarkerArrayEncoder, StampedCodec, point_cloud, point_cloud_arrays,
                                pose_stamped_arrays, wrench_stamped_arrays,
                                point_cloud_fields, pose_from_msg, pose_stamped, stamp_ns,
                                time_msg, wrench, wrench_array, wrench_from_msg, wrench_stamped,
@@ -185,7 +185,7 @@ def test_marker_array_of_a_model_published_as_bytes_arrives_as_a_message():
                                model.organs[0].color, atol=1e-6)
 
 
-# --- stamped messages in bulk ------------------------------------------------------------------------------------
+# --- stamped messages in bulk --------------------------------------------------------------------
 
 def test_fast_decoders_give_what_rclpy_deserialises():
     rng = np.random.default_rng(3)
@@ -217,3 +217,29 @@ def test_fast_decoders_give_what_rclpy_deserialises():
         assert got_wrenches.stamps[k] == (wrench.header.stamp.sec * 10 ** 9
                                           + wrench.header.stamp.nanosec)
         assert got_wrenches.values[k].tolist() == [f.x, f.y, f.z, t.x, t.y, t.z]
+
+
+# --- stamped messages as CDR bytes, one at a time ------------------------------------------------
+
+@pytest.mark.parametrize('msg_type, build', [
+    (PoseStamped, lambda v, stamp, frame: pose_stamped(v[:3], v[3:], stamp, frame)),
+    (WrenchStamped, lambda v, stamp, frame: wrench_stamped(v[:3], v[3:], stamp, frame))])
+def test_stamped_codec_writes_and_reads_what_rclpy_does(msg_type, build):
+    rng = np.random.default_rng(5)
+    size = 7 if msg_type is PoseStamped else 6
+    for frame in ('scene', 'device', 'a', '', 'frame_of_eleven'):
+        codec = StampedCodec(msg_type, frame)
+        values = rng.normal(size=size)
+        stamp = 1_700_000_000_000_000_000 + int(rng.integers(0, 10 ** 12))
+        data = codec.encode(stamp, values)
+        assert data == bytes(serialize_message(build(values, stamp, frame)))   # byte for byte
+        decoded, decoded_stamp, decoded_frame = codec.decode(data)
+        assert decoded.tolist() == values.tolist() and decoded_stamp == stamp
+        assert decoded_frame == frame
+        assert deserialize_message(data, msg_type).header.frame_id == frame
+    # another frame id, NaN values: read through rclpy, as they are (the node decides)
+    codec = StampedCodec(msg_type, 'scene')
+    values = np.full(size, np.nan)
+    other = bytes(serialize_message(build(values, 42, 'world')))
+    decoded, stamp, frame = codec.decode(other)
+    assert frame == 'world' and stamp == 42 and np.isnan(decoded).all()

@@ -109,7 +109,9 @@ def test_demo_runs_the_workstation_and_prints_the_summary(scene, tmp_path):
     assert_gone(children_of(err).values())
     # the session: recorded from before the first step, so it re-simulates bit for bit
     session = Path(summary['session_file'])
-    assert session.parent == tmp_path and list(tmp_path.iterdir()) == [session]
+    report = Path(summary['grade']['report'])
+    assert set(tmp_path.iterdir()) == {session, report, Path(summary['grade']['data'])}
+    assert report.read_text().startswith('<!DOCTYPE html>')
     result = resimulate(session)
     assert result.steps > 300 and result.missing_steps == 0
     assert result.exact and result.max_force_diff == 0.0, result

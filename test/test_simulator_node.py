@@ -96,6 +96,7 @@ class Probe(Node):
         self.diagnostics: list[dict[str, str]] = []
         self.steps: list[tuple[np.ndarray, int]] = []     # physics_step: (force, stamp)
         self.events: list[dict] = []
+        self.sent: set[int] = set()                       # stamps of the poses sent
         self.create_subscription(WrenchStamped, 'feedback_wrench', self._on_feedback,
                                  STREAM_QOS)
         self.create_subscription(WrenchStamped, 'physics_step', self._on_step, RECORD_QOS)
@@ -127,6 +128,7 @@ class Probe(Node):
 
     def send_pose(self, position, quaternion=IDENTITY, frame='scene') -> int:
         stamp = time.time_ns()
+        self.sent.add(stamp)
         self.pose_pub.publish(pose_stamped(np.asarray(position, float),
                                            np.asarray(quaternion, float), stamp, frame))
         return stamp
@@ -221,14 +223,12 @@ def test_each_physics_step_is_published_with_the_stamp_of_its_pose(graph):
     executor, simulator, probe, model = graph
     probe.steps.clear()
     probe.clouds.clear()
-    sent = set()
     for position in (ABOVE, PRESSED):
         start = len(probe.steps)
         forces = move(executor, probe, ABOVE, position, 0.4)
-        sent |= set(probe.feedback)
         steps = probe.steps[start:]
         assert len(steps) > 50                                # the physics ran meanwhile
-        assert {stamp for _, stamp in steps} <= sent          # each step names a pose sent
+        assert {stamp for _, stamp in steps} <= probe.sent    # each step names a pose sent
         if position is ABOVE:
             assert all(not f.any() for f, _ in steps)         # exactly zero out of contact
     assert steps[-1][0][2] > 0.1                              # the last press pushes up
