@@ -6,7 +6,9 @@ fixed, E = 5 kPa, rho = 1060 kg/m^3, zeta = 0.2, beta = 0.05 as the default scen
 For each model and integrator: 300 steps with the tool far from the tissue (``us_per_step``,
 median wall time of Engine.step, Python overhead and tissue-tissue collision included;
 ``steps_per_s`` = 1e6 / us_per_step), then 500 steps of an 8 mm sphere pressed 3 mm into the
-uppermost surface (along -gravity, or anterior +y in a scene without gravity) while it slides sideways (``contact_us_per_step``).
+uppermost surface (along -gravity, or anterior +y in a scene without gravity) while it slides
+sideways (``contact_us_per_step``, median of the last 300; ``contact_steps_per_s`` =
+1e6 / contact_us_per_step).
 ``kernel_us_per_step`` is the numba work alone (forces + integrator update on the same state,
 best of 20 repeats); ``cg_iterations`` the mean linear-solver iterations; ``stable`` that the
 run stayed finite and bounded (every particle within 0.5 m of its rest position).
@@ -29,6 +31,7 @@ sys.path.insert(0, str(REPO))
 
 from soft_tissue_sim.creation import block_model  # noqa: E402
 from soft_tissue_sim.engine import Engine  # noqa: E402
+from soft_tissue_sim.forces import gravity_forces  # noqa: E402
 from soft_tissue_sim.integrators import DEFAULT_INTEGRATOR, INTEGRATORS  # noqa: E402
 from soft_tissue_sim.model import Material, TissueModel  # noqa: E402
 from soft_tissue_sim.tools import Pose, SphereTool  # noqa: E402
@@ -58,13 +61,14 @@ def kernel_time(engine: Engine) -> float:
     """Best time of forces + integrator update on a copy of the engine's state, s."""
     x, v = engine.positions.copy(), engine.velocities.copy()
     held = engine.model.fixed.copy()
-    total = np.zeros_like(x)
+    internal = np.zeros_like(x)
+    weight = gravity_forces(engine.model)
     best = np.inf
     for _ in range(20):
         xs, vs = x.copy(), v.copy()
         start = time.perf_counter()
-        engine.field.compute(xs, vs, total, damping=engine.integrator.damped_forces)
-        engine.integrator.advance(engine.field, xs, vs, total, held)
+        engine.integrator.forces(engine.field, xs, vs, internal)
+        engine.integrator.advance(engine.field, xs, vs, internal, weight, held)
         best = min(best, time.perf_counter() - start)
     return best
 
@@ -113,6 +117,7 @@ def run(model: TissueModel, integrator: str, free_steps: int, contact_steps: int
         'stable': stable, 'us_per_step': round(free_us, 1),
         'steps_per_s': round(1e6 / free_us, 1),
         'contact_us_per_step': None if contact_us is None else round(contact_us, 1),
+        'contact_steps_per_s': None if contact_us is None else round(1e6 / contact_us, 1),
         'kernel_us_per_step': round(kernel_us, 1),
         'cg_iterations': round(float(np.mean(iterations)), 2),
         'contacts': round(float(np.mean(contacts[200:])), 1) if len(contacts) > 200 else None,

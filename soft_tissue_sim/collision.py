@@ -18,11 +18,10 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from .jit import JIT as _JIT
 from .model import TissueModel
 from .proximity import closest_on_triangle, signed_closest, surface_topology
 from .tools import Pose, Tool
-
-_JIT = dict(cache=True, nogil=True, error_model='numpy')
 
 
 class ToolContact:

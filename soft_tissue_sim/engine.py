@@ -8,8 +8,8 @@ One :meth:`Engine.step` with the tool pose of this step (scene frame):
    sweep: no tool point moves more than a quarter of the tool's thickness), the query gives a
    particle inside the tool the closest point of the tool surface (**choice**: frictionless
    contact, the tissue slides over the tool; over longer motions the sweep carries particles
-   along with the face that met them, which suits fast strokes). A particle outside the tool but within the contact
-   ``skin`` stays in contact only if it was held in the last step.
+   along with the face that met them, which suits fast strokes). A particle outside the tool
+   but within the contact ``skin`` stays in contact only if it was held in the last step.
 2. Displacement-driven contact (step 4): those particles are set onto the tool surface, their
    velocity is their displacement over dt; they are held (not integrated) this step, like the
    particles fixed to hard tissue.
@@ -36,9 +36,18 @@ the tool touches nothing, the next steps skip the force pass, the integrator and
 which would leave every bit of the state as it is (the default scene before the first touch).
 
 The engine is deterministic: the same model, parameters and sequence of poses give bit-identical
-positions and forces (single-threaded kernels, sums in a fixed order). numba compiles its kernels
-once (``cache=True`` keeps them on disk); the constructor runs one step off the tissue so that no
-compilation happens inside the stepping loop.
+positions and forces on one machine, whatever numba's thread count and in any process
+(single-threaded kernels, sums in a fixed order; test/test_integrators.py). numba compiles its
+kernels once and keeps them on disk (:mod:`.jit`: a cache named by the package's source); the
+constructor runs one step off the tissue and one on it so that no compilation happens inside the
+stepping loop.
+
+Speed, measured on this 2-core machine (one thread, bench/physics.py, three runs): a step of the
+default scene (5.4k particles) in contact with the bench's probing sphere takes 0.90-0.95 ms
+(best 0.90 ms, 1110 steps/s), 0.62 ms on a 5k-particle block, 3.1 ms on a 20k-particle block;
+at rest 13 us.
+Most of it is the implicit solve (:mod:`.integrators`); the springs between two fixed
+particles, which never deform, are left out of the engine's network.
 
 Multirate rendering: :meth:`Engine.contact_model` returns the local linear model of the last
 step's contact (:class:`LinearContactModel`, like SOFA's LCPForceFeedback), which a haptic loop at
@@ -54,13 +63,13 @@ import numpy as np
 
 from .collision import TissueCollision, ToolContact
 from .errors import InputError
-from .forces import (ForceField, elastic_energy, gravity_forces, kinetic_energy, spring_network,
-                     spring_jacobian)
+from .forces import (ForceField, elastic_energy, gravity_forces, kinetic_energy, particle_forces,
+                     spring_active, spring_jacobian, spring_network)
 from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS
+from .jit import JIT as _JIT
 from .model import TissueModel
 from .tools import Pose, Tool
 
-_JIT = dict(cache=True, error_model='numpy', nogil=True)
 
 #: m; particles beyond this from the scene origin (or NaN) mean that the run has diverged (the
 #: explicit scheme beyond its step limit): the tissue-tissue push-out is skipped, the caller sees
@@ -130,20 +139,76 @@ class LinearContactModel:
 
 
 @numba.njit(**_JIT)
-def _placement(x, v, contacts, targets, dt):
-    """Contact particles onto the tool surface, velocity = displacement / dt."""
-    for q in range(len(contacts)):
+def _place_and_release(x, v, contacts, targets, normals, was_held, dt, first, second, k, c, kb,
+                       l0, d0, one_sided, start, middle, spring):
+    """Steps 1-3 of the module docstring for the particles the tool query returned (contacts
+    (c,) ascending, their targets and tool normals (c, 3)): a particle outside the tool (within
+    the skin) stays in contact only if it was held in the last step; the others are set onto the
+    tool surface, velocity = displacement / dt; those the tissue pulls off the tool (internal
+    force along the outward normal) are released, and go back where they were if the tool had
+    not pushed them. Returns the held contact particles (h,), the tool normals there (h, 3),
+    their complete internal forces at the new state (h, 3), N, and the released particles
+    (r,), both ascending."""
+    kept = np.empty(contacts.shape[0], np.int64)
+    pushed = np.empty(contacts.shape[0], np.bool_)
+    m = 0
+    for q in range(contacts.shape[0]):
         i = contacts[q]
+        inward = ((targets[q, 0] - x[i, 0]) * normals[q, 0] + (targets[q, 1] - x[i, 1])
+                  * normals[q, 1] + (targets[q, 2] - x[i, 2]) * normals[q, 2]) > 0.0
+        if inward or was_held[i]:
+            kept[m] = q
+            pushed[m] = inward
+            m += 1
+    placed = np.empty(m, np.int64)
+    before = np.empty((m, 2, 3))
+    for t in range(m):
+        q = kept[t]
+        i = contacts[q]
+        placed[t] = i
         for a in range(3):
+            before[t, 0, a] = x[i, a]
+            before[t, 1, a] = v[i, a]
             v[i, a] = (targets[q, a] - x[i, a]) / dt
             x[i, a] = targets[q, a]
+    f = np.empty((m, 3))
+    particle_forces(x, v, placed, first, second, k, c, kb, l0, d0, one_sided, start, middle,
+                    spring, f)
+    held = np.empty(m, np.int64)
+    held_normals = np.empty((m, 3))
+    held_forces = np.empty((m, 3))
+    released = np.empty(m, np.int64)
+    h = 0
+    r = 0
+    restored = False
+    for t in range(m):
+        q = kept[t]
+        i = placed[t]
+        if f[t, 0] * normals[q, 0] + f[t, 1] * normals[q, 1] + f[t, 2] * normals[q, 2] > 0.0:
+            released[r] = i
+            r += 1
+            if not pushed[t]:
+                restored = True
+                for a in range(3):
+                    x[i, a] = before[t, 0, a]
+                    v[i, a] = before[t, 1, a]
+        else:
+            held[h] = i
+            held_normals[h] = normals[q]
+            held_forces[h] = f[t]
+            h += 1
+    if restored:  # the released particles moved back: the forces on their neighbours changed
+        particle_forces(x, v, held[:h], first, second, k, c, kb, l0, d0, one_sided, start,
+                        middle, spring, held_forces[:h])
+    return held[:h], held_normals[:h], held_forces[:h], released[:r]
 
 
 @numba.njit(**_JIT)
 def _feedback(x, f_int, held_contacts, normals, reference, in_contact, first, second, k, kb, l0,
-              d0, one_sided, relative, per_spring, start, spring, force, torque, jacobian):
+              d0, one_sided, start, spring, force, torque, jacobian):
     """Feedback force and torque of the held contact particles (in their ascending order) and
-    the Jacobian dF/dx of F with respect to the tool position (see :class:`LinearContactModel`)."""
+    the Jacobian dF/dx of F with respect to the tool position (see :class:`LinearContactModel`),
+    at the state x of the force pass."""
     for a in range(3):
         force[a] = 0.0
         torque[a] = 0.0
@@ -169,12 +234,14 @@ def _feedback(x, f_int, held_contacts, normals, reference, in_contact, first, se
         gz = 0.0
         for p in range(start[i], start[i + 1]):
             e = spring[p]
-            other = second[e] if first[e] == i else first[e]
-            if in_contact[other]:
+            a, b = first[e], second[e]
+            if in_contact[b if a == i else a]:
                 continue
+            rx, ry, rz = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
+            on = spring_active(rx, ry, rz, l0[e], d0[0, e], d0[1, e], d0[2, e], one_sided[e])
             ux, uy, uz, along, across = spring_jacobian(
-                relative[0, e], relative[1, e], relative[2, e], k[e], kb[e], l0[e], d0[0, e],
-                d0[1, e], d0[2, e], one_sided[e], per_spring[3, e], False)
+                rx, ry, rz, k[e], kb[e], l0[e], d0[0, e], d0[1, e], d0[2, e], one_sided[e], on,
+                False)
             un = (along - across) * (ux * nx + uy * ny + uz * nz)
             gx -= un * ux + across * nx
             gy -= un * uy + across * ny
@@ -191,11 +258,46 @@ def _feedback(x, f_int, held_contacts, normals, reference, in_contact, first, se
 
 
 @numba.njit(**_JIT)
+def _symmetric_eigen(a):
+    """Eigenvalues (3,) and eigenvectors (columns of a (3, 3) orthogonal matrix) of a symmetric
+    3x3 matrix by cyclic Jacobi rotations (Golub and Van Loan, 8.5), in place of LAPACK, whose
+    call cost 20 us a step: a few sweeps bring the off-diagonal part below rounding."""
+    a = a.copy()
+    vectors = np.eye(3)
+    scale = abs(a[0, 0]) + abs(a[1, 1]) + abs(a[2, 2]) + abs(a[0, 1]) + abs(a[0, 2]) \
+        + abs(a[1, 2])
+    for _ in range(32):
+        if abs(a[0, 1]) + abs(a[0, 2]) + abs(a[1, 2]) <= 1e-17 * scale:
+            break
+        for p, q in ((0, 1), (0, 2), (1, 2)):
+            if a[p, q] == 0.0:
+                continue
+            theta = (a[q, q] - a[p, p]) / (2.0 * a[p, q])
+            t = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
+            if theta < 0.0:
+                t = -t
+            c = 1.0 / np.sqrt(t * t + 1.0)
+            s = t * c
+            for k in range(3):  # a <- a J, then J^T a, with J the rotation in the (p, q) plane
+                akp, akq = a[k, p], a[k, q]
+                a[k, p] = c * akp - s * akq
+                a[k, q] = s * akp + c * akq
+            for k in range(3):
+                apk, aqk = a[p, k], a[q, k]
+                a[p, k] = c * apk - s * aqk
+                a[q, k] = s * apk + c * aqk
+            for k in range(3):
+                vkp, vkq = vectors[k, p], vectors[k, q]
+                vectors[k, p] = c * vkp - s * vkq
+                vectors[k, q] = s * vkp + c * vkq
+    return np.array([a[0, 0], a[1, 1], a[2, 2]]), vectors
+
+
+@numba.njit(**_JIT)
 def _passive(jacobian):
     """The nearest symmetric negative semidefinite matrix to the symmetric part of a 3x3
     force Jacobian: a conservative spring that rendering cannot draw energy from."""
-    symmetric = 0.5 * (jacobian + jacobian.T)
-    values, vectors = np.linalg.eigh(symmetric)
+    values, vectors = _symmetric_eigen(0.5 * (jacobian + jacobian.T))
     clamped = (vectors * np.minimum(values, 0.0)) @ vectors.T
     return 0.5 * (clamped + clamped.T)
 
@@ -211,13 +313,13 @@ def _diverged(x, bound):
 
 
 @numba.njit(**_JIT)
-def _at_rest(v, f, held):
-    """Whether every velocity is zero and the total force on every particle not held is zero:
-    then an integrator step (and the push-out, which finds nothing new) leaves the state as
-    it is."""
+def _at_rest(v, f_int, weight, held):
+    """Whether every velocity is zero and the total force f_int + weight on every particle not
+    held is zero: then an integrator step (and the push-out, which finds nothing new) leaves
+    the state as it is."""
     for i in range(v.shape[0]):
         for a in range(3):
-            if v[i, a] != 0.0 or (f[i, a] != 0.0 and not held[i]):
+            if v[i, a] != 0.0 or (f_int[i, a] + weight[i, a] != 0.0 and not held[i]):
                 return False
     return True
 
@@ -244,7 +346,8 @@ class Engine:
     m/s of every particle at the end of the last step, ``internal_forces`` (n, 3) N of the last
     force pass (contact particles on the tool, the others at the start of the step; complete on
     the contact particles, without the damping term elsewhere for the implicit integrator, which
-    solves damping implicitly), ``time`` s.
+    solves damping implicitly; without the springs between two fixed particles, which never
+    deform), ``time`` s.
     """
 
     def __init__(self, model: TissueModel, tool: Tool, integrator: str = DEFAULT_INTEGRATOR,
@@ -257,7 +360,7 @@ class Engine:
         self.model = model
         self.tool = tool
         self.dt = float(dt)
-        self.network = spring_network(model)
+        self.network = spring_network(model, rigid=model.fixed)
         self.field = ForceField(self.network)
         self.integrator = INTEGRATORS[integrator](self.network, model.masses, self.dt,
                                                   **integrator_options)
@@ -268,7 +371,6 @@ class Engine:
         self.velocities = np.zeros((n, 3))
         self.internal_forces = np.zeros((n, 3))
         self._weight = np.ascontiguousarray(gravity_forces(model))
-        self._total = np.zeros((n, 3))
         self._held = np.zeros(n, dtype=np.bool_)
         self._was_held = np.zeros(n, dtype=np.bool_)
         self._force = np.zeros(3)
@@ -313,7 +415,11 @@ class Engine:
         start = self._pose if self._pose is not None else pose
         contacts, targets, normals = self.contact.update(x, start, pose)
         if len(contacts):
-            held_contacts, released, normals = self._contact(x, v, contacts, targets, normals)
+            net = self.network
+            held_contacts, normals, contact_forces, released = _place_and_release(
+                x, v, contacts, targets, normals, self._was_held, dt, net.first, net.second,
+                net.stiffness, net.damping, net.bending, net.rest_length, net.rest_direction,
+                net.one_sided, net.adjacency_start, net.adjacency_middle, net.adjacency_spring)
         else:
             held_contacts = released = self._none
         field = self.field
@@ -324,66 +430,40 @@ class Engine:
             # would leave it as it is
             return StepResult(self.time, self._zero, self._zero, held_contacts, released,
                               self.integrator.iterations)
-        f_int = field.compute(x, v, self.internal_forces, damping=self.integrator.damped_forces)
+        f_int = self.integrator.forces(field, x, v, self.internal_forces)
         if len(held_contacts):
-            f_int[held_contacts] = field.particle_forces(x, v, held_contacts)
+            f_int[held_contacts] = contact_forces
         held = self._held
         held[:] = self.model.fixed
         held[held_contacts] = True
         self._was_held[:] = False
         self._was_held[held_contacts] = True
-        np.add(f_int, self._weight, out=self._total)
         still = (len(held_contacts) == 0 and len(released) == 0
-                 and _at_rest(v, self._total, held))
-        self.integrator.advance(self.field, x, v, self._total, held)
+                 and _at_rest(v, f_int, self._weight, held))
+        if len(held_contacts):
+            net = self.network
+            _feedback(x, f_int, held_contacts, normals, pose.position, self._was_held, net.first,
+                      net.second, net.stiffness, net.bending, net.rest_length,
+                      net.rest_direction, net.one_sided, net.adjacency_start,
+                      net.adjacency_spring, self._force, self._torque, self._jacobian)
+            self._model = LinearContactModel(pose.position.copy(), self._force.copy(),
+                                             self._torque.copy(), _passive(self._jacobian))
+        else:
+            self._model = LinearContactModel(pose.position.copy(), self._zero, self._zero,
+                                             np.zeros((3, 3)))
+        self.integrator.advance(field, x, v, f_int, self._weight, held)
         if self.tissue is not None and not _diverged(x, DIVERGED):
             still = self.tissue.resolve(x, v, skip=held_contacts) == 0 and still
         self._still = still
-        if len(held_contacts) == 0:
-            self._model = LinearContactModel(pose.position.copy(), self._zero, self._zero,
-                                             np.zeros((3, 3)))
-            return StepResult(self.time, self._zero, self._zero, held_contacts, released,
-                              self.integrator.iterations)
-        net = self.network
-        _feedback(x, f_int, held_contacts, normals, pose.position, self._was_held, net.first,
-                  net.second, net.stiffness, net.bending, net.rest_length, net.rest_direction,
-                  net.one_sided, field.relative_position, field.per_spring, net.adjacency_start,
-                  net.adjacency_spring, self._force, self._torque, self._jacobian)
-        self._model = LinearContactModel(pose.position.copy(), self._force.copy(),
-                                         self._torque.copy(), _passive(self._jacobian))
         return StepResult(self.time, self._model.force, self._model.torque, held_contacts,
                           released, self.integrator.iterations)
-
-    def _contact(self, x: np.ndarray, v: np.ndarray,
-                 contacts: np.ndarray, targets: np.ndarray, normals: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Steps 1-3 of the module docstring for the particles the tool query returned: place
-        them on the tool surface, release those the tissue pulls off it; returns the held
-        contact particles, the released ones (both ascending) and the tool normals at the held
-        ones, (c, 3)."""
-        contacts = np.asarray(contacts, dtype=np.int64)
-        before = x[contacts]
-        # a particle outside the tool (within the skin) stays in contact only if it was held
-        pushed = np.einsum('ij,ij->i', targets - before, normals) > 0.0
-        keep = pushed | self._was_held[contacts]
-        contacts, before, pushed = contacts[keep], before[keep], pushed[keep]
-        targets = np.ascontiguousarray(targets[keep], dtype=np.float64)
-        normals = np.ascontiguousarray(normals[keep], dtype=np.float64)
-        velocity_before = v[contacts]
-        _placement(x, v, contacts, targets, self.dt)
-        # release: the tissue pulls these particles off the tool; those the tool did not push
-        # go back where they were
-        pulled = np.einsum('ij,ij->i', self.field.particle_forces(x, v, contacts), normals) > 0.0
-        restore = pulled & ~pushed
-        x[contacts[restore]] = before[restore]
-        v[contacts[restore]] = velocity_before[restore]
-        return contacts[~pulled], contacts[pulled], normals[~pulled]
 
     def contact_model(self) -> LinearContactModel:
         """Local linear contact model of the last step (zero before the first step)."""
         return self._model
 
     def energy(self) -> float:
-        """Kinetic plus elastic energy of the tissue, J (gravity excluded)."""
+        """Kinetic plus elastic energy of the tissue, J (gravity excluded; the springs between
+        two fixed particles, left out of the engine, stay at rest and hold none)."""
         return (kinetic_energy(self.model.masses, self.velocities)
                 + elastic_energy(self.network, self.positions))

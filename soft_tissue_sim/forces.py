@@ -10,16 +10,17 @@ particle j, so that every term conserves linear momentum; the structural and dam
 central and also conserve angular momentum, the flexural term by design does not (it anchors the
 orientation to the rest pose). With s = |d x d0| = sin(theta) and b = (d0 - (d . d0) d) / s, the
 flexural term is computed as -k_b (theta / s) (d0 - (d . d0) d), which is smooth as theta -> 0
-and exactly zero at theta = 0 (MODEL.md's guard). theta = atan2(s, d . d0) uses an inlined
-polynomial (error below 2e-9 rad) instead of ``math.atan2``, a scalar library call that keeps the
-loop from vectorising (MEASURED.md).
+and exactly zero at theta = 0 (MODEL.md's guard: zero where s < 1e-12). theta / s comes from
+cos(theta / 2) = |d + d0| / 2 through an inlined polynomial (relative error below 1e-10,
+:func:`_angle_over_sine`) instead of ``math.atan2``, a scalar library call that keeps the loop
+from vectorising (MEASURED.md), and with one division instead of three.
 
 Effective material. A Lloyd spring network represents Poisson's ratio 1/4 only, and its Young's
 modulus depends on the mesh: measured in uniaxial compression, 0.87 E (and nu 0.09) on the
 regular Kuhn grid of ``creation.block_model``, whose cubes are all split along the same
 diagonal (it is anisotropic: pressing straight down gives a sideways force too), 1.25 E on the
 mirrored Kuhn grid; sphere indentation of a gmsh Delaunay mesh follows Hertz with E to within
--8%..+29% at 0.1-0.4 R (test/test_hertz.py). The flexural springs stiffen the tissue: measured in
+-5%..+29% at 0.1-0.4 R (test/test_hertz.py). The flexural springs stiffen the tissue: measured in
 that indentation, beta = 0.05 raises the force 1.21x, beta = 0.1 1.38x, beta = 1 3.6x over
 beta = 0, so a material with bending on has an indentation modulus of about E (1 + 4 beta) for
 beta up to 0.1 (the default scene's beta = 0.05: 1.2 E), 3.6 E at beta = 1.
@@ -43,14 +44,22 @@ acts; the tissue-against-tissue push-out of :mod:`.collision` covers such interf
 
 Gravity m_i g is the one external force.
 
-The kernels run on one thread in a fixed order, in three passes over flat contiguous arrays
+The kernels run on one thread in a fixed order, in passes over flat contiguous arrays
 (MEASURED.md): the relative positions (and velocities) of every spring's ends, gathered into
-(3, S) arrays; the per-spring arithmetic, vectorised by LLVM (``error_model='numpy'``, no more
-than four output rows: measured, a fused gather-and-compute loop or more output rows stopped
-the vectorisation and ran 2.5x slower); and a per-particle gather over a CSR list of each
-particle's springs. Every sum is taken in the same order on every run, so results are
-bit-identical (no scatter with atomics, no parallel reduction). Measured on a 5k-particle block
-with 30.7k springs, one thread: 0.35-0.45 ms for the whole pass.
+(3, S) arrays; the per-spring arithmetic, vectorised by LLVM (``error_model='numpy'``; a fused
+gather-and-compute loop, or more separate output rows than here, stops the vectorisation: "too
+many memory checks", 2.5-4x slower); and a pass over the springs row by row
+(:func:`gather_springs`: the springs sorted by their first, lower particle, each row's sum kept
+in registers and each spring's part subtracted at its second particle; 40% faster than a CSR
+gather of both ends). Every sum is taken in the same order on every run, so results are
+bit-identical (no scatter with atomics, no parallel reduction), also from one process to another:
+the kernels do not fuse a * b + c into one multiply-add (``fastmath={'contract'}`` made the force
+pass 15% faster, but numba's cached code then differs from freshly compiled code in the last
+bit, and a session recorded by one would not re-simulate exactly in the other); a spring's
+length has one expression (:func:`_length`), which also gives the rest lengths, so that the
+forces are exactly zero at the rest state. Measured on the default scene (5.4k particles, 30.0k springs in the engine), one
+thread: 0.29 ms for the whole pass with damping (the explicit scheme), 0.20 ms for the
+per-spring pass of the implicit one (:meth:`ForceField.spring_system`).
 """
 from __future__ import annotations
 
@@ -59,59 +68,60 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from .jit import JIT as _JIT
 from .model import TissueModel
 
-_JIT = dict(cache=True, error_model='numpy', nogil=True)
 
-#: Coefficients of atan(t) / t as a polynomial in t^2 on t in [0, 1] (Chebyshev fit, degree 10).
-_ATAN = (0.9999999997078677, -0.33333325679639003, 0.19999667044833774, -0.14280018685180398,
-         0.11060466261920841, -0.0882243022823985, 0.06772960571778729, -0.04519964503916597,
-         0.023025542330331647, -0.007569204628910682, 0.001168279427077743)
-_A0, _A1, _A2, _A3, _A4, _A5, _A6, _A7, _A8, _A9, _A10 = _ATAN
+#: Coefficients of atan(t) / t as a polynomial in t^2 on t in [0, 1] (Chebyshev fit of degree
+#: 11 weighted for relative error, reweighted to minimax: relative error below 6e-11).
+_ATAN = (0.9999999999412307, -0.3333333157110887, 0.19999912047585114, -0.1428398070296034,
+         0.1109324082694727, -0.08980237132012532, 0.07245712651420289, -0.05427900194776471,
+         0.03420948119126223, -0.016111585110172653, 0.004850893084817599,
+         -0.0006847850067838168)
+_A0, _A1, _A2, _A3, _A4, _A5, _A6, _A7, _A8, _A9, _A10, _A11 = _ATAN
 
 
 @numba.njit(inline='always', **_JIT)
-def _atan2_positive(y: float, x: float) -> float:
-    """atan2(y, x) for y >= 0, branch-free (selects), |error| < 2e-9 rad."""
-    ax = abs(x)
-    big = max(ax, y)
-    small = min(ax, y)
-    t = small / big if big > 0.0 else 0.0
-    u = t * t
-    p = _A10
-    p = p * u + _A9
-    p = p * u + _A8
-    p = p * u + _A7
-    p = p * u + _A6
-    p = p * u + _A5
-    p = p * u + _A4
-    p = p * u + _A3
-    p = p * u + _A2
-    p = p * u + _A1
-    p = p * u + _A0
-    a = t * p
-    a = 0.5 * np.pi - a if y > ax else a
-    return np.pi - a if x < 0.0 else a
+def _angle_over_sine(h: float) -> float:
+    """theta / sin(theta) for h = cos(theta / 2) in (0, 1] (theta in [0, pi)), relative error
+    below 1e-10. With t = tan(theta / 4) in [0, 1], t^2 = (1 - h) / (1 + h) and
+    theta / sin(theta) = 2 (atan(t) / t) / (h (1 + h)), atan(t) / t the polynomial _ATAN in t^2
+    evaluated by Estrin's scheme: one division, no library call and short dependency chains
+    (the force pass is bound by their latency)."""
+    q = 1.0 / (h * (1.0 + h))
+    u = (1.0 - h) * h * q
+    u2 = u * u
+    u4 = u2 * u2
+    p = (((_A0 + _A1 * u) + (_A2 + _A3 * u) * u2) + ((_A4 + _A5 * u) + (_A6 + _A7 * u) * u2) * u4
+         + ((_A8 + _A9 * u) + (_A10 + _A11 * u) * u2) * (u4 * u4))
+    return 2.0 * p * q
 
 
 @dataclass(eq=False)
 class SpringNetwork:
     """The springs of a model as flat arrays for the kernels: the structural springs of every
-    organ first (in model order), then the interface springs.
+    organ and the interface springs, each from its lower particle index to its higher one
+    (first < second), sorted by (first, second).
 
-    Spring arrays have S = s + p entries; per-spring vectors are stored by component, (3, S), so
-    that the arithmetic pass reads contiguous rows. The CSR arrays list, for each particle p, the
-    springs it belongs to: ``adjacency_spring[adjacency_start[p]:adjacency_middle[p]]`` those
+    Spring arrays have S entries (s + p, less any left out by :func:`spring_network`); per-spring
+    vectors are stored by component, (3, S), so that the arithmetic pass reads contiguous rows. ``row_start`` groups the springs by their
+    first particle: those of particle p are ``row_start[p]:row_start[p + 1]`` (a row), so that
+    a pass over the rows in order visits every spring once, the springs of each row
+    consecutively (:func:`gather_springs`). The CSR arrays list, for each particle p, every
+    spring it belongs to: ``adjacency_spring[adjacency_start[p]:adjacency_middle[p]]`` those
     whose first particle it is (the spring force F acts on it), then up to
     ``adjacency_start[p + 1]`` those whose second particle it is (-F acts on it), each part in
     increasing spring order.
 
-    first, second : (S,) int32, particles i and j
+    first, second : (S,) uint32, particles i < j (unsigned: the kernels index with them without
+        a negative-index check)
     stiffness : (S,) float, N/m; damping : (S,) float, N s/m; bending : (S,) float, N/rad
     rest_length : (S,) float, m; rest_direction : (3, S) float, unit d0 (zero where l0 = 0)
     one_sided : (S,) bool, True for contact-only interface springs (they act along d0, and only
         while compressed along it)
-    adjacency_start : (n + 1,) int64; adjacency_middle : (n,) int64; adjacency_spring : (2 S,) int32
+    row_start : (n + 1,) uint64
+    adjacency_start : (n + 1,) int64; adjacency_middle : (n,) int64; adjacency_spring : (2 S,)
+        uint32
     """
 
     first: np.ndarray
@@ -122,6 +132,7 @@ class SpringNetwork:
     rest_length: np.ndarray
     rest_direction: np.ndarray
     one_sided: np.ndarray
+    row_start: np.ndarray
     adjacency_start: np.ndarray
     adjacency_middle: np.ndarray
     adjacency_spring: np.ndarray
@@ -135,31 +146,58 @@ class SpringNetwork:
         return len(self.adjacency_start) - 1
 
 
-def spring_network(model: TissueModel) -> SpringNetwork:
-    """Flatten the structural and interface springs of ``model`` for the kernels."""
+def spring_network(model: TissueModel, rigid: np.ndarray | None = None) -> SpringNetwork:
+    """Flatten the structural and interface springs of ``model`` for the kernels.
+
+    rigid : (n,) bool, optional; the springs between two of these particles are left out (for
+        particles that never move, such as the fixed ones of an engine: those springs never
+        deform, their forces are exactly zero)
+    """
     pairs = np.concatenate([model.springs, model.interface_pairs]).astype(np.int64)
+    # a spring turned end for end is the same spring (r and d0 change sign together)
+    pairs = np.sort(pairs, axis=1)
+    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    if rigid is not None:
+        order = order[~(rigid[pairs[order, 0]] & rigid[pairs[order, 1]])]
+    pairs = pairs[order]
     x = model.rest_positions
-    rest = x[pairs[:, 1]] - x[pairs[:, 0]]
-    length = np.linalg.norm(rest, axis=1)
-    direction = np.divide(rest, length[:, None], out=np.zeros_like(rest),
-                          where=length[:, None] > 0)
+    rest = np.ascontiguousarray((x[pairs[:, 1]] - x[pairs[:, 0]]).T)       # (3, S)
+    length = _lengths(rest)
+    direction = np.divide(rest, length, out=np.zeros_like(rest), where=length > 0)
     one_sided = np.concatenate([np.zeros(len(model.springs), bool), ~model.interface_attached])
     n, count = model.n_particles, len(pairs)
     # sort key: particle, then first (0) / second (1) role, then spring index
     role = np.repeat([0, 1], count)
     ends = pairs.T.ravel()
-    order = np.lexsort((np.tile(np.arange(count), 2), role, ends))
+    csr = np.lexsort((np.tile(np.arange(count), 2), role, ends))
     as_first = np.bincount(pairs[:, 0], minlength=n)
     start = np.concatenate([[0], np.cumsum(np.bincount(ends, minlength=n))])
     c = np.ascontiguousarray
     return SpringNetwork(
-        first=c(pairs[:, 0], np.int32), second=c(pairs[:, 1], np.int32),
-        stiffness=c(np.concatenate([model.spring_stiffness, model.interface_stiffness])),
-        damping=c(np.concatenate([model.spring_damping, model.interface_damping])),
-        bending=c(np.concatenate([model.spring_bending, model.interface_bending])),
-        rest_length=c(length), rest_direction=c(direction.T), one_sided=c(one_sided),
+        first=c(pairs[:, 0], np.uint32), second=c(pairs[:, 1], np.uint32),
+        stiffness=c(np.concatenate([model.spring_stiffness, model.interface_stiffness])[order]),
+        damping=c(np.concatenate([model.spring_damping, model.interface_damping])[order]),
+        bending=c(np.concatenate([model.spring_bending, model.interface_bending])[order]),
+        rest_length=c(length), rest_direction=direction, one_sided=c(one_sided[order]),
+        row_start=c(np.concatenate([[0], np.cumsum(as_first)]), np.uint64),
         adjacency_start=c(start, np.int64), adjacency_middle=c(start[:-1] + as_first, np.int64),
-        adjacency_spring=c(np.tile(np.arange(count), 2)[order], np.int32))
+        adjacency_spring=c(np.tile(np.arange(count), 2)[csr], np.uint32))
+
+
+@numba.njit(inline='always', **_JIT)
+def _length(rx, ry, rz):
+    """|r|, m: the one expression of a spring's length, so that the rest lengths are bit for bit
+    the lengths that the force kernels measure at the rest state (exactly zero force there)."""
+    return np.sqrt(rx * rx + ry * ry + rz * rz)
+
+
+@numba.njit(**_JIT)
+def _lengths(r):
+    """|r[:, e]| for every spring, (S,) m, from r (3, S)."""
+    out = np.empty(r.shape[1])
+    for e in range(r.shape[1]):
+        out[e] = _length(r[0, e], r[1, e], r[2, e])
+    return out
 
 
 @numba.njit(**_JIT)
@@ -177,29 +215,40 @@ def spring_differences(a, first, second, out):
 
 
 @numba.njit(**_JIT)
-def gather_springs(start, middle, spring, per_spring, out):
+def gather_springs(row_start, second, per_spring, out):
     """out[p] = sum of per_spring[:, e] over the springs e whose first particle is p, minus the
-    sum over those whose second particle is p, in CSR order.
+    sum over those whose second particle is p: row by row, the row's sum kept in registers
+    and each spring's part subtracted at its second particle (a later row), so that out[p] is
+    complete when row p ends.
 
-    per_spring : (3, S) float; out : (n, 3) float
+    row_start : (n + 1,) uint64; second : (S,) uint32; per_spring : (3, S) float;
+    out : (n, 3) float
     """
-    for p in range(len(start) - 1):
+    flat = out.reshape(-1)
+    for k in range(len(flat)):
+        flat[k] = 0.0
+    for p in range(len(row_start) - 1):
         a0 = 0.0
         a1 = 0.0
         a2 = 0.0
-        for q in range(start[p], middle[p]):
-            e = spring[q]
+        for e in range(row_start[p], row_start[p + 1]):
+            j = 3 * second[e]
             a0 += per_spring[0, e]
             a1 += per_spring[1, e]
             a2 += per_spring[2, e]
-        for q in range(middle[p], start[p + 1]):
-            e = spring[q]
-            a0 -= per_spring[0, e]
-            a1 -= per_spring[1, e]
-            a2 -= per_spring[2, e]
-        out[p, 0] = a0
-        out[p, 1] = a1
-        out[p, 2] = a2
+            flat[j] -= per_spring[0, e]
+            flat[j + 1] -= per_spring[1, e]
+            flat[j + 2] -= per_spring[2, e]
+        flat[3 * p] += a0
+        flat[3 * p + 1] += a1
+        flat[3 * p + 2] += a2
+
+
+@numba.njit(inline='always', **_JIT)
+def spring_active(rx, ry, rz, l0, d0x, d0y, d0z, one_sided):
+    """1.0 if the spring acts at r = x_j - x_i, 0.0 if it is a contact-only spring that is not
+    compressed along its rest direction d0."""
+    return 0.0 if (one_sided and rx * d0x + ry * d0y + rz * d0z >= l0) else 1.0
 
 
 @numba.njit(inline='always', **_JIT)
@@ -210,8 +259,8 @@ def spring_jacobian(rx, ry, rz, k, kb, l0, d0x, d0y, d0z, one_sided, on, definit
     geometric stiffness k (1 - l0 / l) of the structural term plus the flexural term linearised
     as k_b / l. With ``definite`` the geometric term of a compressed spring (negative) is
     dropped: the positive semidefinite approximation of Baraff and Witkin (1998). ``on`` is 1.0
-    for an active spring, 0.0 for an inactive contact-only one."""
-    length = np.sqrt(rx * rx + ry * ry + rz * rz)
+    for an active spring, 0.0 for an inactive contact-only one (:func:`spring_active`)."""
+    length = _length(rx, ry, rz)
     inv = 1.0 / length if length > 0.0 else 0.0
     stretch = 0.0 if one_sided else 1.0 - l0 * inv
     if definite and stretch < 0.0:
@@ -223,17 +272,17 @@ def spring_jacobian(rx, ry, rz, k, kb, l0, d0x, d0y, d0z, one_sided, on, definit
 
 
 @numba.njit(inline='always', **_JIT)
-def spring_force(rx, ry, rz, wx, wy, wz, k, c, kb, l0, d0x, d0y, d0z, one_sided, damping):
-    """The force of one spring on its first particle i, from r = x_j - x_i and w = v_j - v_i:
-    returns (fx, fy, fz, on), N, with the damping term times ``damping`` (1.0 or 0.0) and ``on``
-    1.0 if the spring acts, 0.0 if it is a contact-only spring that is not compressed."""
-    length = np.sqrt(rx * rx + ry * ry + rz * rz)
+def spring_force(rx, ry, rz, wx, wy, wz, k, c, kb, l0, d0x, d0y, d0z, one_sided):
+    """The force of one spring on its first particle i, from r = x_j - x_i and w = v_j - v_i
+    (w = 0 leaves the damping term out): returns (fx, fy, fz, on), N, ``on`` as
+    :func:`spring_active`."""
+    length = _length(rx, ry, rz)
     inv = 1.0 / length if length > 0.0 else 0.0
     dx = rx * inv
     dy = ry * inv
     dz = rz * inv
     separation = rx * d0x + ry * d0y + rz * d0z
-    on = 0.0 if (one_sided and separation >= l0) else 1.0
+    on = spring_active(rx, ry, rz, l0, d0x, d0y, d0z, one_sided)
     # direction and extension of the structural and damping terms
     ux = d0x if one_sided else dx
     uy = d0y if one_sided else dy
@@ -244,34 +293,65 @@ def spring_force(rx, ry, rz, wx, wy, wz, k, c, kb, l0, d0x, d0y, d0z, one_sided,
     cx = dy * d0z - dz * d0y
     cy = dz * d0x - dx * d0z
     cz = dx * d0y - dy * d0x
-    sin = np.sqrt(cx * cx + cy * cy + cz * cz)
-    theta = _atan2_positive(sin, cos)
-    bend = (kb * theta / sin if sin > 1e-12 else 0.0) * on
-    along = (k * extension + damping * c * vu) * on
+    # cos(theta / 2) = |d + d0| / 2; no flexural force where sin(theta) is below 1e-12
+    hx = dx + d0x
+    hy = dy + d0y
+    hz = dz + d0z
+    half = 0.5 * np.sqrt(hx * hx + hy * hy + hz * hz)
+    bend = (kb * _angle_over_sine(half) if cx * cx + cy * cy + cz * cz > 1e-24 else 0.0) * on
+    along = (k * extension + c * vu) * on
     bend_d = bend * cos
     return (along * ux + bend_d * dx - bend * d0x, along * uy + bend_d * dy - bend * d0y,
             along * uz + bend_d * dz - bend * d0z, on)
 
 
 @numba.njit(**_JIT)
-def _spring_forces(r, w, k, c, kb, l0, d0, one_sided, damping, out):
+def _spring_forces(r, w, k, c, kb, l0, d0, one_sided, out):
     """Per spring e, from r = x_j - x_i and w = v_j - v_i (both (3, S)): out[0:3, e] the force
-    on particle i, N; out[3, e] whether it acts (see :func:`spring_force`). (Four output rows:
-    more separate rows stop LLVM from vectorising the loop.)"""
+    on particle i, N (see :func:`spring_force`)."""
     for e in range(r.shape[1]):
-        fx, fy, fz, on = spring_force(r[0, e], r[1, e], r[2, e], w[0, e], w[1, e], w[2, e], k[e],
-                                      c[e], kb[e], l0[e], d0[0, e], d0[1, e], d0[2, e],
-                                      one_sided[e], damping)
+        fx, fy, fz, _ = spring_force(r[0, e], r[1, e], r[2, e], w[0, e], w[1, e], w[2, e], k[e],
+                                     c[e], kb[e], l0[e], d0[0, e], d0[1, e], d0[2, e],
+                                     one_sided[e])
         out[0, e] = fx
         out[1, e] = fy
         out[2, e] = fz
-        out[3, e] = on
 
 
 @numba.njit(**_JIT)
-def _particle_forces(x, v, particles, first, second, k, c, kb, l0, d0, one_sided, start, middle,
-                     spring, out):
-    """out[q] = complete internal force on particle particles[q], from its own springs."""
+def _spring_forces_and_system(r, k, c, kb, l0, d0, one_sided, dt, out):
+    """Per spring e, from r = x_j - x_i (3, S): out[0:3, e] the force on particle i without
+    the damping term, N; out[3, e] = a = dt c + dt^2 (k_along - k_across) and
+    out[4, e] = b = dt^2 k_across, and r[:, e] replaced by the unit u, so that
+    (dt C_e + dt^2 K_e) w = a (u . w) u + b w for a relative vector w (the positive
+    semidefinite :func:`spring_jacobian`; a = b = 0 for an inactive spring). (Measured: a
+    separate pass over the springs for the coefficients cost 0.11-0.14 ms; a separate output
+    array for u, 3% of a step; a sixth output row of ``out`` stops the vectorisation.)"""
+    for e in range(r.shape[1]):
+        rx, ry, rz = r[0, e], r[1, e], r[2, e]
+        fx, fy, fz, on = spring_force(rx, ry, rz, 0.0, 0.0, 0.0, k[e], c[e], kb[e], l0[e],
+                                      d0[0, e], d0[1, e], d0[2, e], one_sided[e])
+        ux, uy, uz, along, across = spring_jacobian(rx, ry, rz, k[e], kb[e], l0[e], d0[0, e],
+                                                    d0[1, e], d0[2, e], one_sided[e], on, True)
+        out[0, e] = fx
+        out[1, e] = fy
+        out[2, e] = fz
+        out[3, e] = dt * c[e] * on + dt * dt * (along - across)
+        out[4, e] = dt * dt * across
+        r[0, e] = ux
+        r[1, e] = uy
+        r[2, e] = uz
+
+
+@numba.njit(**_JIT)
+def particle_forces(x, v, particles, first, second, k, c, kb, l0, d0, one_sided, start, middle,
+                    spring, out):
+    """out[q] = complete internal force (damping included) on particle particles[q], N, from
+    its own springs only (cost proportional to their springs, not to the model).
+
+    x : (n, 3) float, m; v : (n, 3) float, m/s; particles : (k,) int; out : (k, 3) float;
+    the network arrays as :class:`SpringNetwork`
+    """
     for q in range(len(particles)):
         p = particles[q]
         a0 = 0.0
@@ -284,7 +364,7 @@ def _particle_forces(x, v, particles, first, second, k, c, kb, l0, d0, one_sided
             fx, fy, fz, _ = spring_force(x[j, 0] - x[i, 0], x[j, 1] - x[i, 1], x[j, 2] - x[i, 2],
                                          v[j, 0] - v[i, 0], v[j, 1] - v[i, 1], v[j, 2] - v[i, 2],
                                          k[e], c[e], kb[e], l0[e], d0[0, e], d0[1, e], d0[2, e],
-                                         one_sided[e], 1.0)
+                                         one_sided[e])
             sign = 1.0 if m < middle[p] else -1.0
             a0 += sign * fx
             a1 += sign * fy
@@ -295,60 +375,62 @@ def _particle_forces(x, v, particles, first, second, k, c, kb, l0, d0, one_sided
 
 
 @numba.njit(**_JIT)
-def _internal_forces(x, v, first, second, k, c, kb, l0, d0, one_sided, start, middle, spring,
-                     r, w, damping, per_spring, out):
+def _internal_forces(x, v, first, second, k, c, kb, l0, d0, one_sided, row_start, r, w,
+                     per_spring, out):
     spring_differences(x, first, second, r)
-    if damping:
-        spring_differences(v, first, second, w)
-    _spring_forces(r, w, k, c, kb, l0, d0, one_sided, 1.0 if damping else 0.0, per_spring)
-    gather_springs(start, middle, spring, per_spring, out)
+    spring_differences(v, first, second, w)
+    _spring_forces(r, w, k, c, kb, l0, d0, one_sided, per_spring)
+    gather_springs(row_start, second, per_spring, out)
+
+
+@numba.njit(**_JIT)
+def _spring_system(x, first, second, k, c, kb, l0, d0, one_sided, dt, u, per_spring):
+    spring_differences(x, first, second, u)
+    _spring_forces_and_system(u, k, c, kb, l0, d0, one_sided, dt, per_spring)
 
 
 class ForceField:
     """Internal forces of a :class:`SpringNetwork`, with preallocated buffers.
 
-    After :meth:`compute`, ``relative_position`` (3, S) holds x_j - x_i of every spring, m, and
-    ``per_spring`` (4, S) the force of every spring on its first particle (rows 0-2, N) and
-    whether the spring acts (row 3: 1.0, or 0.0 for a stretched contact-only spring).
+    After :meth:`compute`, ``vectors`` (3, S) holds r = x_j - x_i of every spring, m, and
+    ``per_spring`` (5, S) in rows 0-2 its force on its first particle, N. After
+    :meth:`spring_system`, ``per_spring`` rows 0-2 hold that force without its damping term,
+    rows 3-4 the coefficients a, b of the spring's dt C_e + dt^2 K_e = a u u^T + b I, N s/m,
+    and ``vectors`` its unit u (see :func:`_spring_forces_and_system`).
     """
 
     def __init__(self, network: SpringNetwork) -> None:
         self.network = network
         s = network.n_springs
-        self.relative_position = np.zeros((3, s))
+        self.vectors = np.zeros((3, s))
         self.relative_velocity = np.zeros((3, s))
-        self.per_spring = np.zeros((4, s))
+        self.per_spring = np.zeros((5, s))
 
-    def compute(self, positions: np.ndarray, velocities: np.ndarray, out: np.ndarray,
-                damping: bool = True) -> np.ndarray:
+    def compute(self, positions: np.ndarray, velocities: np.ndarray,
+                out: np.ndarray) -> np.ndarray:
         """Internal force on every particle (structural + damping + flexural + repulsive).
 
         positions : (n, 3) float, m; velocities : (n, 3) float, m/s; out : (n, 3) float buffer
-        damping : False leaves the damping term out (an integrator that treats it implicitly)
         returns : out, N
         """
         net = self.network
         _internal_forces(positions, velocities, net.first, net.second, net.stiffness,
                          net.damping, net.bending, net.rest_length, net.rest_direction,
-                         net.one_sided, net.adjacency_start, net.adjacency_middle,
-                         net.adjacency_spring, self.relative_position, self.relative_velocity,
-                         damping, self.per_spring, out)
+                         net.one_sided, net.row_start, self.vectors, self.relative_velocity,
+                         self.per_spring, out)
         return out
 
-    def particle_forces(self, positions: np.ndarray, velocities: np.ndarray,
-                        particles: np.ndarray) -> np.ndarray:
-        """Complete internal force (damping included) on a few particles, from their springs
-        only (cost proportional to their springs, not to the model).
+    def spring_system(self, positions: np.ndarray, dt: float) -> None:
+        """Per spring (not gathered on the particles): the force without the damping term (for
+        an integrator that treats damping implicitly) and the coefficients of dt C_e +
+        dt^2 K_e at this state, in ``per_spring`` and ``vectors`` (see the class docstring).
 
-        particles : (k,) int; returns : (k, 3) float, N
+        positions : (n, 3) float, m; dt : s
         """
         net = self.network
-        out = np.zeros((len(particles), 3))
-        _particle_forces(positions, velocities, np.ascontiguousarray(particles, np.int64),
-                         net.first, net.second, net.stiffness, net.damping, net.bending,
-                         net.rest_length, net.rest_direction, net.one_sided, net.adjacency_start,
-                         net.adjacency_middle, net.adjacency_spring, out)
-        return out
+        _spring_system(positions, net.first, net.second, net.stiffness, net.damping,
+                       net.bending, net.rest_length, net.rest_direction, net.one_sided, float(dt),
+                       self.vectors, self.per_spring)
 
 
 def internal_forces(model: TissueModel, positions: np.ndarray,

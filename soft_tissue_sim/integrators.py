@@ -24,26 +24,37 @@ damping out for this integrator: it is implicit in C), K the spring stiffness in
 semidefinite approximation (:func:`~.forces.spring_jacobian`), C the damping along the springs.
 Held particles are filtered out of the solve (their rows and columns are zero; the damping drag
 of the particles the tool moves on their free neighbours goes to the right-hand side). CG starts
-from v' = v, uses the diagonal of the matrix at rest as a Jacobi preconditioner (invariant
-under rotation), and stops when the preconditioned residual falls below ``tolerance`` times that
-of the right-hand side, or the mass-weighted velocity correction below ``velocity_tolerance``,
-or after ``max_iterations``. The per-spring coefficients and differences of the solve are single
-precision (the solve is memory-bound), the sums double. Backward Euler is unconditionally stable
-and only dissipates: the stability matrix of test/test_integrators.py runs it at dt = 1 ms for
-E from 1 kPa to 1 MPa and zeta from 0 to 1 with a moving tool (the stiffest cells reach the
-iteration cap and stay stable), and its energy decreases monotonically in free motion.
-Implicit Euler damps high frequencies numerically: free vibrations die out faster than zeta
-alone would make them.
+from v' = v, is preconditioned with the diagonal of the matrix at this state (per coordinate),
+and stops when the preconditioned residual falls below ``tolerance`` times that of the
+right-hand side, or the mass-weighted velocity correction below ``velocity_tolerance``, or after
+``max_iterations``. Backward Euler is unconditionally stable and only dissipates: the stability
+matrix of test/test_integrators.py runs it at dt = 1 ms for E from 1 kPa to 1 MPa and zeta from
+0 to 1 with a moving tool (the stiffest cells reach the iteration cap and stay stable), and its
+energy decreases monotonically in free motion. Implicit Euler damps high frequencies
+numerically: free vibrations die out faster than zeta alone would make them.
 
-Why this default, measured on this 2-core machine (one thread, numba; 5k-particle block with
-30-41k springs, best of repeated runs; the figures vary by 30% with the load of the machine):
+A step makes three kinds of pass over the springs, all single-threaded in a fixed order (no
+multiply-add fusion, no reassociation: see :mod:`.forces`):
 
-- Implicit Euler costs one force pass (0.35-0.45 ms), one coefficient pass (0.10 ms) and one
-  matrix-vector product per CG iteration plus one for the initial residual (0.15-0.23 ms each: a
-  vectorised spring pass, a CSR gather). Soft tissue at dt = 1 ms is well conditioned
-  (dt^2 k / m is small): 1.5 iterations on average at the default tolerance on a 5 kPa block
-  with a probing tool (1.1 ms a step in all), 5 on the default scene while it sags under
-  gravity; stiff materials take more, never blow up. Chosen.
+1. :meth:`ImplicitEuler.forces` -- the per-spring pass of :meth:`~.forces.ForceField.
+   spring_system` (vectorised: each spring's force and the coefficients a, b, u of its
+   dt C_e + dt^2 K_e = a u u^T + b I), then one pass over the rows of the springs
+   (:func:`_gather_and_product`) that gathers the forces on the particles, applies the matrix
+   to v for the initial residual and sums its diagonal;
+2. one matrix-vector product per CG iteration (:func:`_product`, one pass over the rows).
+
+Measured on this 2-core machine, one thread, best of repeated runs (the figures vary by 10-30%
+with the load of the machine): on the default scene (5.4k particles, 30.0k springs in the
+engine) the per-spring pass takes 0.20 ms, the gather with the initial product 0.19 ms, a CG
+product 0.11 ms (0.09 ms on a 5k-particle block with 29.8k springs), and a step in contact with
+the bench's probing sphere 0.90-0.95 ms in all (bench/physics.py: 2.2 CG iterations a step).
+
+Why this default, measured on this machine (one thread, numba; 5k-particle blocks and the
+default scene):
+
+- Implicit Euler as above. Soft tissue at dt = 1 ms is well conditioned (dt^2 k / m is small):
+  1.5 iterations on average at the default tolerance on a 5 kPa block with a probing tool,
+  2.2 on the default scene in contact; stiff materials take more, never blow up. Chosen.
 - XPBD (Macklin et al. 2016), prototyped with the same numba settings: one Gauss-Seidel sweep of
   the distance constraints costs 0.59 ms on 40.7k springs (14.6 ns per constraint: the sweep is
   sequential, it cannot vectorise) and one of the flexural constraints 0.79 ms, so 1.4 ms per
@@ -54,29 +65,38 @@ Why this default, measured on this 2-core machine (one thread, numba; 5k-particl
   at 5k particles (SuperLU, 5 iterations), and its constant matrix would have to be refactorised
   whenever the set of held contact particles or of compressed contact-only springs changes,
   every few steps while the tool moves. Rejected.
-- A 3x3 block-Jacobi preconditioner from the rest state doubled the iterations on the default
-  scene sagging under gravity (the blocks rotate with the tissue); one recomputed every step
-  cost as much as an iteration (a CSR pass over 6 coefficients per spring). An explicit
-  predictor v + dt f / m as CG start made the stiff interface springs overshoot (30 iterations
-  instead of 5). Both rejected.
+- Preconditioners, on the solves of the default scene in contact: the diagonal at rest (rotation
+  invariant) took 2.43 iterations a step, the diagonal at the step's state 2.15 for 0.035 ms of
+  summing; replayed in scipy on the same systems, the 3x3 diagonal blocks at the step's state
+  would take 1.56 iterations, but six sums per spring instead of three and a 3x3 product per
+  particle and iteration cost about what they save (estimated from the diagonal's cost), and
+  symmetric Gauss-Seidel would take one iteration, but each application is two sequential
+  sweeps over the springs, dearer than the two products it saves. A 3x3 block-Jacobi
+  preconditioner from the rest state doubled the iterations on the default scene sagging under
+  gravity (the blocks rotate with the tissue).
+- CG starts: an explicit predictor v + dt f / m made the stiff interface springs overshoot (30
+  iterations instead of 5); extrapolating the velocity, 2 v - v_previous, took 6.6 iterations a
+  step instead of 2.2 in contact. Both rejected.
+- Layout: single-precision coefficients (measured 20% faster per iteration when the solve
+  streamed them through three passes) are slower in the fused one-pass product (conversions)
+  and so is a separate array for u; a reverse Cuthill-McKee order of the particles made no
+  measurable difference (the particle arrays fit in L2).
 """
 from __future__ import annotations
 
 import numba
 import numpy as np
 
-from .forces import (ForceField, SpringNetwork, gather_springs, spring_differences,
-                     spring_jacobian)
-
-_JIT = dict(cache=True, error_model='numpy', nogil=True)
+from .forces import ForceField, SpringNetwork, spring_active
+from .jit import JIT as _JIT
 
 
 @numba.njit(**_JIT)
-def _symplectic_euler(x, v, f, inverse_mass, free, dt):
+def _symplectic_euler(x, v, f, g, inverse_mass, held, dt):
     for p in range(len(x)):
-        if free[p]:
+        if not held[p]:
             for a in range(3):
-                v[p, a] += dt * f[p, a] * inverse_mass[p]
+                v[p, a] += dt * (f[p, a] + g[p, a]) * inverse_mass[p]
                 x[p, a] += dt * v[p, a]
 
 
@@ -84,8 +104,6 @@ class SymplecticEuler:
     """The patent's explicit scheme, positions then velocities (see the module docstring)."""
 
     name = 'explicit'
-    #: the forces passed to :meth:`advance` include the damping term
-    damped_forces = True
     #: linear-solver iterations of the last step (none: the scheme is explicit)
     iterations = 0
 
@@ -96,128 +114,243 @@ class SymplecticEuler:
     def reset(self) -> None:
         """Forget the state carried from step to step (none for this scheme)."""
 
+    def forces(self, field: ForceField, positions: np.ndarray, velocities: np.ndarray,
+               out: np.ndarray) -> np.ndarray:
+        """The internal forces that :meth:`advance` needs at this state (damping included).
+
+        positions : (n, 3) float, m; velocities : (n, 3) float, m/s; out : (n, 3) float buffer
+        returns : out, N
+        """
+        return field.compute(positions, velocities, out)
+
     def advance(self, field: ForceField, positions: np.ndarray, velocities: np.ndarray,
-                forces: np.ndarray, held: np.ndarray) -> None:
+                internal: np.ndarray, external: np.ndarray, held: np.ndarray) -> None:
         """Advance the particles that are not held by one step, in place.
 
-        field : the force field that computed ``forces`` at this state
+        field : the force field that computed ``internal`` at this state (:meth:`forces`)
         positions : (n, 3) float, m; velocities : (n, 3) float, m/s
-        forces : (n, 3) float, N, total (internal + external) force at this state
+        internal : (n, 3) float, N, the internal forces of :meth:`forces` at this state (the
+            engine may replace those of the particles it holds)
+        external : (n, 3) float, N, the external forces (gravity)
         held : (n,) bool, particles that keep their position and velocity
         """
-        _symplectic_euler(positions, velocities, forces, self.inverse_mass, ~held, self.dt)
+        _symplectic_euler(positions, velocities, internal, external, self.inverse_mass, held,
+                          self.dt)
+
+
+@numba.njit(inline='always', **_JIT)
+def _spring_product(ux, uy, uz, a, b, wx, wy, wz):
+    """(dt C_e + dt^2 K_e) w = a (u . w) u + b w of one spring for a relative vector w."""
+    s = a * (ux * wx + uy * wy + uz * wz)
+    return s * ux + b * wx, s * uy + b * wy, s * uz + b * wz
 
 
 @numba.njit(**_JIT)
-def _coefficients(r, per_spring, k, c, kb, l0, d0, one_sided, dt, coef):
-    """Per spring, from r = x_j - x_i (3, S) and the active flag per_spring[3]: coef rows 0-2 the
-    direction u of its structural and damping terms, row 3 dt c + dt^2 (k_along - k_across),
-    row 4 dt^2 k_across, row 5 dt c, so that (dt C_e + dt^2 K_e) w = row3 (u . w) u + row4 w for
-    a relative vector w (see :func:`~.forces.spring_jacobian`)."""
-    for e in range(r.shape[1]):
-        on = per_spring[3, e]
-        ux, uy, uz, along, across = spring_jacobian(r[0, e], r[1, e], r[2, e], k[e], kb[e], l0[e],
-                                                    d0[0, e], d0[1, e], d0[2, e], one_sided[e],
-                                                    on, True)
-        damp = dt * c[e] * on
-        coef[0, e] = ux
-        coef[1, e] = uy
-        coef[2, e] = uz
-        coef[3, e] = damp + dt * dt * (along - across)
-        coef[4, e] = dt * dt * across
-        coef[5, e] = damp
+def _gather_and_product(v, masses, u, per_spring, row_start, second, forces, product, diagonal):
+    """In one pass over the springs row by row (as :func:`~.forces.gather_springs`): forces,
+    the spring forces per_spring[0:3] gathered on every particle, N; product, (M + dt C +
+    dt^2 K) v without the filter; diagonal, the diagonal of M + dt C + dt^2 K.
+
+    v, forces, product, diagonal : (n, 3) float; masses : (n,) kg; u : (3, S) unit;
+    per_spring : (5, S) (:meth:`~.forces.ForceField.spring_system`)
+    """
+    vf = v.reshape(-1)
+    ff = forces.reshape(-1)
+    pf = product.reshape(-1)
+    df = diagonal.reshape(-1)
+    for q in range(len(ff)):
+        ff[q] = 0.0
+        pf[q] = 0.0
+        df[q] = 0.0
+    for i in range(len(masses)):
+        vx = vf[3 * i]
+        vy = vf[3 * i + 1]
+        vz = vf[3 * i + 2]
+        fx = 0.0
+        fy = 0.0
+        fz = 0.0
+        gx = 0.0
+        gy = 0.0
+        gz = 0.0
+        dx = 0.0
+        dy = 0.0
+        dz = 0.0
+        for e in range(row_start[i], row_start[i + 1]):
+            j = 3 * second[e]
+            sx = per_spring[0, e]
+            sy = per_spring[1, e]
+            sz = per_spring[2, e]
+            fx += sx
+            fy += sy
+            fz += sz
+            ff[j] -= sx
+            ff[j + 1] -= sy
+            ff[j + 2] -= sz
+            ux = u[0, e]
+            uy = u[1, e]
+            uz = u[2, e]
+            a = per_spring[3, e]
+            b = per_spring[4, e]
+            px, py, pz = _spring_product(ux, uy, uz, a, b, vf[j] - vx, vf[j + 1] - vy,
+                                         vf[j + 2] - vz)
+            gx += px
+            gy += py
+            gz += pz
+            pf[j] -= px
+            pf[j + 1] -= py
+            pf[j + 2] -= pz
+            cx = a * ux * ux + b
+            cy = a * uy * uy + b
+            cz = a * uz * uz + b
+            dx += cx
+            dy += cy
+            dz += cz
+            df[j] += cx
+            df[j + 1] += cy
+            df[j + 2] += cz
+        m = masses[i]
+        ff[3 * i] += fx
+        ff[3 * i + 1] += fy
+        ff[3 * i + 2] += fz
+        pf[3 * i] = m * vx - (pf[3 * i] + gx)
+        pf[3 * i + 1] = m * vy - (pf[3 * i + 1] + gy)
+        pf[3 * i + 2] = m * vz - (pf[3 * i + 2] + gz)
+        df[3 * i] += m + dx
+        df[3 * i + 1] += m + dy
+        df[3 * i + 2] += m + dz
 
 
 @numba.njit(**_JIT)
-def _spring_products(u, coef, out):
-    """out[:, e] = (dt C_e + dt^2 K_e) u[:, e] for every spring."""
-    for e in range(u.shape[1]):
-        dx = coef[0, e]
-        dy = coef[1, e]
-        dz = coef[2, e]
-        s = coef[3, e] * (dx * u[0, e] + dy * u[1, e] + dz * u[2, e])
-        b = coef[4, e]
-        out[0, e] = s * dx + b * u[0, e]
-        out[1, e] = s * dy + b * u[1, e]
-        out[2, e] = s * dz + b * u[2, e]
+def _product(p, masses, free, u, coef, row_start, second, out):
+    """out = S (M + dt C + dt^2 K) p, S zeroing the rows of held particles; returns p . out.
+
+    One pass over the springs row by row (as :func:`~.forces.gather_springs`): spring e of row i
+    adds g = (dt C_e + dt^2 K_e)(p_j - p_i) to the row's sum and subtracts it at j > i, so that
+    out[i] is complete, and goes into p . out, when row i ends.
+    p, out : (n, 3) float; u : (3, S) unit; coef : (5, S), rows 3-4 the coefficients a, b of
+    each spring's dt C_e + dt^2 K_e = a u u^T + b I
+    """
+    pf = p.reshape(-1)
+    of = out.reshape(-1)
+    for q in range(len(of)):
+        of[q] = 0.0
+    pap = 0.0
+    for i in range(len(masses)):
+        px = pf[3 * i]
+        py = pf[3 * i + 1]
+        pz = pf[3 * i + 2]
+        ax = 0.0
+        ay = 0.0
+        az = 0.0
+        for e in range(row_start[i], row_start[i + 1]):
+            j = 3 * second[e]
+            gx, gy, gz = _spring_product(u[0, e], u[1, e], u[2, e], coef[3, e], coef[4, e],
+                                         pf[j] - px, pf[j + 1] - py, pf[j + 2] - pz)
+            ax += gx
+            ay += gy
+            az += gz
+            of[j] -= gx
+            of[j + 1] -= gy
+            of[j + 2] -= gz
+        m = masses[i]
+        keep = free[i]
+        ox = (m * px - (of[3 * i] + ax)) * keep
+        oy = (m * py - (of[3 * i + 1] + ay)) * keep
+        oz = (m * pz - (of[3 * i + 2] + az)) * keep
+        of[3 * i] = ox
+        of[3 * i + 1] = oy
+        of[3 * i + 2] = oz
+        pap += px * ox + py * oy + pz * oz
+    return pap
 
 
 @numba.njit(**_JIT)
-def _apply(p, masses, free, coef, first, second, start, middle, spring, u, g, out):
-    """out = S (M + dt C + dt^2 K) p, S zeroing the rows of held particles."""
-    spring_differences(p, first, second, u)
-    _spring_products(u, coef, g)
-    gather_springs(start, middle, spring, g, out)
-    for i in range(len(p)):
-        for a in range(3):
-            out[i, a] = (masses[i] * p[i, a] - out[i, a]) * free[i]
-
-
-@numba.njit(**_JIT)
-def _held_drag(v, held, free, first, second, start, spring, coef, rhs):
-    """rhs[o] += dt c ((v_h . d) d) for each free particle o joined to a moving held particle h:
-    the damping drag of the particles the tool moves (their velocity is not solved for)."""
+def _held_terms(x, v, held, free, first, second, c, l0, d0, one_sided, start, spring, u, coef,
+                dt, rhs, product):
+    """For each free particle o joined by spring e to a moving held particle h: rhs[o] +=
+    dt c ((v_h . u) u), the damping drag of the particles the tool moves (their velocity is not
+    solved for), and product[o] += (dt C_e + dt^2 K_e) v_h, which takes v_h out of the
+    product of :func:`_gather_and_product` (the solve starts from v on the free particles,
+    zero on the held ones)."""
     for h in range(len(v)):
         if not held[h] or (v[h, 0] == 0.0 and v[h, 1] == 0.0 and v[h, 2] == 0.0):
             continue
         for q in range(start[h], start[h + 1]):
             e = spring[q]
-            o = second[e] if first[e] == h else first[e]
+            i = first[e]
+            j = second[e]
+            o = j if i == h else i
             if free[o] == 0.0:
                 continue
-            s = coef[5, e] * (coef[0, e] * v[h, 0] + coef[1, e] * v[h, 1] + coef[2, e] * v[h, 2])
-            rhs[o, 0] += s * coef[0, e]
-            rhs[o, 1] += s * coef[1, e]
-            rhs[o, 2] += s * coef[2, e]
+            on = spring_active(x[j, 0] - x[i, 0], x[j, 1] - x[i, 1], x[j, 2] - x[i, 2], l0[e],
+                               d0[0, e], d0[1, e], d0[2, e], one_sided[e])
+            ux, uy, uz = u[0, e], u[1, e], u[2, e]
+            s = dt * c[e] * on * (ux * v[h, 0] + uy * v[h, 1] + uz * v[h, 2])
+            gx, gy, gz = _spring_product(ux, uy, uz, coef[3, e], coef[4, e], v[h, 0], v[h, 1],
+                                         v[h, 2])
+            rhs[o, 0] += s * ux
+            rhs[o, 1] += s * uy
+            rhs[o, 2] += s * uz
+            product[o, 0] += gx
+            product[o, 1] += gy
+            product[o, 2] += gz
 
 
 @numba.njit(**_JIT)
-def _dot(a, b):
-    s = 0.0
-    for i in range(a.shape[0]):
-        s += a[i, 0] * b[i, 0] + a[i, 1] * b[i, 1] + a[i, 2] * b[i, 2]
-    return s
-
-
-@numba.njit(**_JIT)
-def _implicit_step(x, v, f, masses, held, free, inverse_diagonal, first, second, k, c, kb, l0,
-                   d0, one_sided, start, middle, spring, r, per_spring, dt, tolerance, floor,
-                   max_iterations,
-                   coef, u, g, w, rhs, res, z, p, ap):
+def _implicit_step(x, v, f, g, masses, held, free, first, second, c, l0, d0, one_sided,
+                   row_start, start, spring, u, coef, product, diagonal, dt, tolerance, floor,
+                   max_iterations, w, rhs, res, z, p, ap):
     """One linearised backward-Euler step for the new velocity w = v(t + dt) of the free
-    particles, (M + dt C + dt^2 K) w = M v + dt f (f without damping), by preconditioned CG
-    from w = v, until r . P^-1 r <= max(tolerance^2 rhs . P^-1 rhs, floor); returns the
-    number of CG iterations."""
+    particles, (M + dt C + dt^2 K) w = M v + dt (f + g) (f the internal force without damping,
+    g the external force), by CG preconditioned with the diagonal, from w = v, until
+    r . P^-1 r <= max(tolerance^2 rhs . P^-1 rhs, floor); returns the number of CG iterations.
+
+    x, v, f, g, w, rhs, res, z, p, ap, product, diagonal : (n, 3) float; masses : (n,) kg;
+    held : (n,) bool; free : (n,) float buffer, set to 1.0 for a free particle, 0.0 for a held
+    one; u, coef : the spring directions and coefficients at this state; product, diagonal :
+    (M + dt C + dt^2 K) v and the diagonal (:func:`_gather_and_product`), modified. Each
+    vector update is one pass over the particles with its dot product (summed particle by
+    particle in a fixed order: bit-identical from run to run)."""
     n = len(x)
-    _coefficients(r, per_spring, k, c, kb, l0, d0, one_sided, dt, coef)
     for i in range(n):
+        keep = 0.0 if held[i] else 1.0
+        free[i] = keep
         for a in range(3):
-            rhs[i, a] = (masses[i] * v[i, a] + dt * f[i, a]) * free[i]
-            w[i, a] = v[i, a] * free[i]
-    _held_drag(v, held, free, first, second, start, spring, coef, rhs)
-    _apply(w, masses, free, coef, first, second, start, middle, spring, u, g, ap)
+            rhs[i, a] = (masses[i] * v[i, a] + dt * (f[i, a] + g[i, a])) * keep
+            w[i, a] = v[i, a] * keep
+    _held_terms(x, v, held, free, first, second, c, l0, d0, one_sided, start, spring, u, coef,
+                dt, rhs, product)
     scale = 0.0
+    rz = 0.0
     for i in range(n):
+        s = 0.0
+        t = 0.0
         for a in range(3):
-            res[i, a] = rhs[i, a] - ap[i, a]
-            z[i, a] = res[i, a] * inverse_diagonal[i]
+            inverse = 1.0 / diagonal[i, a]
+            diagonal[i, a] = inverse
+            res[i, a] = rhs[i, a] - product[i, a] * free[i]
+            z[i, a] = res[i, a] * inverse
             p[i, a] = z[i, a]
-            scale += rhs[i, a] * rhs[i, a] * inverse_diagonal[i]
-    rz = _dot(res, z)
+            s += rhs[i, a] * rhs[i, a] * inverse
+            t += res[i, a] * z[i, a]
+        scale += s
+        rz += t
     target = max(tolerance * tolerance * scale, floor)
     iterations = 0
     while iterations < max_iterations and rz > target:
-        _apply(p, masses, free, coef, first, second, start, middle, spring, u, g, ap)
-        pap = _dot(p, ap)
+        pap = _product(p, masses, free, u, coef, row_start, second, ap)
         if pap <= 0.0:
             break
         alpha = rz / pap
+        rz_new = 0.0
         for i in range(n):
+            t = 0.0
             for a in range(3):
                 w[i, a] += alpha * p[i, a]
                 res[i, a] -= alpha * ap[i, a]
-                z[i, a] = res[i, a] * inverse_diagonal[i]
-        rz_new = _dot(res, z)
+                z[i, a] = res[i, a] * diagonal[i, a]
+                t += res[i, a] * z[i, a]
+            rz_new += t
         beta = rz_new / rz
         rz = rz_new
         for i in range(n):
@@ -243,8 +376,6 @@ class ImplicitEuler:
     """
 
     name = 'implicit'
-    #: the forces passed to :meth:`advance` leave the damping term out: it is solved implicitly
-    damped_forces = False
 
     def __init__(self, network: SpringNetwork, masses: np.ndarray, dt: float,
                  tolerance: float = 1e-2, velocity_tolerance: float = 1e-5,
@@ -255,49 +386,42 @@ class ImplicitEuler:
         self.floor = float(np.sum(masses)) * float(velocity_tolerance) ** 2
         self.max_iterations = int(max_iterations)
         self.masses = np.ascontiguousarray(masses, np.float64)
-        n, s = network.n_particles, network.n_springs
-        # the per-spring coefficients and differences of the solve in single precision (the
-        # solve is memory-bound; measured 20% faster per iteration), sums in double precision
-        self.coef = np.zeros((6, s), np.float32)
-        self.u = np.zeros((3, s), np.float32)
-        self.g = np.zeros((3, s))
+        n = network.n_particles
+        self.product = np.zeros((n, 3))
+        self.diagonal = np.zeros((n, 3))
         self.buffers = [np.zeros((n, 3)) for _ in range(6)]
         self.free = np.zeros(n)
-        self.inverse_diagonal = 1.0 / self._rest_diagonal()
         self.iterations = 0
-
-    def _rest_diagonal(self) -> np.ndarray:
-        """Mean diagonal entry of M + dt C + dt^2 K per particle at rest, (n,): the Jacobi
-        preconditioner, computed once. It is invariant under rotation of the tissue, which the
-        3x3 blocks of the rest state are not: measured on the default scene sagging under
-        gravity, the rest-state block-Jacobi preconditioner needed twice the iterations."""
-        net, dt = self.network, self.dt
-        inv_l0 = np.divide(1.0, net.rest_length, out=np.zeros(net.n_springs),
-                           where=net.rest_length > 0)
-        per_spring = (dt * net.damping + dt * dt * net.stiffness) / 3.0 \
-            + dt * dt * net.bending * inv_l0
-        ends = np.concatenate([net.first, net.second])
-        return self.masses + np.bincount(ends, weights=np.tile(per_spring, 2),
-                                         minlength=net.n_particles)
 
     def reset(self) -> None:
         """Forget any state carried from step to step."""
         self.iterations = 0
 
-    def advance(self, field: ForceField, positions: np.ndarray, velocities: np.ndarray,
-                forces: np.ndarray, held: np.ndarray) -> None:
-        """Advance the particles that are not held by one step, in place (arguments as
-        :meth:`SymplecticEuler.advance`; ``forces`` without the damping term)."""
+    def forces(self, field: ForceField, positions: np.ndarray, velocities: np.ndarray,
+               out: np.ndarray) -> np.ndarray:
+        """The internal forces that :meth:`advance` needs at this state, without the damping
+        term, which the solve treats implicitly (arguments as :meth:`SymplecticEuler.forces`).
+        The same pass over the springs prepares the solve of :meth:`advance` at this state:
+        the spring coefficients (:meth:`~.forces.ForceField.spring_system`), the product of
+        the system matrix with the velocities and its diagonal."""
+        field.spring_system(positions, self.dt)
         net = self.network
-        np.logical_not(held, out=self.free, casting='unsafe')
-        w, rhs, res, z, p, ap = self.buffers
+        _gather_and_product(velocities, self.masses, field.vectors, field.per_spring,
+                            net.row_start, net.second, out, self.product, self.diagonal)
+        return out
+
+    def advance(self, field: ForceField, positions: np.ndarray, velocities: np.ndarray,
+                internal: np.ndarray, external: np.ndarray, held: np.ndarray) -> None:
+        """Advance the particles that are not held by one step, in place (arguments as
+        :meth:`SymplecticEuler.advance`; :meth:`forces` must have been called at this
+        state)."""
+        net = self.network
         self.iterations = _implicit_step(
-            positions, velocities, forces, self.masses, held, self.free, self.inverse_diagonal,
-            net.first, net.second, net.stiffness, net.damping, net.bending, net.rest_length,
-            net.rest_direction, net.one_sided, net.adjacency_start, net.adjacency_middle,
-            net.adjacency_spring,
-            field.relative_position, field.per_spring, self.dt, self.tolerance, self.floor,
-            self.max_iterations, self.coef, self.u, self.g, w, rhs, res, z, p, ap)
+            positions, velocities, internal, external, self.masses, held, self.free, net.first,
+            net.second, net.damping, net.rest_length, net.rest_direction, net.one_sided,
+            net.row_start, net.adjacency_start, net.adjacency_spring, field.vectors,
+            field.per_spring, self.product, self.diagonal, self.dt, self.tolerance, self.floor,
+            self.max_iterations, *self.buffers)
 
 
 #: Integrators by name.

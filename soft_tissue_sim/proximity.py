@@ -18,11 +18,11 @@ import math
 import numba
 import numpy as np
 
+from .jit import JIT as _JIT
+
 #: Where on a triangle (a, b, c) its closest point lies: the face, an edge, or a vertex. Edge j of
 #: a triangle runs from its vertex j to vertex (j + 1) % 3.
 FACE, EDGE_AB, EDGE_BC, EDGE_CA, VERTEX_A, VERTEX_B, VERTEX_C = range(7)
-
-_JIT = dict(cache=True, nogil=True, error_model='numpy')
 
 
 def surface_topology(triangles: np.ndarray, n_vertices: int

@@ -52,6 +52,7 @@ import trimesh
 
 from . import transforms
 from .errors import InputError
+from .jit import JIT as _JIT
 from .proximity import signed_closest_many, surface_topology
 from .scene import UNITS
 
@@ -67,8 +68,6 @@ ENTRY_BISECTIONS = 16
 #: ``MAX_SUBSTEPS * SUBSTEP_FRACTION * min_thickness`` in one step (51 cm for a 1 mm radius) is
 #: a jump, not a stroke: it is sampled more coarsely.
 MAX_SUBSTEPS = 1024
-
-_JIT = dict(cache=True, nogil=True, error_model='numpy')
 
 
 class ToolConfigError(InputError):

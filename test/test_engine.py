@@ -94,6 +94,17 @@ def test_the_tool_does_not_glue_tissue_that_pulls_away():
     assert len(result.contacts) == 0 and np.array_equal(result.force, np.zeros(3))
 
 
+@pytest.mark.parametrize('integrator', ['implicit', 'explicit'])
+def test_tissue_at_rest_stays_exactly_at_rest(integrator):
+    model = block(gravity=(0.0, 0.0, 0.0))
+    engine = Engine(model, SphereTool(RADIUS), integrator)
+    for _ in range(3):
+        result = engine.step(pressing(-0.01))
+    assert np.array_equal(engine.positions, model.rest_positions)
+    assert np.array_equal(engine.velocities, np.zeros_like(engine.velocities))
+    assert np.array_equal(result.force, np.zeros(3))
+
+
 def test_fixed_particles_stay_and_the_others_move():
     model = block()
     engine = Engine(model, SphereTool(RADIUS))

@@ -72,6 +72,14 @@ def test_kernel_matches_the_model_formulas(attached):
     assert np.allclose(f, expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max())
 
 
+@pytest.mark.parametrize('beta', [0.0, 0.3])
+def test_forces_vanish_exactly_at_rest(beta):
+    """The rest state is an exact fixed point (the engine's rest fast path relies on it)."""
+    model = two_blocks(beta=beta, attached=True)
+    x = model.rest_positions.copy()
+    assert np.array_equal(forces.internal_forces(model, x, np.zeros_like(x)), np.zeros_like(x))
+
+
 def test_contact_only_interface_springs_push_but_do_not_pull():
     model = two_blocks(beta=0.0, attached=False)
     x = model.rest_positions.copy()
@@ -131,11 +139,11 @@ def test_rigid_motion_is_force_free_and_bending_resists_rotation():
             assert np.abs(f.sum(axis=0)).max() < 1e-12 * np.abs(f).sum()
 
 
-def test_polynomial_atan2_accuracy():
-    angle = np.linspace(0.0, math.pi, 200001)
-    y, x = np.sin(angle), np.cos(angle)
-    got = np.array([forces._atan2_positive(a, b) for a, b in zip(y[::50], x[::50])])
-    assert np.abs(got - np.arctan2(y[::50], x[::50])).max() < 2e-9
+def test_polynomial_angle_over_sine_accuracy():
+    angle = np.linspace(1e-6, math.pi - 1e-6, 4001)
+    got = np.array([forces._angle_over_sine(math.cos(a / 2)) for a in angle])
+    assert np.abs(got / (angle / np.sin(angle)) - 1.0).max() < 1e-10
+    assert forces._angle_over_sine(1.0) == pytest.approx(1.0, rel=1e-10)
 
 
 def test_elastic_energy_is_the_potential_of_the_structural_force():

@@ -102,10 +102,10 @@ def test_sphere_indentation_follows_hertz(mesh):
     results = indent(mesh, youngs_modulus)
     force = np.array([f for f, _ in results])
     ratio = force[:, 2] / hertz(youngs_modulus, DEPTHS)
-    assert np.all((0.8 <= ratio) & (ratio <= 1.35)), ratio        # measured 1.29, 1.14, 1.05, 0.94
-    # log-log slope up to 0.3 R (measured 1.31). At 0.4 R the spring network, which has no volume
+    assert np.all((0.8 <= ratio) & (ratio <= 1.35)), ratio        # measured 1.29, 1.15, 1.06, 0.96
+    # log-log slope up to 0.3 R (measured 1.32). At 0.4 R the spring network, which has no volume
     # resistance, starts to crush tets under the sphere (8 of them invert) and the force falls
-    # below the trend: the slope up to 0.4 R is 1.28.
+    # below the trend: the slope up to 0.4 R is 1.29.
     slope = np.polyfit(np.log(DEPTHS[:3]), np.log(force[:3, 2]), 1)[0]
     assert abs(slope - 1.5) <= 0.2, slope
     assert np.abs(force[:, :2]).max() < 0.05 * force[:, 2].max()    # straight down, no shear
@@ -124,4 +124,4 @@ def test_bending_stiffens_indentation_as_documented(mesh):
     """soft_tissue_sim.forces states an indentation modulus of about E (1 + 4 beta)."""
     plain = np.array([f[2] for f, _ in indent(mesh, 5e3)])
     bending = np.array([f[2] for f, _ in indent(mesh, 5e3, beta=0.1)])
-    assert np.all((1.25 < bending / plain) & (bending / plain < 1.55))      # measured 1.36-1.41
+    assert np.all((1.25 < bending / plain) & (bending / plain < 1.55))      # measured 1.37-1.42

@@ -1,4 +1,11 @@
-"""Integrators: energy behaviour of the explicit scheme, dissipation, and the stability matrix."""
+"""Integrators: energy behaviour of the explicit scheme, dissipation, the stability matrix, and
+results that do not depend on numba's thread count or on the process."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numba
 import numpy as np
 import pytest
 
@@ -121,3 +128,44 @@ def test_stability_matrix(integrator, youngs_modulus, zeta):
         assert energy[50:].max() <= 10.0 * energy[:50].max()
     else:
         pytest.skip(f'marginal cell for the explicit scheme (spectral radius {rho:.6f})')
+
+
+def probing_run(integrator: str, steps: int = 500) -> np.ndarray:
+    """Positions, velocities and feedback forces of a probing run on a small block, stacked."""
+    model = block_model(EXTENTS, EDGE, Material(1e3, 1000.0, 0.1, 0.1), fixed_below=-0.0074,
+                        gravity=(0.0, 0.0, -9.8))    # stable for both schemes at 1 ms
+    engine = Engine(model, SphereTool(0.005), integrator)
+    forces_ = np.array([engine.step(probe(k * 1e-3)).force for k in range(steps)])
+    assert np.abs(forces_).max() > 0.005                # N: the tool pressed the tissue
+    return np.concatenate([engine.positions, engine.velocities, forces_])
+
+
+@pytest.mark.parametrize('integrator', sorted(INTEGRATORS))
+def test_results_do_not_depend_on_the_numba_thread_count(integrator):
+    threads = numba.get_num_threads()
+    runs = []
+    try:
+        for count in sorted({1, min(2, numba.config.NUMBA_NUM_THREADS)}):
+            numba.set_num_threads(count)
+            runs.append(probing_run(integrator))
+    finally:
+        numba.set_num_threads(threads)
+    assert all(np.array_equal(run, runs[0]) for run in runs)
+
+
+def test_other_processes_reproduce_a_run_bit_for_bit_compiled_afresh_or_from_the_cache(tmp_path):
+    """A recording made here re-simulates bit-identically in another process (replay): one with
+    one numba thread that compiles the kernels afresh (an empty cache), and one that loads them
+    from that cache (numba's cached code must be the code it compiled: no fastmath)."""
+    here = probing_run(DEFAULT_INTEGRATOR)
+    code = ('import importlib.util, sys, numpy; sys.path.insert(0, sys.argv[1]); '
+            'spec = importlib.util.spec_from_file_location("probe", sys.argv[2]); '
+            'test = importlib.util.module_from_spec(spec); spec.loader.exec_module(test); '
+            'numpy.save(sys.argv[3], test.probing_run(test.DEFAULT_INTEGRATOR))')
+    path = Path(__file__).resolve()
+    env = {**os.environ, 'NUMBA_NUM_THREADS': '1', 'NUMBA_CACHE_DIR': str(tmp_path / 'numba')}
+    for run in ('fresh', 'cached'):
+        out = tmp_path / f'{run}.npy'
+        subprocess.run([sys.executable, '-c', code, str(path.parents[1]), str(path), str(out)],
+                       check=True, timeout=300, env=env)
+        assert np.array_equal(np.load(out), here), run
