@@ -4,8 +4,11 @@ Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`):
 
 - in  ``measured_cp`` (geometry_msgs/PoseStamped, device frame, m; best effort, depth 1): the
   stylus pose (CRTK name). Every message is answered by one ``servo_cf`` message.
-- out ``tool_pose`` (geometry_msgs/PoseStamped, frame ``scene_frame``; best effort, depth 1): the
-  mapped tool pose, the simulator's displacement constraint. Not published for a refused pose.
+- out ``tool_pose`` (geometry_msgs/PoseStamped, frame ``scene_frame``, stamped with the device
+  pose's stamp): the mapped tool pose, the simulator's displacement constraint. Not published
+  for a refused pose. Offered reliable with a second of history (``RECORD_QOS``), so that a
+  session recording holds every one (re-simulation needs the pose of each physics step); the
+  simulator takes it best effort, depth 1, the newest pose only.
 - in  ``feedback_wrench`` (geometry_msgs/WrenchStamped, scene frame, N and N m; best effort): the
   simulator's feedback force on the hand.
 - out ``servo_cf`` (geometry_msgs/WrenchStamped, frame ``device_frame``; best effort, depth 1): the
@@ -48,8 +51,8 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker
 
 from msgs_util.convert import StampedCodec, wrench, wrench_array
-from msgs_util.nodes import (EVENT_QOS, LATCHED_QOS, STREAM_QOS, declare, declare_vector,
-                             run_node)
+from msgs_util.nodes import (EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS, declare,
+                             declare_vector, run_node)
 
 from .mapping import DeviceMapping, check_device_pose
 from .safety import SafetyFilter, SafetyLimits
@@ -149,7 +152,7 @@ class HapticBridge(Node):
         self._last_stamp: int | None = None      # ns, stamp of the last accepted device pose
         self._ramping = False                    # watchdog is sending the ramp to zero
 
-        self._tool_pub = self.create_publisher(PoseStamped, 'tool_pose', STREAM_QOS)
+        self._tool_pub = self.create_publisher(PoseStamped, 'tool_pose', RECORD_QOS)
         self._servo_pub = self.create_publisher(WrenchStamped, 'servo_cf', STREAM_QOS)
         self._wrench_pub = (self.create_publisher(Wrench, 'servo_cf_wrench', STREAM_QOS)
                             if wrench_adapter else None)

@@ -281,8 +281,11 @@ class SessionRecorder(Node):
             reliable = all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
             latched = all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
                           for i in infos)
+            # hold as much as a reliable publisher keeps: its history (a latched one's arrives at
+            # once on matching) or what it sends while this process stalls
+            depth = max([self._history_depth] + [i.qos_profile.depth for i in infos if reliable])
             qos = QoSProfile(
-                history=HistoryPolicy.KEEP_LAST, depth=self._history_depth,
+                history=HistoryPolicy.KEEP_LAST, depth=depth,
                 reliability=ReliabilityPolicy.RELIABLE if reliable
                 else ReliabilityPolicy.BEST_EFFORT,
                 durability=DurabilityPolicy.TRANSIENT_LOCAL if latched
@@ -321,7 +324,7 @@ class SessionRecorder(Node):
         for tap in self._taps:
             handle = tap.subscription.handle
             with handle:
-                for _ in range(2 * self._history_depth):
+                for _ in range(2 * tap.subscription.qos_profile.depth):
                     taken = handle.take_message(tap.msg_type, True)
                     if taken is None:
                         break

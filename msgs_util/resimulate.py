@@ -78,6 +78,7 @@ class Resimulation:
     max_tool_pose_diff : m, largest distance between a mapped and the recorded tool pose
     device_poses, refused_device_poses : device poses read, and those the bridge checks refuse
     poses_from_tool_pose : steps whose device pose is not recorded (the recorded tool pose used)
+    unposed_steps : steps with neither pose recorded (stepped at the previous pose)
     missing_steps : steps absent from the recording (gaps in the sequence numbers)
     resets : resets and failures replayed
     problems : what makes the comparison inexact, or parts of the file that could not be read
@@ -98,6 +99,7 @@ class Resimulation:
     device_poses: int = 0
     refused_device_poses: int = 0
     poses_from_tool_pose: int = 0
+    unposed_steps: int = 0
     missing_steps: int = 0
     resets: int = 0
     problems: list[str] = field(default_factory=list)
@@ -105,7 +107,8 @@ class Resimulation:
     @property
     def exact(self) -> bool:
         """Every recorded step reproduced bit for bit."""
-        return self.steps > 0 and self.identical_steps == self.steps and not self.missing_steps
+        return (self.steps > 0 and self.identical_steps == self.steps and not self.missing_steps
+                and not self.unposed_steps)
 
     @property
     def realtime_factor(self) -> float:
@@ -254,8 +257,7 @@ def resimulate(path: str | Path, scene: str | Path | None = None) -> Resimulatio
                     values = recorded.recorded_tool.get(stamp)
                     result.poses_from_tool_pose += 1
                 if values is None:
-                    on_problem(f'step {sequence}: neither the device pose nor the tool pose of '
-                               f'stamp {stamp} ns is recorded; stepped at the previous pose')
+                    result.unposed_steps += 1
                 else:
                     pose = Pose(values[:3], values[3:])
             if pose is None:
@@ -274,6 +276,10 @@ def resimulate(path: str | Path, scene: str | Path | None = None) -> Resimulatio
     result.simulated_s = done * engine.dt
     result.session_s = (recorded.span[1] - recorded.span[0]) / NS_PER_S
     result.rms_force_diff = math.sqrt(squares / result.steps)
+    if result.unposed_steps:
+        on_problem(f'{result.unposed_steps} physics steps used poses that are not recorded '
+                   '(neither the device pose nor the tool pose of their stamp): stepped at the '
+                   'previous pose')
     if result.missing_steps:
         on_problem(f'{result.missing_steps} physics steps are not in the recording (gaps in the '
                    'sequence numbers): stepped at the last known pose, so what follows them is '
