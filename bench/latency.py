@@ -17,12 +17,14 @@ on the default scene, watches it for ``--duration`` seconds and prints one JSON 
 Noisy on a shared 2-core machine: run it on an idle one.
 
     .venv/bin/python bench/latency.py [--duration S] [--scene SCENE.yaml] [--domain-id N]
+        [--record]     # with the session recorder running too (its file is deleted)
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -38,8 +40,11 @@ def main() -> None:
     parser.add_argument('--duration', type=float, default=10.0, metavar='S')
     parser.add_argument('--scene', type=Path, default=None, metavar='SCENE.yaml')
     parser.add_argument('--domain-id', type=int, default=None, metavar='N')
+    parser.add_argument('--record', action='store_true', help='run the session recorder too')
     args = parser.parse_args()
-    s = run_workstation(args.scene, args.duration, [], args.domain_id, startup_timeout=120.0)
+    with tempfile.TemporaryDirectory() as sessions:
+        s = run_workstation(args.scene, args.duration, [], args.domain_id, startup_timeout=120.0,
+                            record=Path(sessions) if args.record else None)
     meets = (s['p50_ms'] is not None and s['p50_ms'] < TARGETS['p50_ms']
              and s['p99_ms'] < TARGETS['p99_ms']
              and s['answered_fraction'] >= TARGETS['answered_fraction'])
