@@ -1,13 +1,16 @@
-"""Cost of the particle and surface messages of msgs_util.convert; prints one JSON object.
+"""Cost of the messages of msgs_util.convert; prints one JSON object.
 
-A 5000-particle cloud and a 5000-point surface marker (1667 triangles; the default scene's
-surfaces are of that order), median of repeated builds, in microseconds:
+A 5000-particle cloud, a 5000-point surface marker (1667 triangles; the default scene's surfaces
+are of that order) and the haptic-rate PoseStamped, median of repeated builds, in microseconds:
 
 - ``cloud_build_us``: :func:`point_cloud` (PointCloud2 message, data assigned as bytes)
 - ``cloud_serialize_us``: rclpy serialising that message (what publish costs on top)
 - ``marker_encode_us``: :class:`MarkerArrayEncoder` (CDR bytes, nothing left to serialise)
 - ``marker_naive_build_us`` + ``marker_serialize_us``: the usual way, a Point object per point
 - ``marker_cached_update_us``: Point objects built once, their fields updated each time
+- ``pose_encode_us``, ``pose_decode_us``: :class:`StampedCodec` (CDR bytes of a PoseStamped)
+- ``pose_message_serialize_us``, ``pose_deserialize_us``: the usual way, a message object built
+  and serialised by rclpy, and rclpy deserialising
 """
 from __future__ import annotations
 
@@ -21,11 +24,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from geometry_msgs.msg import Point  # noqa: E402
-from rclpy.serialization import serialize_message  # noqa: E402
+from geometry_msgs.msg import Point, PoseStamped  # noqa: E402
+from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
 
-from msgs_util.convert import MarkerArrayEncoder, point_cloud  # noqa: E402
+from msgs_util.convert import (MarkerArrayEncoder, StampedCodec, point_cloud,  # noqa: E402
+                               pose_stamped)
 
 POINTS = 5000
 
@@ -63,6 +67,9 @@ def main() -> None:
             point.x, point.y, point.z = x, y, z
 
     markers = naive()
+    codec = StampedCodec(PoseStamped, 'device')
+    pose = (0.01, 0.02, 0.03, 0.0, 0.0, 0.0, 1.0)
+    data = codec.encode(1_700_000_000_000_000_000, pose)
     print(json.dumps({
         'points': POINTS,
         'cloud_build_us': median_us(lambda: point_cloud(positions, organ_ids, 0, 'scene')),
@@ -72,6 +79,11 @@ def main() -> None:
         'marker_naive_build_us': median_us(naive, 10),
         'marker_cached_update_us': median_us(cached_update, 10),
         'marker_serialize_us': median_us(lambda: serialize_message(markers), 10),
+        'pose_encode_us': median_us(lambda: codec.encode(1_700_000_000_000_000_000, pose), 1000),
+        'pose_decode_us': median_us(lambda: codec.decode(data), 1000),
+        'pose_message_serialize_us': median_us(lambda: serialize_message(pose_stamped(
+            np.array(pose[:3]), np.array(pose[3:]), 1_700_000_000_000_000_000, 'device')), 1000),
+        'pose_deserialize_us': median_us(lambda: deserialize_message(data, PoseStamped), 1000),
     }))
 
 
