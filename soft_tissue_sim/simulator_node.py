@@ -51,8 +51,10 @@ Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`; frame = the
 
 Parameters (read only; ``ros2 param describe /simulator NAME``; ``config/simulator.yaml``):
 ``scene`` (empty: the package's default scene), ``integrator``, ``dt``, ``physics_rate``,
-``tool_shape``, ``tool_radius``, ``tool_length``, ``tool_mesh``, ``tool_mesh_units``,
-``particles_rate``, ``surfaces_rate``, ``diagnostics_rate``. Set by the node for the session
+``physics_nice`` (the physics thread's nice value: when the CPU is short, the pose answers and
+the other haptic-rate processes run first and the physics slows down), ``tool_shape``,
+``tool_radius``, ``tool_length``, ``tool_mesh``, ``tool_mesh_units``, ``particles_rate``,
+``surfaces_rate``, ``diagnostics_rate``. Set by the node for the session
 recorder: ``scene_path`` (the absolute scene file) and ``model_hash`` (the model's content hash).
 
 Services (std_srvs/Trigger): ``~/reset`` (tissue back to rest, time 0; the next step starts at
