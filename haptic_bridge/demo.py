@@ -678,7 +678,7 @@ def format_summary(s: dict) -> str:
     if s.get('session_file'):
         graded = s.get('grade', {})
         lines.append(f'  session           {s["session_file"]}')
-        lines.append(f'  grade             ' + (
+        lines.append('  grade             ' + (
             f'{"passed" if graded["passed"] else "failed"} ({graded["items"]} rubric items); '
             f'report {graded["report"]}' if 'report' in graded
             else f'not graded: {graded.get("error", "no recording")}'))

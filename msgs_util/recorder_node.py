@@ -43,7 +43,6 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import rclpy
-from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
 from rclpy.client import Client
@@ -55,23 +54,10 @@ from soft_tissue_sim import __version__
 
 from .convert import NS_PER_S
 from .nodes import ParameterError, declare, run_node
+from .qos import profile_dict
 from .recording import (COMPRESSIONS, PARAMETERS_METADATA, SESSION_FORMAT, SESSION_METADATA,
                         WORKSTATION_NODES, WORKSTATION_TOPICS, DefinitionError, RecordingStopped,
                         SessionWriter, cpu_name, message_class, qos_profiles_yaml)
-
-
-
-def qos_dict(qos: QoSProfile) -> dict[str, Any]:
-    """A QoS profile in the form :func:`.recording.qos_profiles_yaml` writes (rmw policy names,
-    durations as (sec, nsec))."""
-    def duration(d: Duration) -> tuple[int, int]:
-        return divmod(d.nanoseconds, NS_PER_S)
-    return {'history': qos.history.name.lower(), 'depth': qos.depth,
-            'reliability': qos.reliability.name.lower(),
-            'durability': qos.durability.name.lower(), 'deadline': duration(qos.deadline),
-            'lifespan': duration(qos.lifespan), 'liveliness': qos.liveliness.name.lower(),
-            'liveliness_lease_duration': duration(qos.liveliness_lease_duration),
-            'avoid_ros_namespace_conventions': qos.avoid_ros_namespace_conventions}
 
 
 @dataclass
@@ -269,7 +255,7 @@ class SessionRecorder(Node):
                 msg_type = message_class(types[0])
                 type_hash = str(infos[0].topic_type_hash)
                 channel_id = self.writer.add_topic(
-                    topic, types[0], qos_profiles_yaml([qos_dict(i.qos_profile) for i in infos]),
+                    topic, types[0], qos_profiles_yaml([profile_dict(i.qos_profile) for i in infos]),
                     '' if type_hash == 'INVALID' else type_hash)
             except DefinitionError as exc:
                 self._failed_topics.add(topic)

@@ -11,7 +11,6 @@ the workstation's topics, or the topics named with ``--topics``.
 from __future__ import annotations
 
 import argparse
-import enum
 import signal
 import sys
 import time
@@ -19,64 +18,14 @@ from pathlib import Path
 from typing import Any, Callable
 
 import rclpy
-from rclpy.duration import Duration
-from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
-                       ReliabilityPolicy)
 from rclpy.signals import SignalHandlerOptions
 
 from soft_tissue_sim.errors import InputError
 
 from . import reading
 from .convert import NS_PER_S
-from .recording import INFINITE_DURATION, DefinitionError, message_class
-
-#: Infinite durations as Foxy-era rmw implementations wrote them; rosbag2 reads them as infinite.
-_FOXY_INFINITE = {INFINITE_DURATION, (2147483647, 4294967295), (2147483647, 2147483647)}
-_MATCHING = ('reliability', 'durability', 'deadline', 'liveliness', 'liveliness_lease_duration')
-
-
-def _policy(kind: type[enum.Enum], value: Any, topic: str, key: str) -> enum.Enum:
-    try:
-        policy = kind(value) if isinstance(value, int) else kind[str(value).upper()]
-    except (KeyError, ValueError):
-        raise InputError(f'topic {topic}: recorded QoS {key} {value!r} is not a '
-                         f'{kind.__name__}') from None
-    return kind.SYSTEM_DEFAULT if policy.name == 'UNKNOWN' else policy
-
-
-def publisher_qos(topic: str, profiles: list[dict]) -> QoSProfile:
-    """QoS profile to replay ``topic`` with, from its recorded offered_qos_profiles."""
-    try:
-        agree = bool(profiles) and all(
-            {k: p[k] for k in _MATCHING} == {k: profiles[0][k] for k in _MATCHING}
-            for p in profiles)
-    except (KeyError, TypeError):
-        raise InputError(f'topic {topic}: recorded QoS profiles lack {", ".join(_MATCHING)}'
-                         ) from None
-    if not agree:
-        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10)
-    p = profiles[0]
-
-    def duration(key: str) -> Duration:
-        value = p.get(key, {})
-        try:
-            sec, nsec = int(value['sec']), int(value['nsec'])
-        except (KeyError, TypeError, ValueError):
-            raise InputError(f'topic {topic}: recorded QoS {key} {value!r} is not '
-                             '{sec, nsec}') from None
-        if (sec, nsec) in _FOXY_INFINITE:
-            return Duration(nanoseconds=2 ** 63 - 1)
-        return Duration(seconds=sec, nanoseconds=nsec)
-
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=10,
-        reliability=_policy(ReliabilityPolicy, p['reliability'], topic, 'reliability'),
-        durability=_policy(DurabilityPolicy, p['durability'], topic, 'durability'),
-        deadline=duration('deadline'), lifespan=duration('lifespan'),
-        liveliness=_policy(LivelinessPolicy, p['liveliness'], topic, 'liveliness'),
-        liveliness_lease_duration=duration('liveliness_lease_duration'),
-        avoid_ros_namespace_conventions=bool(p.get('avoid_ros_namespace_conventions', False)))
-
+from .qos import publisher_qos
+from .recording import DefinitionError, message_class
 
 def play(summary: reading.Summary, publishers: dict[int, Any], rate: float,
          on_problem: Callable[[str], None]) -> int:

@@ -226,7 +226,8 @@ def test_local_contact_model_is_the_stiffness_of_the_next_step():
     base = Pose([0.0, 0.0, TOP + 0.008 - 0.004])
     for k in range(100):
         pose = Pose([0.0, 0.0, TOP + 0.008 - 0.004 * min(1.0, k / 80)])
-        results = [engine.step(pose) for engine in engines]
+        for engine in engines:
+            engine.step(pose)
     local = engines[0].contact_model()
     jacobian = local.jacobian
     assert np.allclose(jacobian, jacobian.T)
