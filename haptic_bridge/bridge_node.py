@@ -53,6 +53,7 @@ from visualization_msgs.msg import Marker
 from msgs_util.convert import StampedCodec, wrench, wrench_array
 from msgs_util.nodes import (EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS, declare,
                              declare_vector, run_node)
+from soft_tissue_sim.errors import InputError
 
 from .mapping import DeviceMapping, check_device_pose
 from .safety import SafetyFilter, SafetyLimits
@@ -186,7 +187,13 @@ class HapticBridge(Node):
     def _on_pose(self, data: bytes) -> None:
         now = time.monotonic()
         self.poses += 1
-        pose, stamp, frame = self._device_pose.decode(data)
+        try:
+            pose, stamp, frame = self._device_pose.decode(data)
+        except InputError as exc:       # nothing to answer: its stamp is unknown
+            self.refused_poses += 1
+            self.get_logger().warning(f'device pose of {exc}: refused',
+                                      throttle_duration_sec=WARN_PERIOD_S)
+            return
         position = pose[:3]
         quaternion = self._accept_pose(position, pose[3:], stamp, frame, now)
         if quaternion is not None:
@@ -230,7 +237,13 @@ class HapticBridge(Node):
     # --- feedback, clutch, services --------------------------------------------------------------
 
     def _on_feedback(self, data: bytes) -> None:
-        wrench, _, frame = self._feedback.decode(data)
+        try:
+            wrench, _, frame = self._feedback.decode(data)
+        except InputError as exc:
+            self.refused_feedback += 1
+            self.get_logger().warning(f'feedback wrench of {exc}: refused',
+                                      throttle_duration_sec=WARN_PERIOD_S)
+            return
         force, torque = wrench[:3], wrench[3:]
         if frame not in (self.scene_frame, ''):
             self.refused_feedback += 1

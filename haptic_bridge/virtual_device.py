@@ -281,7 +281,12 @@ class VirtualDevice(Node):
 
     def _on_wrench(self, data: bytes) -> None:
         received = time.time_ns()
-        wrench, stamp, frame = self._wrench.decode(data)
+        try:
+            wrench, stamp, frame = self._wrench.decode(data)
+        except InputError as exc:
+            self.get_logger().warning(f'device wrench of {exc}: ignored',
+                                      throttle_duration_sec=WARN_PERIOD_S)
+            return
         force = wrench[:3]
         if stamp in self._sent:
             del self._sent[stamp]

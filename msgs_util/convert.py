@@ -25,6 +25,8 @@ from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Float64MultiArray, MultiArrayDimension
 from visualization_msgs.msg import Marker, MarkerArray
 
+from soft_tissue_sim.errors import InputError
+
 NS_PER_S = 1_000_000_000
 
 
@@ -124,6 +126,10 @@ _PAYLOAD = {PoseStamped: lambda m: (m.pose.position.x, m.pose.position.y, m.pose
 _HEADER_STAMP = struct.Struct('<iI')    # after the 4-byte encapsulation
 
 
+class MessageError(InputError):
+    """Serialised bytes that are not a message of the expected type."""
+
+
 class StampedCodec:
     """CDR bytes <-> values of one stamped type (PoseStamped, WrenchStamped) in one frame, for the
     topics at haptic rate.
@@ -157,14 +163,19 @@ class StampedCodec:
         return bytes(data)
 
     def decode(self, data: bytes) -> tuple[np.ndarray, int, str]:
-        """(payload (k,) float64, stamp ns, frame id) of a serialised message."""
+        """(payload (k,) float64, stamp ns, frame id) of a serialised message; MessageError
+        for bytes that are not one."""
         template = self._template
         if (len(data) == len(template) and data[:4] == template[:4]
                 and data[12:self._frame_end] == template[12:self._frame_end]):
             sec, nanosec = _HEADER_STAMP.unpack_from(data, 4)
             return (np.array(self._values.unpack_from(data, self._at)),
                     sec * NS_PER_S + nanosec, self.frame_id)
-        message = deserialize_message(data, self.msg_type)
+        try:
+            message = deserialize_message(data, self.msg_type)
+        except RuntimeError as exc:     # rclpy's RMWError
+            raise MessageError(f'{len(data)} bytes that are not a '
+                               f'{self.msg_type.__name__}: {exc}') from None
         return (np.array(self._payload(message)), stamp_ns(message.header.stamp),
                 message.header.frame_id)
 

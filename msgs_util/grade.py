@@ -279,8 +279,8 @@ def _check_session(summary: Summary) -> tuple[dict[str, str], dict[str, int]]:
     :data:`REQUIRED_TOPICS` of their types, with messages, and :data:`EVENTS_TOPIC` if recorded;
     SessionError or RecordingFileError naming what is missing."""
     path = summary.path
-    channels = topic_channels(summary, REQUIRED_TOPICS, [EVENTS_TOPIC])
     meta = session_metadata(summary)
+    channels = topic_channels(summary, REQUIRED_TOPICS, [EVENTS_TOPIC])
     for name, type_name in REQUIRED_TOPICS.items():
         found = summary.type_name(channels[name].id)
         if found != type_name:
@@ -388,7 +388,10 @@ def read_session(path: str | os.PathLike) -> Session:
                                f'corrupt: {"; ".join(problems)})')
     if bad_events:
         warnings.append(f'{bad_events} {EVENTS_TOPIC} messages are not event JSON; ignored')
-    rest, rest_organs, _ = point_cloud_arrays(rest_msg)
+    try:
+        rest, rest_organs, _ = point_cloud_arrays(rest_msg)
+    except (ValueError, KeyError) as exc:
+        raise SessionError(f'{path}: /rest_particles is not a particle cloud ({exc})') from None
     if not len(rest) or not np.isfinite(rest).all():
         raise SessionError(f'{path}: /rest_particles holds {len(rest)} particles'
                            + (' with non-finite positions' if len(rest) else ''))
@@ -443,9 +446,11 @@ def read_session(path: str | os.PathLike) -> Session:
     order = np.argsort(step_arrays.stamps[keep], kind='stable')
     step_stamps = step_arrays.stamps[keep][order]
     step_forces = step_arrays.values[keep][order, :3]
-    sequence = np.asarray(step_sequence, np.int64)[keep][order]
-    jumps = np.diff(sequence)
+    jumps = np.diff(np.sort(np.asarray(step_sequence, np.int64)[keep]))
     lost = int((jumps[jumps > 1] - 1).sum())
+    if (jumps == 0).any():
+        warnings.append('/physics_step sequence numbers repeat: the simulator restarted during '
+                        'the recording; the metrics cover every recorded step')
     if lost:
         warnings.append(f'{lost} physics steps are not in the recording (gaps in the '
                         '/physics_step sequence numbers); the metrics cover the recorded steps')

@@ -285,14 +285,27 @@ class SessionRecorder(Node):
                                    f'{qos.reliability.name.lower()})')
 
     def _on_parameter_names(self, snapshot: _ParameterSnapshot, future) -> None:
-        names = list(future.result().result.names)
+        try:
+            names = list(future.result().result.names)
+        except Exception as exc:    # no answer (the node went away): ask again at discovery
+            self._parameters_failed(snapshot, exc)
+            return
         snapshot.values.call_async(GetParameters.Request(names=names)).add_done_callback(
             lambda values: self._on_parameter_values(snapshot, names, values))
 
+    def _parameters_failed(self, snapshot: _ParameterSnapshot, exc: Exception) -> None:
+        snapshot.requested = False
+        self.get_logger().warning(f'parameters of {snapshot.node} not received ({exc!r}): '
+                                  'asked again', throttle_duration_sec=5.0)
+
     def _on_parameter_values(self, snapshot: _ParameterSnapshot, names: list[str],
                              future) -> None:
-        values = {name: json.dumps(parameter_value_to_python(value))
-                  for name, value in zip(names, future.result().values)}
+        try:
+            values = {name: json.dumps(parameter_value_to_python(value))
+                      for name, value in zip(names, future.result().values)}
+        except Exception as exc:    # as above
+            self._parameters_failed(snapshot, exc)
+            return
         if self.writer.closed:
             return
         try:

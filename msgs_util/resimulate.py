@@ -38,6 +38,7 @@ import math
 import sys
 import tempfile
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -52,11 +53,11 @@ from haptic_bridge.mapping import MAPPING_PARAMETERS, DeviceMapping, check_devic
 from soft_tissue_sim.builder import model_for_scene
 from soft_tissue_sim.engine import Engine
 from soft_tissue_sim.errors import InputError
-from soft_tissue_sim.simulator_node import tool_for_parameters
+from soft_tissue_sim.simulator_node import TOOL_PARAMETERS, tool_for_parameters
 from soft_tissue_sim.tools import Pose
 
 from . import reading
-from .convert import NS_PER_S, pose_from_msg, wrench_stamped_from_msg
+from .convert import NS_PER_S, MessageError, StampedCodec
 from .recording import cpu_name
 
 #: Recorded topics re-simulation reads (matched by their last name component), and those it reads
@@ -64,6 +65,9 @@ from .recording import cpu_name
 TOPICS, OPTIONAL_TOPICS = ('measured_cp', 'tool_pose', 'physics_step'), ('joy', 'simulator_events')
 #: Events of ``simulator_events`` after which the tissue is back at rest.
 RESET_EVENTS = ('reset', 'failure')
+#: Most physics steps missing from a recording that re-simulation steps through (a larger gap
+#: means that the sequence numbers are not the simulator's).
+MAX_STEP_GAP = 1_000_000
 
 
 @dataclass
@@ -119,8 +123,8 @@ class Resimulation:
 @dataclass
 class _Recorded:
     """The arrays of a session that re-simulation needs, in receive order."""
-    tool_poses: dict[int, np.ndarray]               # device stamp ns -> (7,) mapped pose
-    recorded_tool: dict[int, np.ndarray]            # tool_pose stamp ns -> (7,) pose
+    mapped_poses: dict[int, np.ndarray]             # device stamp ns -> (7,) mapped pose
+    recorded_poses: dict[int, np.ndarray]           # tool_pose stamp ns -> (7,) pose
     steps: list[tuple[int, int, np.ndarray]]        # (sequence, stamp ns, (6,) force torque)
     span: list[int]                                 # receive times ns of the first, last step
     resets: list[int]                               # step counts at which the tissue was reset
@@ -144,51 +148,59 @@ def scene_file(summary: reading.Summary, session: dict[str, str], folder: Path) 
                      'attached: give it with --scene')
 
 
-def _read(summary: reading.Summary, bridge: dict[str, Any],
+def _read(summary: reading.Summary, mapping: DeviceMapping, bridge: dict[str, Any],
           on_problem: Callable[[str], None], result: Resimulation) -> _Recorded:
     """One pass over the recording: device poses mapped as the bridge did, tool poses, steps,
-    resets."""
+    resets. A message that does not decode is skipped and counted (one problem per topic)."""
     channels = reading.topic_channels(summary, TOPICS, OPTIONAL_TOPICS)
-    kinds = {channel.id: name for name, channel in channels.items()}
-    mapping = DeviceMapping.from_parameters(bridge)
+    topic_of = {channel.id: name for name, channel in channels.items()}
+    poses, wrenches = StampedCodec(PoseStamped, ''), StampedCodec(WrenchStamped, '')
     device_frame, clutch_button = bridge['device_frame'], bridge['clutch_button']
     pose_timeout_ns = bridge['pose_timeout'] * NS_PER_S
     clutch = False
     last_stamp, last_accepted = 0, -math.inf        # ns: stamp and receive time of the last pose
+    undecodable: Counter[str] = Counter()
     recorded = _Recorded({}, {}, [], [math.inf, -math.inf], [])
-    for message in reading.iter_messages(summary, kinds, on_problem):
-        kind = kinds[message.channel_id]
-        if kind == 'measured_cp':
-            result.device_poses += 1
-            position, quaternion, stamp, frame = pose_from_msg(
-                deserialize_message(message.data, PoseStamped))
-            unit, _ = check_device_pose(position, quaternion, frame, device_frame)
-            if unit is None or (stamp and last_stamp and stamp < last_stamp
-                                and message.log_time - last_accepted <= pose_timeout_ns):
-                result.refused_device_poses += 1
-                continue
-            last_stamp, last_accepted = stamp or last_stamp, message.log_time
-            tool = mapping.update(position, unit, clutch)
-            recorded.tool_poses[stamp] = np.concatenate([tool.position, tool.quaternion])
-        elif kind == 'joy':
-            buttons = deserialize_message(message.data, Joy).buttons
-            if 0 <= clutch_button < len(buttons):
-                clutch = bool(buttons[clutch_button])
-        elif kind == 'tool_pose':
-            position, quaternion, stamp, _ = pose_from_msg(
-                deserialize_message(message.data, PoseStamped))
-            recorded.recorded_tool[stamp] = np.concatenate([position, quaternion])
-        elif kind == 'physics_step':
-            force, torque, stamp, _ = wrench_stamped_from_msg(
-                deserialize_message(message.data, WrenchStamped))
-            recorded.steps.append((message.sequence, stamp, np.concatenate([force, torque])))
-            recorded.span = [min(recorded.span[0], message.log_time),
-                             max(recorded.span[1], message.log_time)]
-        else:
-            event = json.loads(deserialize_message(message.data, String).data)
-            if event.get('event') in RESET_EVENTS:
-                recorded.resets.append(int(event['steps']))
-    recorded.steps.sort(key=lambda step: step[0])
+    for message in reading.iter_messages(summary, topic_of, on_problem):
+        topic = topic_of[message.channel_id]
+        try:
+            if topic == 'measured_cp':
+                result.device_poses += 1
+                pose, stamp, frame = poses.decode(message.data)
+                unit, _ = check_device_pose(pose[:3], pose[3:], frame, device_frame)
+                if unit is None or (stamp and last_stamp and stamp < last_stamp
+                                    and message.log_time - last_accepted <= pose_timeout_ns):
+                    result.refused_device_poses += 1
+                    continue
+                last_stamp, last_accepted = stamp or last_stamp, message.log_time
+                tool = mapping.update(pose[:3], unit, clutch)
+                recorded.mapped_poses[stamp] = np.concatenate([tool.position, tool.quaternion])
+            elif topic == 'joy':
+                buttons = deserialize_message(message.data, Joy).buttons
+                if 0 <= clutch_button < len(buttons):
+                    clutch = bool(buttons[clutch_button])
+            elif topic == 'tool_pose':
+                pose, stamp, _ = poses.decode(message.data)
+                recorded.recorded_poses[stamp] = pose
+            elif topic == 'physics_step':
+                wrench, stamp, _ = wrenches.decode(message.data)
+                recorded.steps.append((message.sequence, stamp, wrench))
+                recorded.span = [min(recorded.span[0], message.log_time),
+                                 max(recorded.span[1], message.log_time)]
+            else:
+                event = json.loads(deserialize_message(message.data, String).data)
+                if event.get('event') in RESET_EVENTS:
+                    recorded.resets.append(int(event['steps']))
+        except (MessageError, RuntimeError, ValueError, KeyError, TypeError, AttributeError):
+            undecodable[topic] += 1
+    for topic, count in sorted(undecodable.items()):
+        on_problem(f'{count} {topic} messages do not decode: skipped')
+    # reliable and in order: a step number that does not grow is a new simulator run
+    for (before, _, _), (after, _, _) in zip(recorded.steps, recorded.steps[1:]):
+        if after <= before:
+            raise InputError(f'{summary.path}: physics step {after} follows step {before}: the '
+                             'simulator restarted during the recording, and a re-simulation '
+                             'covers one run')
     return recorded
 
 
@@ -199,11 +211,17 @@ def resimulate(path: str | Path, scene: str | Path | None = None) -> Resimulatio
     simulator = reading.recorded_parameters(summary, 'simulator')
     bridge = reading.recorded_parameters(summary, 'haptic_bridge')
     missing = [n for n in (*MAPPING_PARAMETERS, 'device_frame', 'clutch_button', 'pose_timeout')
-               if n not in bridge] + [n for n in ('integrator', 'dt', 'tool_shape')
+               if n not in bridge] + [n for n in ('integrator', 'dt', *TOOL_PARAMETERS)
                                       if n not in simulator]
     if missing:
         raise reading.RecordingFileError(f'{summary.path}: the recorded parameters lack '
                                          f'{", ".join(missing)}')
+    try:
+        mapping = DeviceMapping.from_parameters(bridge)
+        tool = tool_for_parameters(simulator)
+    except (TypeError, ValueError) as exc:
+        raise reading.RecordingFileError(f'{summary.path}: the recorded parameters are not '
+                                         f'valid: {exc}') from None
     result = Resimulation(str(summary.path), session.get('session_id', ''),
                           session.get('model_hash') or simulator.get('model_hash', ''))
     reported: set[str] = set()
@@ -224,9 +242,12 @@ def resimulate(path: str | Path, scene: str | Path | None = None) -> Resimulatio
     if session.get('cpu') != cpu_name():
         on_problem(f'recorded on the CPU {session.get("cpu") or "(not recorded)"}, re-simulated '
                    f'on {cpu_name()}: floating-point results may differ in the last bits')
-    engine = Engine(model, tool_for_parameters(simulator), simulator['integrator'],
-                    simulator['dt'])
-    recorded = _read(summary, bridge, on_problem, result)
+    try:
+        engine = Engine(model, tool, simulator['integrator'], float(simulator['dt']))
+    except (TypeError, ValueError) as exc:
+        raise reading.RecordingFileError(f'{summary.path}: the recorded simulator parameters '
+                                         f'are not valid: {exc}') from None
+    recorded = _read(summary, mapping, bridge, on_problem, result)
     if not recorded.steps:
         raise InputError(f'{summary.path}: no physics step is recorded (the tool never moved, or '
                          'the recording holds no physics_step)')
@@ -235,14 +256,18 @@ def resimulate(path: str | Path, scene: str | Path | None = None) -> Resimulatio
         raise InputError(f'{summary.path}: the recording starts at physics step {first}: the '
                          'recorder started after the physics, so the tissue state at its start '
                          'is unknown and the session cannot be re-simulated')
-    for stamp, pose in recorded.recorded_tool.items():
-        mapped = recorded.tool_poses.get(stamp)
+    for stamp, pose in recorded.recorded_poses.items():
+        mapped = recorded.mapped_poses.get(stamp)
         if mapped is not None:
             result.max_tool_pose_diff = max(result.max_tool_pose_diff,
                                             float(np.linalg.norm(mapped[:3] - pose[:3])))
     resets = sorted(recorded.resets)
     squares, done, pose = 0.0, 0, None
     start = time.perf_counter()
+    if recorded.steps[-1][0] > MAX_STEP_GAP + len(recorded.steps):
+        raise InputError(f'{summary.path}: physics step {recorded.steps[-1][0]} of '
+                         f'{len(recorded.steps)} recorded: the sequence numbers are not those '
+                         'of the simulator')
     for sequence, stamp, wrench in recorded.steps:
         while done < sequence:
             while resets and resets[0] <= done:
@@ -252,10 +277,10 @@ def resimulate(path: str | Path, scene: str | Path | None = None) -> Resimulatio
             if done + 1 < sequence:                 # a step the recorder did not keep
                 result.missing_steps += 1
             else:
-                values = recorded.tool_poses.get(stamp)
+                values = recorded.mapped_poses.get(stamp)
                 if values is None:
-                    values = recorded.recorded_tool.get(stamp)
-                    result.poses_from_tool_pose += 1
+                    values = recorded.recorded_poses.get(stamp)
+                    result.poses_from_tool_pose += values is not None
                 if values is None:
                     result.unposed_steps += 1
                 else:

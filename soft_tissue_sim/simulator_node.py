@@ -36,9 +36,10 @@ Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`; frame = the
   happens after N physics steps; ``reset`` and ``failure`` put the tissue back to rest.
 - out ``particles`` (sensor_msgs/PointCloud2: x y z float32 m, organ_id uint16, contact uint8: 1
   for the particles the tool holds) at ``particles_rate``, stamped like the step's
-  ``physics_step``; out ``organ_surfaces`` (visualization_msgs/MarkerArray: one TRIANGLE_LIST
-  per organ, namespace = organ name, the organ's colour) at ``surfaces_rate``; both from the
-  physics thread, so each shows the state of one step.
+  ``physics_step`` (before the first step, at rest, with the time of publication); out
+  ``organ_surfaces`` (visualization_msgs/MarkerArray: one TRIANGLE_LIST per organ, namespace =
+  organ name, the organ's colour) at ``surfaces_rate``; both from the physics thread, so each
+  shows the state of one step.
 - out ``rest_particles`` (PointCloud2 of the rest positions, same layout), ``rest_surfaces``
   (MarkerArray of the organs at rest: marker id = organ index, namespace = organ name) and
   ``hard_tissue`` (MarkerArray of the rigid surfaces, if any), once, reliable and transient
@@ -101,6 +102,8 @@ from .tools import Pose, Tool, tool_from_config
 
 PACKAGE = 'haptic_anatomy'
 TOOL_SHAPES = ('sphere', 'capsule', 'mesh')
+#: The parameters of the tool (:func:`tool_for_parameters`).
+TOOL_PARAMETERS = ('tool_shape', 'tool_radius', 'tool_length', 'tool_mesh', 'tool_mesh_units')
 #: s between two warnings of the same kind
 WARN_PERIOD_S = 1.0
 #: Colour of hard tissue (bone) in ``hard_tissue``.
@@ -251,9 +254,14 @@ class Simulator(Node):
 
     def _on_pose(self, data: bytes) -> None:
         self.poses += 1
-        pose, stamp, frame = self._tool_pose.decode(data)
-        position, quaternion = pose[:3], pose[3:]
         log = self.get_logger()
+        try:
+            pose, stamp, frame = self._tool_pose.decode(data)
+        except InputError as exc:
+            self.refused_poses += 1
+            log.warning(f'tool pose of {exc}: ignored', throttle_duration_sec=WARN_PERIOD_S)
+            return
+        position, quaternion = pose[:3], pose[3:]
         if frame not in (self.frame_id, ''):
             self.refused_poses += 1
             log.warning(f'tool pose in frame {frame!r}, expected {self.frame_id!r}: ignored',
@@ -366,12 +374,17 @@ class Simulator(Node):
         self._events_pub.publish(String(data=json.dumps({'event': event, 'steps': self._steps})))
 
     def _publish_particles(self) -> None:
-        self._cloud_pub.publish(point_cloud(self.engine.positions, self._organ_of,
-                                            self._step_stamp, self.frame_id, self._held))
+        with self._engine_lock:     # not half reset
+            cloud = point_cloud(self.engine.positions, self._organ_of,
+                                self._step_stamp if self._steps else
+                                self.get_clock().now().nanoseconds, self.frame_id, self._held)
+        self._cloud_pub.publish(cloud)
 
     def _publish_surfaces(self) -> None:
-        self._surfaces_pub.publish(self._surfaces.encode(self.engine.positions,
-                                                         self.get_clock().now().nanoseconds))
+        with self._engine_lock:
+            surfaces = self._surfaces.encode(self.engine.positions,
+                                             self.get_clock().now().nanoseconds)
+        self._surfaces_pub.publish(surfaces)
 
     def _publish_static(self) -> None:
         """The rest surfaces and the hard tissue, once, on latched topics."""
@@ -503,8 +516,8 @@ class Simulator(Node):
 
 
 def tool_for_parameters(values: Mapping[str, Any], node: str = 'simulator') -> Tool:
-    """The tool of the simulator parameters ``tool_shape``, ``tool_radius``, ``tool_length``,
-    ``tool_mesh``, ``tool_mesh_units`` (also those a session recorded: re-simulation).
+    """The tool of the simulator parameters :data:`TOOL_PARAMETERS` (also those a session
+    recorded: re-simulation).
 
     Raises ParameterError for a shape that is not one of :data:`TOOL_SHAPES` or a mesh shape
     without a mesh, InputError (from :func:`~.tools.tool_from_config`) for a bad value.

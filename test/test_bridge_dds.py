@@ -259,12 +259,17 @@ def test_bad_poses_and_feedback_change_nothing(graph):
     assert set(accepted) <= set(probe.tool)
     assert not set(refused) & set(probe.tool)
     assert bridge.refused_poses == 5 and bridge.refused_feedback == 2
+    # bytes that are no message at all: refused too, and the bridge goes on
+    for publisher in (probe.pose_pub, probe.feedback_pub):
+        publisher.publish(b'\x00\x01\x00\x00 not a message')
+    assert spin_until(executor, lambda: bridge.refused_poses == 6
+                      and bridge.refused_feedback == 3, REPLY_TIMEOUT)
     # after poses were stale for pose_timeout, an earlier stamp starts a new timeline (a driver
     # that restarted): accepted
     spin_until(executor, lambda: False, 0.1)
     restarted = exchange(executor, probe, (0.0, 0.0, 0.0), stamp=7).stamp
     assert spin_until(executor, lambda: restarted in probe.tool, REPLY_TIMEOUT)
-    assert bridge.refused_poses == 5
+    assert bridge.refused_poses == 6
 
 
 def test_workspace_clamp_and_jump_limit_over_dds(graph):

@@ -384,8 +384,7 @@ def _session(**kwargs):
     (_text, 'not an MCAP file'),
     (_cut, 'truncated (no footer'),
     (_damaged_summary, 'damaged summary (CRC mismatch)'),
-    (_foreign, 'no topic physics_step, tool_pose, particles, rest_particles, rest_surfaces '
-               'in the recording (it has /chatter)'),
+    (_foreign, "not a workstation session (no 'haptic_anatomy_session' metadata"),
     (_session(topics=['/tool_pose', '/particles', '/rest_particles', '/rest_surfaces']),
      'no topic physics_step in the recording'),
     (_session(metadata={'session_id': 'old'}), 'session format absent'),

@@ -183,3 +183,24 @@ def test_a_truncated_or_foreign_file_is_refused_without_a_traceback(sample, tmp_
                               str(path)], cwd=REPO, capture_output=True, text=True, timeout=120)
         assert run.returncode == 2 and text in run.stderr and 'Traceback' not in run.stderr, \
             run.stderr
+
+
+def test_a_simulator_restart_and_undecodable_messages_are_told(sample, tmp_path, capsys):
+    restarted = rewrite(sample, tmp_path / 'restart.mcap',
+                        lambda topic, m: m._replace(sequence=m.sequence - 600)
+                        if topic == '/physics_step' and m.sequence > 600 else m)
+    assert cli(['resimulate', str(restarted)]) == 2
+    assert 'the simulator restarted' in capsys.readouterr().err
+    garbled = rewrite(sample, tmp_path / 'garbled.mcap',
+                      lambda topic, m: m._replace(data=b'\x00\x01\x00\x00garbage')
+                      if topic in ('/physics_step', '/measured_cp') and m.sequence == 500
+                      else m)
+    result = resimulate(garbled)
+    assert not result.exact and result.missing_steps == 1
+    assert any('1 physics_step messages do not decode' in p for p in result.problems)
+    assert any('1 measured_cp messages do not decode' in p for p in result.problems)
+    no_radius = rewrite(sample, tmp_path / 'noradius.mcap',
+                        metadata=lambda name, data: {k: v for k, v in data.items()
+                                                     if k != 'tool_radius'})
+    assert cli(['resimulate', str(no_radius)]) == 2
+    assert 'lack tool_radius' in capsys.readouterr().err

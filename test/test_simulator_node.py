@@ -260,7 +260,9 @@ def test_bad_tool_poses_change_nothing(graph):
         bad.append(probe.send_pose(**pose))      # one at a time: the queue is one deep
         spin_until(executor, lambda: simulator.refused_poses > refused + len(bad) - 1,
                    REPLY_TIMEOUT)
-    assert simulator.refused_poses == refused + 4
+    probe.pose_pub.publish(b'\x00\x01\x00\x00 not a pose')      # bytes of no message at all
+    spin_until(executor, lambda: simulator.refused_poses > refused + 4, REPLY_TIMEOUT)
+    assert simulator.refused_poses == refused + 5
     assert simulator.tool_pose is tool           # the tool stays where it was
     spin_until(executor, lambda: False, 0.1)     # the physics goes on at the last valid pose
     assert not set(bad) & set(probe.feedback)    # no answer to a refused pose
