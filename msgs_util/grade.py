@@ -85,8 +85,8 @@ from soft_tissue_sim.simulator_node import MAX_CONTACT_GAP_S, share_path
 
 from .convert import (NS_PER_S, point_cloud_arrays, pose_stamped_arrays, stamp_ns,
                       wrench_stamped_arrays)
-from .reading import (RecordingFileError, Summary, iter_messages, read_channels, read_summary,
-                      recorded_parameters, session_metadata, topic_channels)
+from .reading import (Problems, RecordingFileError, Summary, iter_messages, read_channels,
+                      read_summary, recorded_parameters, session_metadata, topic_channels)
 from .report import ReportData, render_html
 
 #: Topics grading needs (matched by their last name component), and their types.
@@ -356,12 +356,10 @@ def read_session(path: str | os.PathLike) -> Session:
     summary = read_summary(path)
     meta, ids = _check_session(summary)
     warnings = [f'{path.name}: {p}' for p in summary.problems]
-    problems: list[str] = []
+    problems = Problems()
 
     def on_problem(text: str) -> None:
-        text = text.replace(str(path), path.name)  # the same report wherever the file is
-        if text not in problems:
-            problems.append(text)
+        problems(text.replace(str(path), path.name))  # the same report wherever the file is
 
     rest_msg = markers = None
     events: Counter[str] = Counter()
@@ -493,6 +491,14 @@ def frame_positions(session: Session, frame: int) -> np.ndarray | None:
 
 # --- metrics -------------------------------------------------------------------------------------
 
+def nearest(times: np.ndarray, query: np.ndarray | float) -> np.ndarray:
+    """Index into ``times`` ((n,) ascending, n >= 1) of the time nearest each ``query`` (the
+    earlier one on a tie); the shape of ``query``."""
+    after = np.clip(np.searchsorted(times, query), 0, len(times) - 1)
+    before = np.maximum(after - 1, 0)
+    return np.where(np.abs(times[before] - query) <= np.abs(times[after] - query), before, after)
+
+
 def step_durations(t: np.ndarray, dt: float) -> np.ndarray:
     """(n,) s each step lasts: to the next stamp, at most MAX_CONTACT_GAP_S; the last: dt.
     t : (n,) sorted step times, s."""
@@ -543,10 +549,7 @@ def attribute_steps(t: np.ndarray, in_contact: np.ndarray, frame_t: np.ndarray,
         run_of[a:b + 1] = r
     # the run of each frame that shows contact: that of the step nearest to it by stamp
     ft = frame_t[shown]
-    after = np.clip(np.searchsorted(t, ft), 0, n - 1)
-    before = np.maximum(after - 1, 0)
-    near = np.where(np.abs(t[before] - ft) <= np.abs(t[after] - ft), before, after)
-    frame_run = run_of[near]
+    frame_run = run_of[nearest(t, ft)]
     # for each step: the frames just before and after it, if they are of its run
     right = np.searchsorted(ft, t[steps])
     left = np.maximum(right - 1, 0)
@@ -714,10 +717,7 @@ def grade(path: str | os.PathLike, rubric: Rubric) -> Graded:
 
     step_organs, unresolved = attribute_steps(t, in_contact, frame_t, session.frame_organs)
     if len(unresolved):  # touches no particle frame saw: the organ nearest to the tool
-        after = np.clip(np.searchsorted(tool_t, t[unresolved]), 0, len(tool_t) - 1)
-        before = np.maximum(after - 1, 0)
-        pose = np.where(np.abs(tool_t[before] - t[unresolved])
-                        <= np.abs(tool_t[after] - t[unresolved]), before, after)
+        pose = nearest(tool_t, t[unresolved])
         _, particle = cKDTree(session.rest_positions).query(session.tool_positions[pose])
         step_organs[unresolved, session.rest_organs[particle]] = True
 
@@ -778,13 +778,13 @@ def grade(path: str | os.PathLike, rubric: Rubric) -> Graded:
     }
     report = _rounded(report)
 
-    peak_frame = int(np.argmin(np.abs(frame_t - t[peak_index])))
+    peak_frame = int(nearest(frame_t, t[peak_index]))
     positions = frame_positions(session, peak_frame)
     if positions is None:
         positions = session.rest_positions
         report['warnings'].append('the particle frame of the peak force cannot be read again; '
                                   'the picture shows the organs at rest')
-    tool_at_peak = session.tool_positions[int(np.argmin(np.abs(tool_t - t[peak_index])))]
+    tool_at_peak = session.tool_positions[nearest(tool_t, t[peak_index])]
     data = ReportData(
         time_s=t, force_n=magnitude, safe_force_n=thresholds,
         organ_names=session.organ_names, organ_colors=session.organ_colors,

@@ -61,6 +61,16 @@ class RecordingFileError(InputError):
     """A recording that cannot be used as it is; the message names the file and the problem."""
 
 
+class Problems(list):
+    """The distinct problems reported, in order; an ``on_problem`` callback for
+    :func:`iter_messages` and :func:`read_channels` (a chunk that does not decode is reported
+    once, however many channels it holds)."""
+
+    def __call__(self, problem: str) -> None:
+        if problem not in self:
+            self.append(problem)
+
+
 class Message(NamedTuple):
     """One recorded message: channel id, log (receive) and publish (source) times in int ns,
     the publisher's sequence number and the CDR bytes."""

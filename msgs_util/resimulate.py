@@ -106,7 +106,7 @@ class Resimulation:
     unposed_steps: int = 0
     missing_steps: int = 0
     resets: int = 0
-    problems: list[str] = field(default_factory=list)
+    problems: reading.Problems = field(default_factory=reading.Problems)
 
     @property
     def exact(self) -> bool:
@@ -224,12 +224,7 @@ def resimulate(path: str | Path, scene: str | Path | None = None) -> Resimulatio
                                          f'valid: {exc}') from None
     result = Resimulation(str(summary.path), session.get('session_id', ''),
                           session.get('model_hash') or simulator.get('model_hash', ''))
-    reported: set[str] = set()
-
-    def on_problem(problem: str) -> None:
-        if problem not in reported:
-            reported.add(problem)
-            result.problems.append(problem)
+    on_problem = result.problems
 
     with tempfile.TemporaryDirectory(prefix='resimulate_') as folder:
         model = model_for_scene(Path(scene) if scene else
