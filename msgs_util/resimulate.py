@@ -154,8 +154,11 @@ def _read(summary: reading.Summary, mapping: DeviceMapping, bridge: dict[str, An
     resets. A message that does not decode is skipped and counted (one problem per topic)."""
     channels = reading.topic_channels(summary, TOPICS, OPTIONAL_TOPICS)
     topic_of = {channel.id: name for name, channel in channels.items()}
-    poses, wrenches = StampedCodec(PoseStamped, ''), StampedCodec(WrenchStamped, '')
     device_frame, clutch_button = bridge['device_frame'], bridge['clutch_button']
+    # decoded by offsets in the frames the workstation uses (any other through rclpy)
+    device_poses = StampedCodec(PoseStamped, device_frame)
+    tool_poses = StampedCodec(PoseStamped, bridge['scene_frame'])
+    wrenches = StampedCodec(WrenchStamped, bridge['scene_frame'])
     pose_timeout_ns = bridge['pose_timeout'] * NS_PER_S
     clutch = False
     last_stamp, last_accepted = 0, -math.inf        # ns: stamp and receive time of the last pose
@@ -166,7 +169,7 @@ def _read(summary: reading.Summary, mapping: DeviceMapping, bridge: dict[str, An
         try:
             if topic == 'measured_cp':
                 result.device_poses += 1
-                pose, stamp, frame = poses.decode(message.data)
+                pose, stamp, frame = device_poses.decode(message.data)
                 unit, _ = check_device_pose(pose[:3], pose[3:], frame, device_frame)
                 if unit is None or (stamp and last_stamp and stamp < last_stamp
                                     and message.log_time - last_accepted <= pose_timeout_ns):
@@ -180,7 +183,7 @@ def _read(summary: reading.Summary, mapping: DeviceMapping, bridge: dict[str, An
                 if 0 <= clutch_button < len(buttons):
                     clutch = bool(buttons[clutch_button])
             elif topic == 'tool_pose':
-                pose, stamp, _ = poses.decode(message.data)
+                pose, stamp, _ = tool_poses.decode(message.data)
                 recorded.recorded_poses[stamp] = pose
             elif topic == 'physics_step':
                 wrench, stamp, _ = wrenches.decode(message.data)
@@ -210,7 +213,8 @@ def resimulate(path: str | Path, scene: str | Path | None = None) -> Resimulatio
     session = reading.session_metadata(summary)
     simulator = reading.recorded_parameters(summary, 'simulator')
     bridge = reading.recorded_parameters(summary, 'haptic_bridge')
-    missing = [n for n in (*MAPPING_PARAMETERS, 'device_frame', 'clutch_button', 'pose_timeout')
+    missing = [n for n in (*MAPPING_PARAMETERS, 'device_frame', 'scene_frame', 'clutch_button',
+                           'pose_timeout')
                if n not in bridge] + [n for n in ('integrator', 'dt', *TOOL_PARAMETERS)
                                       if n not in simulator]
     if missing:
