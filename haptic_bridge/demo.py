@@ -1,15 +1,19 @@
 """``haptic-anatomy demo``: the workstation on a scene, as separate processes, then a summary.
 
     haptic-anatomy demo [--duration S] [--scene SCENE.yaml] [--params-file FILE ...]
-        [--domain-id N] [--startup-timeout S] [--json]
+        [--domain-id N] [--startup-timeout S] [--record DIR | --no-record] [--json]
 
-Builds (or loads from the cache) the scene's model, then starts the ``simulator``,
-``haptic_bridge`` and ``virtual_device`` nodes as child processes (``python -m``, the same
-interpreter and the same code as this command) with the package's parameter files
-(``config/simulator.yaml``, ``config/bridge.yaml``, ``config/virtual_device.yaml``), then
-``config/demo.yaml`` (the probing target on the default scene), then any ``--params-file``. It
-runs on its own ROS domain (``--domain-id``, default 100 + pid % 100) with localhost-only
-discovery, so it never talks to another graph.
+Builds (or loads from the cache) the scene's model, then starts the ``session_recorder``
+(unless ``--no-record``), ``simulator``, ``haptic_bridge`` and ``virtual_device`` nodes as child
+processes (``python -m``, the same interpreter and the same code as this command) with the
+package's parameter files (``config/recorder.yaml``, ``config/simulator.yaml``,
+``config/bridge.yaml``, ``config/virtual_device.yaml``), then ``config/demo.yaml`` (the probing
+target on the default scene), then any ``--params-file``. The virtual device starts once the
+recorder takes the simulator's steps and the tool poses, so that the session file
+(``--record DIR``, default ``sessions/``) holds every step from the first and re-simulates
+exactly; after the run the session is graded with the default rubric and the summary names the
+HTML report written beside it. It runs on its own ROS domain (``--domain-id``, default
+100 + pid % 100) with localhost-only discovery, so it never talks to another graph.
 
 This process is a ROS node too (:class:`Monitor`): once the loop device -> bridge -> simulator is
 closed (a feedback wrench answers a device pose), it watches ``measured_cp``, ``servo_cf``,
