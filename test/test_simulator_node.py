@@ -311,7 +311,9 @@ def test_particles_and_surfaces_have_the_model_sizes_and_organ_ids(graph):
     assert positions.shape == (model.n_particles, 3)
     np.testing.assert_array_equal(organs, model.particle_organ)
     assert np.abs(positions - model.rest_positions).max() < 0.002   # near rest, tool above
-    check_surfaces(probe.surfaces[-1], model, positions, atol=1e-6)
+    # the last cloud and the last surfaces can be a few steps apart, and the blocks still settle
+    # under gravity by micrometres a step: a wrong corner would be millimetres off
+    check_surfaces(probe.surfaces[-1], model, positions, atol=2e-5)
 
 
 def check_surfaces(msg: MarkerArray, model, positions: np.ndarray, atol: float) -> None:
