@@ -53,6 +53,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -180,7 +181,8 @@ def run_workstation(scene: Path | None, duration: float, params_files: list[Path
         overrides['virtual_device'] = {'target': probe['target_device']}
         _log(f'probing {probe["organ"]} at scene {probe["target_scene"]} m '
              f'(device {probe["target_device"]} m)')
-    previous = signal.signal(signal.SIGTERM, _interrupt)
+    _INTERRUPTED.clear()
+    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     workstation = Workstation(domain_id, nodes, configs, extra, overrides)
     interrupted = False
     try:
@@ -194,7 +196,8 @@ def run_workstation(scene: Path | None, duration: float, params_files: list[Path
         raise
     finally:
         exits = workstation.stop()
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         if interrupted:
             workstation.remove_logs()
     failed = {name: code for name, code in exits.items() if code != 0}
@@ -223,9 +226,15 @@ def grade_recording(session: Path) -> dict:
             'report': str(report), 'data': str(data)}
 
 
+#: Set by SIGINT or SIGTERM during a run; the monitor then ends it as Ctrl-C does.
+_INTERRUPTED = threading.Event()
+
+
 def _interrupt(signum, frame) -> None:
-    """SIGTERM: end the run as Ctrl-C does."""
-    raise KeyboardInterrupt
+    """SIGINT, SIGTERM: end the run at the monitor's next check (within 50 ms). Raising
+    KeyboardInterrupt here could land inside an rclpy callback, which turns it into a
+    RuntimeError."""
+    _INTERRUPTED.set()
 
 
 def _log(text: str) -> None:
@@ -464,6 +473,8 @@ def _monitor(workstation: Workstation, domain_id: int, duration: float,
     def spin_while(condition, timeout: float) -> bool:
         deadline = time.monotonic() + timeout
         while condition():
+            if _INTERRUPTED.is_set():
+                raise KeyboardInterrupt
             workstation.check()
             if time.monotonic() >= deadline:
                 return False
