@@ -27,6 +27,12 @@ from .convert import NS_PER_S
 from .qos import publisher_qos
 from .recording import DefinitionError, message_class
 
+#: s to wait once every publisher sees its subscribers: discovery is two-sided, and a subscriber
+#: that a publisher already sees may not have matched that publisher yet (a best-effort message
+#: sent in between is lost to it).
+MATCH_SETTLE_S = 0.3
+
+
 def play(summary: reading.Summary, publishers: dict[int, Any], rate: float,
          on_problem: Callable[[str], None]) -> int:
     """Publish the messages of ``publishers``' channels once, timed by log time / ``rate``;
@@ -85,6 +91,8 @@ def run(args: argparse.Namespace) -> int:
         while time.monotonic() < deadline and not all(
                 p.get_subscription_count() for p in publishers.values()):
             time.sleep(0.02)
+        if all(p.get_subscription_count() for p in publishers.values()):
+            time.sleep(MATCH_SETTLE_S)
         reported: set[str] = set()
 
         def on_problem(problem: str) -> None:
