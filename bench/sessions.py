@@ -35,7 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from msgs_util import grade  # noqa: E402
-from msgs_util.convert import (NS_PER_S, MarkerArrayEncoder, point_cloud,  # noqa: E402
+from msgs_util.convert import (MarkerArrayEncoder, StampedCodec, point_cloud,  # noqa: E402
                                pose_stamped, wrench_stamped)
 from msgs_util.nodes import STREAM_QOS  # noqa: E402
 from msgs_util.reading import read_summary  # noqa: E402
@@ -84,24 +84,11 @@ QOS = qos_profiles_yaml([{'history': 'keep_last', 'depth': 1, 'reliability': 're
                           'avoid_ros_namespace_conventions': False}])
 
 
-def patched(template: bytes, stamps: np.ndarray, values: np.ndarray) -> list[bytes]:
-    """One message per stamp: the template's stamp and trailing float64 values replaced."""
-    n = len(stamps)
-    rows = np.tile(np.frombuffer(template, np.uint8), (n, 1))
-    sec, nsec = np.divmod(stamps, NS_PER_S)
-    rows[:, 4:8] = sec.astype('<i4').view(np.uint8).reshape(n, 4)
-    rows[:, 8:12] = nsec.astype('<u4').view(np.uint8).reshape(n, 4)
-    k = values.shape[1]
-    rows[:, -8 * k:] = np.ascontiguousarray(values, '<f8').view(np.uint8).reshape(n, 8 * k)
-    return [bytes(r) for r in rows]
-
-
 def write_synthetic_session(path: Path, minutes: float = 10.0, edge: float = 0.0062) -> int:
     """A synthetic session of ``minutes``: 1 kHz measured_cp, servo_cf, tool_pose,
-    feedback_wrench, physics_step (the CDR of one rclpy-serialised message per type, patched with
-    numpy: fast to build); 10 Hz particles (three organ boxes of tets of ``edge`` m, with noise, so
-    that they compress like real data); rest particles and surfaces; session metadata; 1 s
-    chunks. Returns its number of particles."""
+    feedback_wrench, physics_step (:class:`~msgs_util.convert.StampedCodec`); 10 Hz particles
+    (three organ boxes of tets of ``edge`` m, with noise, so that they compress like real data);
+    rest particles and surfaces; session metadata; 1 s chunks. Returns its number of particles."""
     n = int(minutes * 60 * 1000)
     rng = np.random.default_rng(0)
     t = np.arange(n) * 1e-3
@@ -127,22 +114,18 @@ def write_synthetic_session(path: Path, minutes: float = 10.0, edge: float = 0.0
     touching = np.sin(0.3 * t) > 0.5
     force[touching, 1] = 2 * (np.sin(0.3 * t[touching]) - 0.5)
     pose = np.hstack([position, np.tile([0, 0, 0, 1.0], (n, 1))])
-    template = {frame: (bytes(serialize_message(pose_stamped(np.zeros(3), np.zeros(4), 0,
-                                                             frame))),
-                        bytes(serialize_message(wrench_stamped(np.zeros(3), np.zeros(3), 0,
-                                                               frame))))
-                for frame in ('scene', 'device')}
+    def encoded(msg_type: type, frame: str, values: np.ndarray) -> list[bytes]:
+        codec = StampedCodec(msg_type, frame)
+        return [codec.encode(s, v) for s, v in zip(stamps.tolist(), values.tolist())]
+
     streams = {
-        '/measured_cp': ('geometry_msgs/msg/PoseStamped',
-                         patched(template['device'][0], stamps, pose)),
-        '/servo_cf': ('geometry_msgs/msg/WrenchStamped',
-                      patched(template['device'][1], stamps, force)),
-        '/tool_pose': ('geometry_msgs/msg/PoseStamped',
-                       patched(template['scene'][0], stamps, pose)),
+        '/measured_cp': ('geometry_msgs/msg/PoseStamped', encoded(PoseStamped, 'device', pose)),
+        '/servo_cf': ('geometry_msgs/msg/WrenchStamped', encoded(WrenchStamped, 'device', force)),
+        '/tool_pose': ('geometry_msgs/msg/PoseStamped', encoded(PoseStamped, 'scene', pose)),
         '/feedback_wrench': ('geometry_msgs/msg/WrenchStamped',
-                             patched(template['scene'][1], stamps, force)),
+                             encoded(WrenchStamped, 'scene', force)),
         '/physics_step': ('geometry_msgs/msg/WrenchStamped',
-                          patched(template['scene'][1], stamps, force)),
+                          encoded(WrenchStamped, 'scene', force)),
     }
     with SessionWriter(path, fsync=False) as writer:
         channel = {topic: writer.add_topic(topic, type_name, QOS)

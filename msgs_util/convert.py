@@ -118,11 +118,8 @@ def wrench_array(force: np.ndarray, torque: np.ndarray | None = None) -> Float64
 
 #: float64 payload of each stamped type, in order: PoseStamped x y z (m) qx qy qz qw; WrenchStamped
 #: force x y z (N), torque x y z (N m).
-_PAYLOAD = {PoseStamped: lambda m: (m.pose.position.x, m.pose.position.y, m.pose.position.z,
-                                    m.pose.orientation.x, m.pose.orientation.y,
-                                    m.pose.orientation.z, m.pose.orientation.w),
-            WrenchStamped: lambda m: (m.wrench.force.x, m.wrench.force.y, m.wrench.force.z,
-                                      m.wrench.torque.x, m.wrench.torque.y, m.wrench.torque.z)}
+_PAYLOAD = {PoseStamped: lambda m: np.concatenate(pose_from_msg(m)[:2]),
+            WrenchStamped: lambda m: np.concatenate(wrench_from_msg(m.wrench))}
 _HEADER_STAMP = struct.Struct('<iI')    # after the 4-byte encapsulation
 
 
@@ -176,8 +173,7 @@ class StampedCodec:
         except RuntimeError as exc:     # rclpy's RMWError
             raise MessageError(f'{len(data)} bytes that are not a '
                                f'{self.msg_type.__name__}: {exc}') from None
-        return (np.array(self._payload(message)), stamp_ns(message.header.stamp),
-                message.header.frame_id)
+        return self._payload(message), stamp_ns(message.header.stamp), message.header.frame_id
 
 
 # --- stamped messages in bulk --------------------------------------------------------------------

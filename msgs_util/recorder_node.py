@@ -181,21 +181,17 @@ class SessionRecorder(Node):
         self._values[name] = list(value) if isinstance(value, (list, tuple)) else value
         return value
 
-    def _resolve(self, topic: str, parameter: str) -> str:
+    def _resolve(self, name: str, parameter: str, kind: str = 'topic') -> str:
+        """The full name of a topic or node name of a parameter (relative: in this namespace)."""
         try:
-            return self.resolve_topic_name(topic)
+            return self.resolve_topic_name(name)   # node names resolve as topic names do
         except RuntimeError as exc:  # rclpy's RCLError
             reason = str(exc).removeprefix('failed to resolve name: ').split(', at ')[0]
-            raise ParameterError(f'{self.get_name()}: parameter {parameter}: {topic!r} is not a '
-                                 f'valid topic name ({reason})') from None
+            raise ParameterError(f'{self.get_name()}: parameter {parameter}: {name!r} is not a '
+                                 f'valid {kind} name ({reason})') from None
 
     def _snapshot(self, node: str) -> _ParameterSnapshot:
-        try:
-            name = self.resolve_service_name(node)
-        except RuntimeError as exc:  # rclpy's RCLError
-            reason = str(exc).removeprefix('failed to resolve name: ').split(', at ')[0]
-            raise ParameterError(f'{self.get_name()}: parameter parameter_nodes: {node!r} is not '
-                                 f'a valid node name ({reason})') from None
+        name = self._resolve(node, 'parameter_nodes', 'node')
         return _ParameterSnapshot(
             name, self.create_client(ListParameters, f'{name}/list_parameters'),
             self.create_client(GetParameters, f'{name}/get_parameters'))
@@ -255,7 +251,8 @@ class SessionRecorder(Node):
                 msg_type = message_class(types[0])
                 type_hash = str(infos[0].topic_type_hash)
                 channel_id = self.writer.add_topic(
-                    topic, types[0], qos_profiles_yaml([profile_dict(i.qos_profile) for i in infos]),
+                    topic, types[0],
+                    qos_profiles_yaml([profile_dict(i.qos_profile) for i in infos]),
                     '' if type_hash == 'INVALID' else type_hash)
             except DefinitionError as exc:
                 self._failed_topics.add(topic)

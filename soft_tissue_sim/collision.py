@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .jit import JIT as _JIT
+from .jit import JIT
 from .model import TissueModel
 from .proximity import closest_on_triangle, signed_closest, surface_topology
 from .tools import Pose, Tool
@@ -66,7 +66,7 @@ class ToolContact:
 
 # --- tissue against tissue --------------------------------------------------------------------
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _longest_edge(x, triangles, start, stop):
     """Longest edge of triangles[start:stop], m."""
     longest = 0.0
@@ -78,7 +78,7 @@ def _longest_edge(x, triangles, start, stop):
     return math.sqrt(longest)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _grow(a):
     """``a`` copied into an array twice as long."""
     grown = np.empty(2 * a.shape[0], dtype=a.dtype)
@@ -86,7 +86,7 @@ def _grow(a):
     return grown
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _grid(x, points, lo, hi, cell):
     """Uniform grid of ``points`` (indices into x) over the box lo..hi, at most 64 cells a side.
 
@@ -120,7 +120,7 @@ def _grid(x, points, lo, hi, cell):
     return cell, dims, start, ordered
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _bounds(x, points):
     lo = np.full(3, math.inf)
     hi = np.full(3, -math.inf)
@@ -131,7 +131,7 @@ def _bounds(x, points):
     return lo, hi
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _allowances(x, particles, vertices, cell, slack, reach, margin):
     """How far each of ``particles`` may move before the lists against the organ with surface
     ``vertices`` must be rebuilt, m: margin, or half its distance to the other organ less slack
@@ -180,7 +180,7 @@ def _allowances(x, particles, vertices, cell, slack, reach, margin):
     return allowance
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _pair_lists(x, particles, triangles, first, stop, radius):
     """For each of ``particles`` (ascending), the triangles of triangles[first:stop] within
     ``radius`` of it: entry particles (e,) int, CSR offsets (e + 1,) int, triangles (m,) int."""
@@ -280,7 +280,7 @@ def _pair_lists(x, particles, triangles, first, stop, radius):
     return entry_particle, offsets, listed
 
 
-@numba.njit(inline='always', **_JIT)
+@numba.njit(inline='always', **JIT)
 def _closest_in_list(x, i, tris, start, stop, triangles):
     """Triangle of tris[start:stop] closest to particle i and the squared distance to it."""
     best, best_t = math.inf, -1
@@ -296,7 +296,7 @@ def _closest_in_list(x, i, tris, start, stop, triangles):
     return best, best_t
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _entry_depths(x, entry_particle, entry_offsets, entry_triangles, triangles, neighbours,
                   vertex_offsets, vertex_triangles):
     """Signed distance of each entry's particle to the other organ's surface, m (exact: the
@@ -311,7 +311,7 @@ def _entry_depths(x, entry_particle, entry_offsets, entry_triangles, triangles, 
     return depth
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _resolve(x, v, blocked, pair_shift, pair_near_moved, shift_offsets, shift_watch, watch,
              watch_reference, watch_pair, watch_side, watch_allowance2, watch_near,
              entry_particle, entry_watch, entry_offsets, entry_triangles, entry_floor,

@@ -66,7 +66,7 @@ from .errors import InputError
 from .forces import (ForceField, elastic_energy, gravity_forces, kinetic_energy, particle_forces,
                      spring_active, spring_jacobian, spring_network)
 from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS
-from .jit import JIT as _JIT
+from .jit import JIT
 from .model import TissueModel
 from .tools import Pose, Tool
 
@@ -138,7 +138,7 @@ class LinearContactModel:
         return f
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _place_and_release(x, v, contacts, targets, normals, was_held, dt, first, second, k, c, kb,
                        l0, d0, one_sided, start, middle, spring):
     """Steps 1-3 of the module docstring for the particles the tool query returned (contacts
@@ -203,7 +203,7 @@ def _place_and_release(x, v, contacts, targets, normals, was_held, dt, first, se
     return held[:h], held_normals[:h], held_forces[:h], released[:r]
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _feedback(x, f_int, held_contacts, normals, reference, in_contact, first, second, k, kb, l0,
               d0, one_sided, start, spring, force, torque, jacobian):
     """Feedback force and torque of the held contact particles (in their ascending order) and
@@ -257,7 +257,7 @@ def _feedback(x, f_int, held_contacts, normals, reference, in_contact, first, se
         jacobian[2, 2] += gz * nz
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _symmetric_eigen(a):
     """Eigenvalues (3,) and eigenvectors (columns of a (3, 3) orthogonal matrix) of a symmetric
     3x3 matrix by cyclic Jacobi rotations (Golub and Van Loan, 8.5), in place of LAPACK, whose
@@ -293,7 +293,7 @@ def _symmetric_eigen(a):
     return np.array([a[0, 0], a[1, 1], a[2, 2]]), vectors
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _passive(jacobian):
     """The nearest symmetric negative semidefinite matrix to the symmetric part of a 3x3
     force Jacobian: a conservative spring that rendering cannot draw energy from."""
@@ -302,7 +302,7 @@ def _passive(jacobian):
     return 0.5 * (clamped + clamped.T)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _diverged(x, bound):
     """Whether any coordinate of x is non-finite or beyond +-bound."""
     for i in range(x.shape[0]):
@@ -312,7 +312,7 @@ def _diverged(x, bound):
     return False
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _at_rest(v, f_int, weight, held):
     """Whether every velocity is zero and the total force f_int + weight on every particle not
     held is zero: then an integrator step (and the push-out, which finds nothing new) leaves

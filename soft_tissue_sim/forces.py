@@ -57,8 +57,8 @@ the kernels do not fuse a * b + c into one multiply-add (``fastmath={'contract'}
 pass 15% faster, but numba's cached code then differs from freshly compiled code in the last
 bit, and a session recorded by one would not re-simulate exactly in the other); a spring's
 length has one expression (:func:`_length`), which also gives the rest lengths, so that the
-forces are exactly zero at the rest state. Measured on the default scene (5.4k particles, 30.0k springs in the engine), one
-thread: 0.29 ms for the whole pass with damping (the explicit scheme), 0.20 ms for the
+forces are exactly zero at the rest state. Measured on the default scene (5.4k particles, 30.0k
+springs in the engine), one thread: 0.29 ms for the whole pass with damping (the explicit scheme), 0.20 ms for the
 per-spring pass of the implicit one (:meth:`ForceField.spring_system`).
 """
 from __future__ import annotations
@@ -68,7 +68,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .jit import JIT as _JIT
+from .jit import JIT
 from .model import TissueModel
 
 
@@ -81,7 +81,7 @@ _ATAN = (0.9999999999412307, -0.3333333157110887, 0.19999912047585114, -0.142839
 _A0, _A1, _A2, _A3, _A4, _A5, _A6, _A7, _A8, _A9, _A10, _A11 = _ATAN
 
 
-@numba.njit(inline='always', **_JIT)
+@numba.njit(inline='always', **JIT)
 def _angle_over_sine(h: float) -> float:
     """theta / sin(theta) for h = cos(theta / 2) in (0, 1] (theta in [0, pi)), relative error
     below 1e-10. With t = tan(theta / 4) in [0, 1], t^2 = (1 - h) / (1 + h) and
@@ -104,8 +104,8 @@ class SpringNetwork:
     (first < second), sorted by (first, second).
 
     Spring arrays have S entries (s + p, less any left out by :func:`spring_network`); per-spring
-    vectors are stored by component, (3, S), so that the arithmetic pass reads contiguous rows. ``row_start`` groups the springs by their
-    first particle: those of particle p are ``row_start[p]:row_start[p + 1]`` (a row), so that
+    vectors are stored by component, (3, S), so that the arithmetic pass reads contiguous rows.
+    ``row_start`` groups the springs by their first particle: those of particle p are ``row_start[p]:row_start[p + 1]`` (a row), so that
     a pass over the rows in order visits every spring once, the springs of each row
     consecutively (:func:`gather_springs`). The CSR arrays list, for each particle p, every
     spring it belongs to: ``adjacency_spring[adjacency_start[p]:adjacency_middle[p]]`` those
@@ -184,14 +184,14 @@ def spring_network(model: TissueModel, rigid: np.ndarray | None = None) -> Sprin
         adjacency_spring=c(np.tile(np.arange(count), 2)[csr], np.uint32))
 
 
-@numba.njit(inline='always', **_JIT)
+@numba.njit(inline='always', **JIT)
 def _length(rx, ry, rz):
     """|r|, m: the one expression of a spring's length, so that the rest lengths are bit for bit
     the lengths that the force kernels measure at the rest state (exactly zero force there)."""
     return np.sqrt(rx * rx + ry * ry + rz * rz)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _lengths(r):
     """|r[:, e]| for every spring, (S,) m, from r (3, S)."""
     out = np.empty(r.shape[1])
@@ -200,7 +200,7 @@ def _lengths(r):
     return out
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def spring_differences(a, first, second, out):
     """out[:, e] = a[second[e]] - a[first[e]] for every spring e.
 
@@ -214,7 +214,7 @@ def spring_differences(a, first, second, out):
         out[2, e] = a[j, 2] - a[i, 2]
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def gather_springs(row_start, second, per_spring, out):
     """out[p] = sum of per_spring[:, e] over the springs e whose first particle is p, minus the
     sum over those whose second particle is p: row by row, the row's sum kept in registers
@@ -244,14 +244,14 @@ def gather_springs(row_start, second, per_spring, out):
         flat[3 * p + 2] += a2
 
 
-@numba.njit(inline='always', **_JIT)
+@numba.njit(inline='always', **JIT)
 def spring_active(rx, ry, rz, l0, d0x, d0y, d0z, one_sided):
     """1.0 if the spring acts at r = x_j - x_i, 0.0 if it is a contact-only spring that is not
     compressed along its rest direction d0."""
     return 0.0 if (one_sided and rx * d0x + ry * d0y + rz * d0z >= l0) else 1.0
 
 
-@numba.njit(inline='always', **_JIT)
+@numba.njit(inline='always', **JIT)
 def spring_jacobian(rx, ry, rz, k, kb, l0, d0x, d0y, d0z, one_sided, on, definite):
     """Force derivative of one spring, dF/dr = along u u^T + across (I - u u^T), from
     r = x_j - x_i: returns (ux, uy, uz, along, across), N/m. u is the direction of the
@@ -271,7 +271,7 @@ def spring_jacobian(rx, ry, rz, k, kb, l0, d0x, d0y, d0z, one_sided, on, definit
     return rx * inv, ry * inv, rz * inv, k * on, across
 
 
-@numba.njit(inline='always', **_JIT)
+@numba.njit(inline='always', **JIT)
 def spring_force(rx, ry, rz, wx, wy, wz, k, c, kb, l0, d0x, d0y, d0z, one_sided):
     """The force of one spring on its first particle i, from r = x_j - x_i and w = v_j - v_i
     (w = 0 leaves the damping term out): returns (fx, fy, fz, on), N, ``on`` as
@@ -305,7 +305,7 @@ def spring_force(rx, ry, rz, wx, wy, wz, k, c, kb, l0, d0x, d0y, d0z, one_sided)
             along * uz + bend_d * dz - bend * d0z, on)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _spring_forces(r, w, k, c, kb, l0, d0, one_sided, out):
     """Per spring e, from r = x_j - x_i and w = v_j - v_i (both (3, S)): out[0:3, e] the force
     on particle i, N (see :func:`spring_force`)."""
@@ -318,7 +318,7 @@ def _spring_forces(r, w, k, c, kb, l0, d0, one_sided, out):
         out[2, e] = fz
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _spring_forces_and_system(r, k, c, kb, l0, d0, one_sided, dt, out):
     """Per spring e, from r = x_j - x_i (3, S): out[0:3, e] the force on particle i without
     the damping term, N; out[3, e] = a = dt c + dt^2 (k_along - k_across) and
@@ -343,7 +343,7 @@ def _spring_forces_and_system(r, k, c, kb, l0, d0, one_sided, dt, out):
         r[2, e] = uz
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def particle_forces(x, v, particles, first, second, k, c, kb, l0, d0, one_sided, start, middle,
                     spring, out):
     """out[q] = complete internal force (damping included) on particle particles[q], N, from
@@ -374,7 +374,7 @@ def particle_forces(x, v, particles, first, second, k, c, kb, l0, d0, one_sided,
         out[q, 2] = a2
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _internal_forces(x, v, first, second, k, c, kb, l0, d0, one_sided, row_start, r, w,
                      per_spring, out):
     spring_differences(x, first, second, r)
@@ -383,7 +383,7 @@ def _internal_forces(x, v, first, second, k, c, kb, l0, d0, one_sided, row_start
     gather_springs(row_start, second, per_spring, out)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _spring_system(x, first, second, k, c, kb, l0, d0, one_sided, dt, u, per_spring):
     spring_differences(x, first, second, u)
     _spring_forces_and_system(u, k, c, kb, l0, d0, one_sided, dt, per_spring)

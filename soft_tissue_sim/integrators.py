@@ -88,10 +88,10 @@ import numba
 import numpy as np
 
 from .forces import ForceField, SpringNetwork, spring_active
-from .jit import JIT as _JIT
+from .jit import JIT
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _symplectic_euler(x, v, f, g, inverse_mass, held, dt):
     for p in range(len(x)):
         if not held[p]:
@@ -138,14 +138,14 @@ class SymplecticEuler:
                           self.dt)
 
 
-@numba.njit(inline='always', **_JIT)
+@numba.njit(inline='always', **JIT)
 def _spring_product(ux, uy, uz, a, b, wx, wy, wz):
     """(dt C_e + dt^2 K_e) w = a (u . w) u + b w of one spring for a relative vector w."""
     s = a * (ux * wx + uy * wy + uz * wz)
     return s * ux + b * wx, s * uy + b * wy, s * uz + b * wz
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _gather_and_product(v, masses, u, per_spring, row_start, second, forces, product, diagonal):
     """In one pass over the springs row by row (as :func:`~.forces.gather_springs`): forces,
     the spring forces per_spring[0:3] gathered on every particle, N; product, (M + dt C +
@@ -220,7 +220,7 @@ def _gather_and_product(v, masses, u, per_spring, row_start, second, forces, pro
         df[3 * i + 2] += m + dz
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _product(p, masses, free, u, coef, row_start, second, out):
     """out = S (M + dt C + dt^2 K) p, S zeroing the rows of held particles; returns p . out.
 
@@ -264,7 +264,7 @@ def _product(p, masses, free, u, coef, row_start, second, out):
     return pap
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _held_terms(x, v, held, free, first, second, c, l0, d0, one_sided, start, spring, u, coef,
                 dt, rhs, product):
     """For each free particle o joined by spring e to a moving held particle h: rhs[o] +=
@@ -296,7 +296,7 @@ def _held_terms(x, v, held, free, first, second, c, l0, d0, one_sided, start, sp
             product[o, 2] += gz
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _implicit_step(x, v, f, g, masses, held, free, first, second, c, l0, d0, one_sided,
                    row_start, start, spring, u, coef, product, diagonal, dt, tolerance, floor,
                    max_iterations, w, rhs, res, z, p, ap):

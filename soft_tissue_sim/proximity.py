@@ -18,7 +18,7 @@ import math
 import numba
 import numpy as np
 
-from .jit import JIT as _JIT
+from .jit import JIT
 
 #: Where on a triangle (a, b, c) its closest point lies: the face, an edge, or a vertex. Edge j of
 #: a triangle runs from its vertex j to vertex (j + 1) % 3.
@@ -61,7 +61,7 @@ def surface_topology(triangles: np.ndarray, n_vertices: int
     return neighbours.reshape(t, 3), vertex_offsets, vertex_triangles.astype(np.int64)
 
 
-@numba.njit(inline='always', **_JIT)
+@numba.njit(inline='always', **JIT)
 def closest_on_triangle(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz):
     """Closest point of triangle (a, b, c) to p (Ericson, Real-Time Collision Detection, 5.1.5).
 
@@ -105,7 +105,7 @@ def closest_on_triangle(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz):
     return (ax + abx * v + acx * w, ay + aby * v + acy * w, az + abz * v + acz * w, FACE)
 
 
-@numba.njit(inline='always', **_JIT)
+@numba.njit(inline='always', **JIT)
 def _angle(y, x):
     """atan2(y, x) for y >= 0, in [0, pi], by a minimax polynomial (error below 1e-5 rad): the
     library call was most of the cost of a vertex pseudo-normal."""
@@ -125,7 +125,7 @@ def _angle(y, x):
     return r
 
 
-@numba.njit(inline='always', **_JIT)
+@numba.njit(inline='always', **JIT)
 def _face_normal(x, triangles, t):
     """Unit normal (right-hand rule on the winding) of triangle t; zero for a degenerate one."""
     a, b, c = triangles[t, 0], triangles[t, 1], triangles[t, 2]
@@ -138,7 +138,7 @@ def _face_normal(x, triangles, t):
     return nx / norm, ny / norm, nz / norm
 
 
-@numba.njit(inline='always', **_JIT)
+@numba.njit(inline='always', **JIT)
 def _vertex_pseudo_normal(x, triangles, vertex_offsets, vertex_triangles, v):
     """Sum of the unit face normals around vertex v weighted by their angles at v."""
     sx = sy = sz = 0.0
@@ -163,7 +163,7 @@ def _vertex_pseudo_normal(x, triangles, vertex_offsets, vertex_triangles, v):
     return sx, sy, sz
 
 
-@numba.njit(inline='always', **_JIT)
+@numba.njit(inline='always', **JIT)
 def feature_normal(x, triangles, neighbours, vertex_offsets, vertex_triangles, t, region):
     """Pseudo-normal (not normalised) of the feature ``region`` of triangle t."""
     if region == FACE:
@@ -179,7 +179,7 @@ def feature_normal(x, triangles, neighbours, vertex_offsets, vertex_triangles, t
                                  triangles[t, region - VERTEX_A])
 
 
-@numba.njit(inline='always', **_JIT)
+@numba.njit(inline='always', **JIT)
 def signed_closest(px, py, pz, x, triangles, neighbours, vertex_offsets, vertex_triangles, t):
     """Signed distance of p to the surface, given that triangle t holds its closest point.
 
@@ -207,7 +207,7 @@ def signed_closest(px, py, pz, x, triangles, neighbours, vertex_offsets, vertex_
     return 0.0, qx, qy, qz, nx / norm, ny / norm, nz / norm
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def signed_closest_many(points, closest_triangle, x, triangles, neighbours, vertex_offsets,
                         vertex_triangles, sd, surface, normal):
     """:func:`signed_closest` for many points, in place.

@@ -211,7 +211,7 @@ class Simulator(Node):
         self._stamp = 0                          # ns, its stamp
         self._steps = 0                          # physics_step messages published
         self._step_stamp = 0                     # ns, stamp of the last step's pose
-        self._held = np.zeros(model.n_particles, bool)  # particles held in the last step
+        self._held = np.zeros(0, np.int64)       # (c,) particles held in the last step
         self._paused = False
         self._stats = _Stats(len(model.organs))
         self._failures_reported = 0              # failed steps at the last diagnostics
@@ -343,11 +343,10 @@ class Simulator(Node):
                 self._step_pub.publish(self._wrench.encode(stamp,
                                                            (*result.force, *result.torque)))
                 self._step_stamp = stamp
-                self._held[:] = False
-                self._held[result.contacts] = True
+                self._held = result.contacts
             else:
                 engine.reset()
-                self._held[:] = False
+                self._held = self._held[:0]
                 self._publish_event('failure')
             elapsed = time.perf_counter() - start
         if failure is not None:
@@ -375,9 +374,11 @@ class Simulator(Node):
 
     def _publish_particles(self) -> None:
         with self._engine_lock:     # not half reset
+            held = np.zeros(len(self._organ_of), bool)
+            held[self._held] = True
             cloud = point_cloud(self.engine.positions, self._organ_of,
                                 self._step_stamp if self._steps else
-                                self.get_clock().now().nanoseconds, self.frame_id, self._held)
+                                self.get_clock().now().nanoseconds, self.frame_id, held)
         self._cloud_pub.publish(cloud)
 
     def _publish_surfaces(self) -> None:
@@ -407,7 +408,7 @@ class Simulator(Node):
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         with self._engine_lock:
             self.engine.reset()
-            self._held[:] = False
+            self._held = self._held[:0]
             self._publish_event('reset')
         self.get_logger().info('reset: tissue back to rest')
         response.success, response.message = True, 'tissue back to rest, time 0'

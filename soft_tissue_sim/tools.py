@@ -52,7 +52,7 @@ import trimesh
 
 from . import transforms
 from .errors import InputError
-from .jit import JIT as _JIT
+from .jit import JIT
 from .proximity import signed_closest_many, surface_topology
 from .scene import UNITS
 
@@ -77,11 +77,11 @@ class ToolConfigError(InputError):
 # --- poses -----------------------------------------------------------------------------------
 
 #: The transforms the kernels below call, compiled (one implementation: :mod:`.transforms`).
-_quaternion_matrix = numba.njit(**_JIT)(transforms.quaternion_matrix)
-_quaternion_slerp = numba.njit(**_JIT)(transforms.quaternion_slerp)
+_quaternion_matrix = numba.njit(**JIT)(transforms.quaternion_matrix)
+_quaternion_slerp = numba.njit(**JIT)(transforms.quaternion_slerp)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _pose_at(p0, q0, p1, q1, s):
     """Pose a fraction s (0 to 1) of the way from (p0, q0) to (p1, q1), exact at the ends:
     position (3,), quaternion (4,)."""
@@ -92,7 +92,7 @@ def _pose_at(p0, q0, p1, q1, s):
     return (1.0 - s) * p0 + s * p1, _quaternion_slerp(q0, q1, s)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _to_local_at(points, s, p0, q0, p1, q1):
     """points (k, 3) -> tool-frame coordinates at the poses a fraction s (k,) of the way."""
     local = np.empty_like(points)
@@ -105,7 +105,7 @@ def _to_local_at(points, s, p0, q0, p1, q1):
     return local
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def substep_count(p0, q0, p1, q1, bounding_radius, thickness):
     """Sub-steps of a swept query: no tool point moves more than SUBSTEP_FRACTION * thickness.
 
@@ -228,7 +228,7 @@ def _positive(value: object, name: str) -> float:
 
 # --- sphere and capsule: numba kernels --------------------------------------------------------
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _segment_closest(px, py, pz, cx, cy, cz, ax, ay, az, fx, fy, fz, radius, length):
     """Signed distance of p to the points within ``radius`` of the segment c -> c + length a.
 
@@ -248,7 +248,7 @@ def _segment_closest(px, py, pz, cx, cy, cz, ax, ay, az, fx, fy, fz, radius, len
             nx, ny, nz)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _segment_signed_many(points, position, rotation, radius, length, sd, surface, normal):
     for i in range(points.shape[0]):
         d, qx, qy, qz, nx, ny, nz = _segment_closest(
@@ -260,7 +260,7 @@ def _segment_signed_many(points, position, rotation, radius, length, sd, surface
         normal[i, 0], normal[i, 1], normal[i, 2] = nx, ny, nz
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _sweep_window(px, py, pz, p0, p1, reach, n):
     """Sub-steps k_lo..k_hi (of 0..n) in which the reference point, moving linearly from p0 to
     p1, comes within ``reach`` of p (a conservative cover); k_lo > k_hi if it never does."""
@@ -281,7 +281,7 @@ def _sweep_window(px, py, pz, p0, p1, reach, n):
     return int(math.floor(max(s_lo, 0.0) * n)), int(math.ceil(min(s_hi, 1.0) * n))
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _sweep_windows(positions, candidates, p0, p1, reach, n, k_lo, k_hi):
     for j in range(candidates.shape[0]):
         i = candidates[j]
@@ -289,7 +289,7 @@ def _sweep_windows(positions, candidates, p0, p1, reach, n, k_lo, k_hi):
                                          p0, p1, reach, n)
 
 
-@numba.njit(inline='always', **_JIT)
+@numba.njit(inline='always', **JIT)
 def _carry(x, y, z, c_from, r_from, c_to, r_to):
     """The scene point (x, y, z) fixed to the tool frame, moved from one pose to another; with
     c_* = 0 this turns directions."""
@@ -302,7 +302,7 @@ def _carry(x, y, z, c_from, r_from, c_to, r_to):
             c_to[2] + r_to[2, 0] * lx + r_to[2, 1] * ly + r_to[2, 2] * lz)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _segment_sweep(positions, candidates, p0, q0, p1, q1, radius, length, bounding_radius,
                    skin, out_index, out_target, out_normal):
     """The swept query of :meth:`Tool.sweep` for a sphere or capsule; returns the contact count."""
