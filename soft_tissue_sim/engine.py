@@ -6,13 +6,22 @@ One :meth:`Engine.step` with the tool pose of this step (scene frame):
    tool's motion since the last step gives the surface particles the tool touches and their
    targets on the tool surface (no tunnelling). When the motion is short (one sub-step of the
    sweep: no tool point moves more than a quarter of the tool's thickness), the query gives a
-   particle inside the tool the closest point of the tool surface (**choice**: frictionless
-   contact, the tissue slides over the tool; over longer motions the sweep carries particles
-   along with the face that met them, which suits fast strokes). A particle outside the tool
-   but within the contact ``skin`` stays in contact only if it was held in the last step.
+   particle inside the tool the closest point of the tool surface, from where it slides (step
+   2); over longer motions the sweep carries particles along with the face that met them, which
+   suits fast strokes. A particle outside the tool but within the contact ``skin`` stays in
+   contact only if it was held in the last step.
 2. Displacement-driven contact (step 4): those particles are set onto the tool surface, their
    velocity is their displacement over dt; they are held (not integrated) this step, like the
-   particles fixed to hard tissue.
+   particles fixed to hard tissue. Held on the surface, they slide on it without friction
+   (**choice**): :data:`SLIDE_SWEEPS` Jacobi sweeps move each one along the tangential part of
+   its internal force (by :data:`SLIDE_RELAXATION` times that force over the summed stiffness of
+   its springs) and set it back onto the closest surface point, so that the tissue under the
+   tool finds its tangential equilibrium over a few steps. Without the sliding, the closest
+   point of a tool pressing down lies radially out from the tool's centre: the contact dragged
+   the surface outward (by 1.1 mm, 49% radial strain, under a 10 mm sphere 4 mm deep, where
+   frictionless Hertz contact moves it slightly inward), compressed the tissue under the tool
+   beyond where a spring network inverts tets, and the force fell below Hertz's law
+   (test/test_hertz.py).
 3. Release: a contact particle whose internal force points out of the tool (f . n > 0, n the
    outward tool normal) is being pulled off the tool by the tissue: it is released and
    integrated freely instead (the tool pushes, it does not glue); if the tool had not pushed it
@@ -42,10 +51,11 @@ kernels once and keeps them on disk (:mod:`.jit`: a cache named by the package's
 constructor runs one step off the tissue and one on it so that no compilation happens inside the
 stepping loop.
 
-Speed, measured on this 2-core machine (one thread, bench/physics.py, three runs): a step of the
-default scene (5.4k particles) in contact with the bench's probing sphere takes 0.90-0.95 ms
-(best 0.90 ms, 1110 steps/s), 0.62 ms on a 5k-particle block, 3.1 ms on a 20k-particle block;
-at rest 13 us.
+Speed, measured on this 2-core machine (one thread, bench/physics.py): a step of the default
+scene (5.4k particles) in contact with the bench's probing sphere takes 1.09-1.10 ms (the
+sliding of step 2 costs 0.03 ms of it, and 0.3 more CG iterations a step: 1.05 ms without it on
+the same day; 0.95-1.0 ms on the faster machine of an earlier day), 0.69 ms on a 5k-particle
+block, 3.3 ms on a 20k-particle block; at rest 13 us.
 Most of it is the implicit solve (:mod:`.integrators`); the springs between two fixed
 particles, which never deform, are left out of the engine's network.
 
@@ -56,6 +66,7 @@ for the physics to run at 1 kHz itself.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numba
@@ -70,6 +81,18 @@ from .jit import JIT
 from .model import TissueModel
 from .tools import Pose, Tool
 
+
+#: Sweeps per step of the frictionless sliding of the held contact particles on the tool, and the
+#: fraction of its tangential force over its springs' summed stiffness that a particle moves by
+#: in one sweep (under-relaxed Jacobi: the summed axial stiffness exceeds the tangential one, so
+#: a sweep never overshoots). Measured on the Hertz indentation (test/test_hertz.py): 3 sweeps of
+#: 0.7 reach tangential equilibrium within 40 quasi-static steps, none inverting a tet.
+SLIDE_SWEEPS = 3
+SLIDE_RELAXATION = 0.7
+
+#: degrees; half-angle of the cone around the last step's force within which the local linear
+#: contact model renders (:meth:`LinearContactModel.force_at`)
+RENDER_CONE_DEGREES = 45.0
 
 #: m; particles beyond this from the scene origin (or NaN) mean that the run has diverged (the
 #: explicit scheme beyond its step limit): the tissue-tissue push-out is skipped, the caller sees
@@ -108,17 +131,25 @@ class LinearContactModel:
 
     position : (3,) x0, m, the tool reference point of the step
     force : (3,) F0, N; torque : (3,) N m, held constant
-    jacobian : (3, 3) K, N/m: the passive part of dF/dx. Moving the tool by dx moves each held
-        contact particle c by (n_c . dx) n_c (n_c the tool normal there), so that
-        dF/dx = -sum over c, over the springs e joining c to a particle out of contact, of
-        K_e n_c n_c^T (K_e the spring's stiffness matrix, :func:`~.forces.spring_jacobian`;
-        springs between two contact particles add nothing to F) -- the change of the next
-        step's force, which is evaluated before the free particles move (elastic part; the
-        damping term follows the tool's velocity and stays in F0). K is the nearest symmetric
+    jacobian : (3, 3) K, N/m: the passive part of dF/dx, the change of the next step's force,
+        which is evaluated before the free particles move (elastic part; the damping term
+        follows the tool's velocity and stays in F0). Moving the tool by dx moves each held
+        contact particle c by (n_c . dx) n_c (n_c the tool normal there), then the sliding
+        sweeps of step 2 move it tangentially; each motion changes the forces on the held
+        particles through the springs' stiffness matrices K_e (:func:`~.forces.
+        spring_jacobian`), the particles out of contact staying where they are. Left out: the
+        tool's curvature (a sideways motion also turns the normals, by dx / R on a sphere of
+        radius R, and so the normal forces: about f_n / R of lateral stiffness per particle,
+        10% of K's largest entry in test/test_engine.py's press). K is the nearest symmetric
         negative semidefinite matrix to its symmetric part: a conservative spring, so that
         rendering it is passive, like the contact compliance of SOFA's LCPForceFeedback.
-    :meth:`force_at` is continuous in x and never pulls the tool into the tissue: the component
-    of F along F0 is not allowed below zero. Out of contact F0 and K are zero.
+    :meth:`force_at` renders F(x) projected onto the cone of forces within
+    :data:`RENDER_CONE_DEGREES` of F0 (**choice**: the resultant of a frictionless contact lies
+    among the tool normals of its contact particles, which tilt little over the short motion
+    between two physics steps). A Euclidean projection onto a convex cone is 1-Lipschitz, so
+    the rendered force is continuous in x and never stiffer than K; it never pulls the tool
+    into the tissue, and it vanishes where the tool has withdrawn from the tissue (F(x) in the
+    cone's polar cone), lateral terms of K included. Out of contact F0 and K are zero.
     """
 
     position: np.ndarray
@@ -130,12 +161,19 @@ class LinearContactModel:
         """Feedback force (3,) N for the tool reference point at ``position`` (3,) m."""
         f = self.force + self.jacobian @ (np.asarray(position, np.float64) - self.position)
         norm = float(np.linalg.norm(self.force))
-        if norm > 0.0:
-            u = self.force / norm
-            along = float(f @ u)
-            if along < 0.0:
-                f = f - along * u
-        return f
+        if norm == 0.0:
+            return f
+        u = self.force / norm
+        along = float(f @ u)
+        lateral = f - along * u
+        across = float(np.linalg.norm(lateral))
+        slope = math.tan(math.radians(RENDER_CONE_DEGREES))
+        if across <= slope * along:            # inside the cone
+            return f
+        if slope * across <= -along:           # in its polar cone: the projection is the apex
+            return np.zeros(3)
+        along = (along + slope * across) / (1.0 + slope * slope)
+        return along * u + (slope * along / across) * lateral
 
 
 @numba.njit(**JIT)
@@ -204,18 +242,82 @@ def _place_and_release(x, v, contacts, targets, normals, was_held, dt, first, se
 
 
 @numba.njit(**JIT)
-def _feedback(x, f_int, held_contacts, normals, reference, in_contact, first, second, k, kb, l0,
-              d0, one_sided, start, spring, force, torque, jacobian):
+def _slide_targets(x, held, normals, forces, stiffness, relaxation, out):
+    """One Jacobi sweep of the frictionless sliding: out[q] = x[h] + relaxation * f_t / k for
+    each held contact particle h = held[q], f_t = f - (f . n) n the tangential part of its
+    internal force forces[q] (N) at the tool normal normals[q], k = stiffness[h] the summed
+    stiffness of its springs (N/m; a particle without springs stays). out : (h, 3) m, to be
+    set back onto the tool surface."""
+    for q in range(len(held)):
+        h = held[q]
+        fn = (forces[q, 0] * normals[q, 0] + forces[q, 1] * normals[q, 1]
+              + forces[q, 2] * normals[q, 2])
+        scale = relaxation / stiffness[h] if stiffness[h] > 0.0 else 0.0
+        for a in range(3):
+            out[q, a] = x[h, a] + scale * (forces[q, a] - fn * normals[q, a])
+
+
+@numba.njit(**JIT)
+def _slide_sweep(x, v, held, surface, normals, forces, stiffness, relaxation, dt, first, second,
+                 k, c, kb, l0, d0, one_sided, start, middle, spring, targets):
+    """Move each held contact particle held[q] to surface[q] (m, its place on the tool), its
+    velocity gaining the displacement over dt; recompute its internal force forces[q] (N) there
+    and the target of the next sweep (:func:`_slide_targets`, at the tool normals normals)."""
+    for q in range(len(held)):
+        h = held[q]
+        for a in range(3):
+            v[h, a] += (surface[q, a] - x[h, a]) / dt
+            x[h, a] = surface[q, a]
+    particle_forces(x, v, held, first, second, k, c, kb, l0, d0, one_sided, start, middle,
+                    spring, forces)
+    _slide_targets(x, held, normals, forces, stiffness, relaxation, targets)
+
+
+@numba.njit(**JIT)
+def _held_force_changes(x, held, slot, moves, first, second, k, kb, l0, d0, one_sided, start,
+                        spring, out):
+    """out[c, q] = change of the internal force on held[q] (N) when the held particles move by
+    moves[c, :] (m) and every other particle stays, linearised (the springs' K_e), for each of
+    the three columns c; slot : (n,) the index q of each held particle, -1 for the others."""
+    for q in range(len(held)):
+        i = held[q]
+        for c in range(3):
+            for a in range(3):
+                out[c, q, a] = 0.0
+        for p in range(start[i], start[i + 1]):
+            e = spring[p]
+            a, b = first[e], second[e]
+            j = b if a == i else a
+            rx, ry, rz = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
+            on = spring_active(rx, ry, rz, l0[e], d0[0, e], d0[1, e], d0[2, e], one_sided[e])
+            ux, uy, uz, along, across = spring_jacobian(
+                rx, ry, rz, k[e], kb[e], l0[e], d0[0, e], d0[1, e], d0[2, e], one_sided[e], on,
+                False)
+            r = slot[j]
+            for c in range(3):
+                # w: the motion of i relative to j; the spring's force on i changes by -K_e w
+                wx = moves[c, q, 0] - (moves[c, r, 0] if r >= 0 else 0.0)
+                wy = moves[c, q, 1] - (moves[c, r, 1] if r >= 0 else 0.0)
+                wz = moves[c, q, 2] - (moves[c, r, 2] if r >= 0 else 0.0)
+                uw = (along - across) * (ux * wx + uy * wy + uz * wz)
+                out[c, q, 0] -= uw * ux + across * wx
+                out[c, q, 1] -= uw * uy + across * wy
+                out[c, q, 2] -= uw * uz + across * wz
+
+
+@numba.njit(**JIT)
+def _feedback(x, f_int, held_contacts, normals, reference, slot, first, second, k, kb, l0, d0,
+              one_sided, start, spring, spring_stiffness, force, torque, jacobian):
     """Feedback force and torque of the held contact particles (in their ascending order) and
     the Jacobian dF/dx of F with respect to the tool position (see :class:`LinearContactModel`),
-    at the state x of the force pass."""
+    at the state x of the force pass. slot : (n,) int scratch, -1 everywhere (restored)."""
     for a in range(3):
         force[a] = 0.0
         torque[a] = 0.0
-        for b in range(3):
-            jacobian[a, b] = 0.0
-    for q in range(len(held_contacts)):
+    h = len(held_contacts)
+    for q in range(h):
         i = held_contacts[q]
+        slot[i] = q
         fx, fy, fz = f_int[i, 0], f_int[i, 1], f_int[i, 2]
         force[0] += fx
         force[1] += fy
@@ -226,35 +328,37 @@ def _feedback(x, f_int, held_contacts, normals, reference, in_contact, first, se
         torque[0] += ry * fz - rz * fy
         torque[1] += rz * fx - rx * fz
         torque[2] += rx * fy - ry * fx
-        nx, ny, nz = normals[q, 0], normals[q, 1], normals[q, 2]
-        # -K_e n summed over the springs to particles out of contact (the tool moves i by
-        # (n . dx) n; a spring between two contact particles adds nothing to F)
-        gx = 0.0
-        gy = 0.0
-        gz = 0.0
-        for p in range(start[i], start[i + 1]):
-            e = spring[p]
-            a, b = first[e], second[e]
-            if in_contact[b if a == i else a]:
-                continue
-            rx, ry, rz = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
-            on = spring_active(rx, ry, rz, l0[e], d0[0, e], d0[1, e], d0[2, e], one_sided[e])
-            ux, uy, uz, along, across = spring_jacobian(
-                rx, ry, rz, k[e], kb[e], l0[e], d0[0, e], d0[1, e], d0[2, e], one_sided[e], on,
-                False)
-            un = (along - across) * (ux * nx + uy * ny + uz * nz)
-            gx -= un * ux + across * nx
-            gy -= un * uy + across * ny
-            gz -= un * uz + across * nz
-        jacobian[0, 0] += gx * nx
-        jacobian[0, 1] += gx * ny
-        jacobian[0, 2] += gx * nz
-        jacobian[1, 0] += gy * nx
-        jacobian[1, 1] += gy * ny
-        jacobian[1, 2] += gy * nz
-        jacobian[2, 0] += gz * nx
-        jacobian[2, 1] += gz * ny
-        jacobian[2, 2] += gz * nz
+    # column c: the tool moves by e_c; each held particle q follows it along its normal,
+    # (n_q . e_c) n_q, then the sliding sweeps move it by SLIDE_RELAXATION times the tangential
+    # part of its force change over its springs' summed stiffness
+    moves = np.empty((3, h, 3))
+    changes = np.empty((3, h, 3))
+    for c in range(3):
+        for q in range(h):
+            for a in range(3):
+                moves[c, q, a] = normals[q, c] * normals[q, a]
+    args = (first, second, k, kb, l0, d0, one_sided, start, spring)
+    _held_force_changes(x, held_contacts, slot, moves, *args, changes)
+    for _ in range(SLIDE_SWEEPS):
+        for q in range(h):
+            i = held_contacts[q]
+            scale = SLIDE_RELAXATION / spring_stiffness[i] if spring_stiffness[i] > 0.0 else 0.0
+            for c in range(3):
+                along = (changes[c, q, 0] * normals[q, 0] + changes[c, q, 1] * normals[q, 1]
+                         + changes[c, q, 2] * normals[q, 2])
+                for a in range(3):
+                    moves[c, q, a] += scale * (changes[c, q, a] - along * normals[q, a])
+        _held_force_changes(x, held_contacts, slot, moves, *args, changes)
+    # dF/dx: the sum of the held particles' force changes (a spring between two of them adds
+    # the same change with opposite signs to both)
+    for c in range(3):
+        for a in range(3):
+            total = 0.0
+            for q in range(h):
+                total += changes[c, q, a]
+            jacobian[a, c] = total
+    for q in range(h):
+        slot[held_contacts[q]] = -1
 
 
 @numba.njit(**JIT)
@@ -297,7 +401,17 @@ def _symmetric_eigen(a):
 def _passive(jacobian):
     """The nearest symmetric negative semidefinite matrix to the symmetric part of a 3x3
     force Jacobian: a conservative spring that rendering cannot draw energy from."""
-    values, vectors = _symmetric_eigen(0.5 * (jacobian + jacobian.T))
+    symmetric = 0.5 * (jacobian + jacobian.T)
+    a = -symmetric           # positive semidefinite iff every principal minor is >= 0
+    if (a[0, 0] >= 0.0 and a[1, 1] >= 0.0 and a[2, 2] >= 0.0
+            and a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0] >= 0.0
+            and a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0] >= 0.0
+            and a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1] >= 0.0
+            and a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
+            - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+            + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]) >= 0.0):
+        return symmetric
+    values, vectors = _symmetric_eigen(symmetric)
     clamped = (vectors * np.minimum(values, 0.0)) @ vectors.T
     return 0.5 * (clamped + clamped.T)
 
@@ -371,7 +485,11 @@ class Engine:
         self.velocities = np.zeros((n, 3))
         self.internal_forces = np.zeros((n, 3))
         self._weight = np.ascontiguousarray(gravity_forces(model))
+        net = self.network
+        self._spring_stiffness = np.ascontiguousarray(
+            np.bincount(net.first, net.stiffness, n) + np.bincount(net.second, net.stiffness, n))
         self._held = np.zeros(n, dtype=np.bool_)
+        self._slot = np.full(n, -1, dtype=np.int64)
         self._was_held = np.zeros(n, dtype=np.bool_)
         self._force = np.zeros(3)
         self._torque = np.zeros(3)
@@ -420,6 +538,8 @@ class Engine:
                 x, v, contacts, targets, normals, self._was_held, dt, net.first, net.second,
                 net.stiffness, net.damping, net.bending, net.rest_length, net.rest_direction,
                 net.one_sided, net.adjacency_start, net.adjacency_middle, net.adjacency_spring)
+            if len(held_contacts):
+                normals = self._slide(pose, held_contacts, normals, contact_forces)
         else:
             held_contacts = released = self._none
         field = self.field
@@ -442,10 +562,11 @@ class Engine:
                  and _at_rest(v, f_int, self._weight, held))
         if len(held_contacts):
             net = self.network
-            _feedback(x, f_int, held_contacts, normals, pose.position, self._was_held, net.first,
+            _feedback(x, f_int, held_contacts, normals, pose.position, self._slot, net.first,
                       net.second, net.stiffness, net.bending, net.rest_length,
                       net.rest_direction, net.one_sided, net.adjacency_start,
-                      net.adjacency_spring, self._force, self._torque, self._jacobian)
+                      net.adjacency_spring, self._spring_stiffness, self._force, self._torque,
+                      self._jacobian)
             self._model = LinearContactModel(pose.position.copy(), self._force.copy(),
                                              self._torque.copy(), _passive(self._jacobian))
         else:
@@ -457,6 +578,25 @@ class Engine:
         self._still = still
         return StepResult(self.time, self._model.force, self._model.torque, held_contacts,
                           released, self.integrator.iterations)
+
+    def _slide(self, pose: Pose, held: np.ndarray, normals: np.ndarray,
+               forces: np.ndarray) -> np.ndarray:
+        """The frictionless sliding of step 2 (module docstring) of the held contact particles
+        held (h,) on the tool at ``pose``: moves them in place, updates their internal forces
+        ``forces`` (h, 3) N in place; returns the tool normals (h, 3) at their new places."""
+        x, v, net = self.positions, self.velocities, self.network
+        targets = np.empty((len(held), 3))
+        _slide_targets(x, held, normals, forces, self._spring_stiffness, SLIDE_RELAXATION,
+                       targets)
+        for _ in range(SLIDE_SWEEPS):
+            _, surface, normals = self.tool.signed_distance(pose, targets)
+            normals = np.ascontiguousarray(normals)
+            _slide_sweep(x, v, held, surface, normals, forces, self._spring_stiffness,
+                         SLIDE_RELAXATION, self.dt, net.first, net.second, net.stiffness,
+                         net.damping, net.bending, net.rest_length, net.rest_direction,
+                         net.one_sided, net.adjacency_start, net.adjacency_middle,
+                         net.adjacency_spring, targets)
+        return normals
 
     def contact_model(self) -> LinearContactModel:
         """Local linear contact model of the last step (zero before the first step)."""

@@ -20,10 +20,10 @@ modulus depends on the mesh: measured in uniaxial compression, 0.87 E (and nu 0.
 regular Kuhn grid of ``creation.block_model``, whose cubes are all split along the same
 diagonal (it is anisotropic: pressing straight down gives a sideways force too), 1.25 E on the
 mirrored Kuhn grid; sphere indentation of a gmsh Delaunay mesh follows Hertz with E to within
--5%..+29% at 0.1-0.4 R (test/test_hertz.py). The flexural springs stiffen the tissue: measured in
-that indentation, beta = 0.05 raises the force 1.21x, beta = 0.1 1.38x, beta = 1 3.6x over
-beta = 0, so a material with bending on has an indentation modulus of about E (1 + 4 beta) for
-beta up to 0.1 (the default scene's beta = 0.05: 1.2 E), 3.6 E at beta = 1.
++6%..+17% at 0.1-0.4 R (test/test_hertz.py). The flexural springs stiffen the tissue: measured in
+that indentation, beta = 0.05 raises the force 1.23-1.24x, beta = 0.1 1.40-1.44x, beta = 1
+3.7x over beta = 0, so a material with bending on has an indentation modulus of about
+E (1 + 4 beta) for beta up to 0.1 (the default scene's beta = 0.05: 1.2 E), 3.7 E at beta = 1.
 
 A repulsive (interface) spring that is ``attached`` acts as above, both ways. One that is
 contact-only acts only while compressed, and **(choice, refining MODEL.md)** its structural and

@@ -1,10 +1,19 @@
 """Hertz contact: a rigid sphere pressed into a block whose bottom is fixed.
 
 F = (4/3) E / (1 - nu^2) sqrt(R) delta^1.5 with nu = 1/4 (the Poisson ratio of a Lloyd spring
-network), bending off. The block is a gmsh Delaunay mesh graded from 2.2 mm edges at the contact
-to about 10 mm at the far boundary, and the engine's backward Euler with a long step (0.05 s)
-walks through quasi-static equilibria as the sphere goes down in 0.5 mm increments (0.1 mm
-increments give the same forces within 1.5%).
+network), bending off, R = 10 mm, depths 0.1-0.4 R, block 80 x 80 x 40 mm (6.3 contact radii
+sqrt(R delta) wide and thick at 0.4 R; the fixed bottom of a layer this thick stiffens a linear
+continuum by about 7% at 0.1 R and 15% at 0.4 R, Dimitriadis et al. 2002). The block is a gmsh
+Delaunay mesh graded from 1.5 mm target size at the contact (every edge within the contact
+radius at most 3 mm, 2 mm on average) to about 10 mm at the far boundary, and the engine's
+backward Euler with a long step (0.05 s) walks through quasi-static equilibria as the sphere
+goes down in 0.5 mm increments, holding 40 steps at each depth while the contact particles slide
+on the sphere to tangential equilibrium (frictionless contact).
+
+At 0.4 R the tissue under the sphere is compressed by about 30% with lateral compression on top,
+near where a spring network, which has no volume term, loses stability (about 40% compression):
+on some meshes of this size a few dozen tets invert there and the force falls below the trend.
+This mesh keeps every tet upright (asserted).
 """
 import gmsh
 import numpy as np
@@ -14,7 +23,7 @@ from soft_tissue_sim import forces
 from soft_tissue_sim.assembly import OrganPart, assemble_model
 from soft_tissue_sim.engine import Engine
 from soft_tissue_sim.model import Material
-from soft_tissue_sim.springs import POISSON_RATIO, tet_edges
+from soft_tissue_sim.springs import POISSON_RATIO, tet_edges, tet_volumes
 from soft_tissue_sim.tetmesh import compact, orient
 from soft_tissue_sim.tools import Pose, SphereTool
 
@@ -23,7 +32,7 @@ HALF, DEPTH = 0.04, 0.04                       # block 80 x 80 x 40 mm, top face
 DEPTHS = RADIUS * np.array([0.1, 0.2, 0.3, 0.4])
 
 
-def graded_block(fine: float = 0.0017, growth: float = 0.12, core: float = 0.012):
+def graded_block(fine: float = 0.0015, growth: float = 0.12, core: float = 0.012):
     """Tet mesh of the block: target edge ``fine`` within ``core`` of the contact point (the
     origin, a mesh node), growing by ``growth`` per metre beyond."""
     gmsh.initialize(readConfigFiles=False)
@@ -64,15 +73,13 @@ def mesh():
     middle = 0.5 * (x[edges[:, 0]] + x[edges[:, 1]])
     near = np.linalg.norm(middle, axis=1) < np.sqrt(RADIUS * DEPTHS[-1])  # the contact radius
     length = np.linalg.norm(x[edges[:, 1]] - x[edges[:, 0]], axis=1)[near]
-    # edges near the contact: 2.2 mm on average, 95% of them at most 3 mm (Delaunay meshes
-    # spread; a mesh fine enough for all of them to be below 3 mm, 2 mm on average, crushes
-    # tets under the sphere at 0.4 R: a spring network has no volume resistance)
-    assert length.mean() <= 0.0025 and np.percentile(length, 95) <= 0.003
+    assert length.max() <= 0.003 and length.mean() <= 0.002      # measured 2.91 mm, 1.95 mm
     return x, tets
 
 
 def indent(mesh, youngs_modulus: float, beta: float = 0.0):
-    """Equilibrium feedback force at each depth, and the reaction of the fixed bottom there."""
+    """At each depth: the equilibrium feedback force, the reaction of the fixed bottom, and the
+    number of inverted tets."""
     x, tets = mesh
     part = OrganPart('block', x, tets, Material(youngs_modulus, 1000.0, 1.0, beta),
                      fixed=x[:, 2] <= -DEPTH + 1e-9)
@@ -85,11 +92,12 @@ def indent(mesh, youngs_modulus: float, beta: float = 0.0):
             depth = min(target, depth + 0.0005)
             for _ in range(3):
                 engine.step(Pose([0.0, 0.0, RADIUS - depth]))
-        for _ in range(15):
+        for _ in range(40):
             result = engine.step(Pose([0.0, 0.0, RADIUS - depth]))
         assert np.abs(engine.velocities).max() < 1e-4   # at rest
         f = forces.internal_forces(model, engine.positions, engine.velocities)
-        results.append((result.force.copy(), -f[model.fixed].sum(axis=0)))
+        inverted = int(np.count_nonzero(tet_volumes(engine.positions, tets) <= 0.0))
+        results.append((result.force.copy(), -f[model.fixed].sum(axis=0), inverted))
     return results
 
 
@@ -100,28 +108,26 @@ def hertz(youngs_modulus: float, depth: np.ndarray) -> np.ndarray:
 def test_sphere_indentation_follows_hertz(mesh):
     youngs_modulus = 5e3
     results = indent(mesh, youngs_modulus)
-    force = np.array([f for f, _ in results])
+    force = np.array([f for f, _, _ in results])
     ratio = force[:, 2] / hertz(youngs_modulus, DEPTHS)
-    assert np.all((0.8 <= ratio) & (ratio <= 1.35)), ratio        # measured 1.29, 1.15, 1.06, 0.96
-    # log-log slope up to 0.3 R (measured 1.32). At 0.4 R the spring network, which has no volume
-    # resistance, starts to crush tets under the sphere (8 of them invert) and the force falls
-    # below the trend: the slope up to 0.4 R is 1.29.
-    slope = np.polyfit(np.log(DEPTHS[:3]), np.log(force[:3, 2]), 1)[0]
-    assert abs(slope - 1.5) <= 0.2, slope
+    assert np.all((0.8 <= ratio) & (ratio <= 1.35)), ratio        # measured 1.17, 1.12, 1.10, 1.06
+    slope = np.polyfit(np.log(DEPTHS), np.log(force[:, 2]), 1)[0]
+    assert abs(slope - 1.5) <= 0.2, slope                          # measured 1.43
+    assert [n for _, _, n in results] == [0, 0, 0, 0]               # no tet turned inside out
     assert np.abs(force[:, :2]).max() < 0.05 * force[:, 2].max()    # straight down, no shear
     # at equilibrium the tool's force is what the fixed bottom holds
-    for f, reaction in results:
+    for f, reaction, _ in results:
         assert np.allclose(f, reaction, rtol=0.01, atol=1e-3 * f[2])
 
 
 def test_doubling_youngs_modulus_doubles_the_force(mesh):
     soft, stiff = indent(mesh, 4e3), indent(mesh, 8e3)
-    for (f_soft, _), (f_stiff, _) in zip(soft, stiff):
+    for (f_soft, _, _), (f_stiff, _, _) in zip(soft, stiff):
         assert f_stiff[2] / f_soft[2] == pytest.approx(2.0, rel=0.01)
 
 
 def test_bending_stiffens_indentation_as_documented(mesh):
     """soft_tissue_sim.forces states an indentation modulus of about E (1 + 4 beta)."""
-    plain = np.array([f[2] for f, _ in indent(mesh, 5e3)])
-    bending = np.array([f[2] for f, _ in indent(mesh, 5e3, beta=0.1)])
-    assert np.all((1.25 < bending / plain) & (bending / plain < 1.55))      # measured 1.37-1.42
+    plain = np.array([f[2] for f, _, _ in indent(mesh, 5e3)])
+    bending = np.array([f[2] for f, _, _ in indent(mesh, 5e3, beta=0.1)])
+    assert np.all((1.25 < bending / plain) & (bending / plain < 1.55))      # measured 1.40-1.43

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
 from typing import Callable
 
@@ -191,10 +192,14 @@ def test_a_simulator_restart_and_undecodable_messages_are_told(sample, tmp_path,
                         if topic == '/physics_step' and m.sequence > 600 else m)
     assert cli(['resimulate', str(restarted)]) == 2
     assert 'the simulator restarted' in capsys.readouterr().err
-    garbled = rewrite(sample, tmp_path / 'garbled.mcap',
-                      lambda topic, m: m._replace(data=b'\x00\x01\x00\x00garbage')
-                      if topic in ('/physics_step', '/measured_cp') and m.sequence == 500
-                      else m)
+    seen = Counter()
+
+    def garble(topic, m):       # the 500th physics step and device pose
+        seen[topic] += 1
+        return (m._replace(data=b'\x00\x01\x00\x00garbage')
+                if topic in ('/physics_step', '/measured_cp') and seen[topic] == 500 else m)
+
+    garbled = rewrite(sample, tmp_path / 'garbled.mcap', garble)
     result = resimulate(garbled)
     assert not result.exact and result.missing_steps == 1
     assert any('1 physics_step messages do not decode' in p for p in result.problems)

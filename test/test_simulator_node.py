@@ -246,9 +246,20 @@ def steady(forces: list[np.ndarray]) -> np.ndarray:
     return np.mean(forces[-max(1, len(forces) // 5):], axis=0)
 
 
+def press(executor, probe: Probe, load: float = 0.1, seconds: float = 5.0) -> np.ndarray:
+    """Press from ABOVE to PRESSED in 0.8 s, then hold there until the steady feedback force
+    exceeds ``load`` N upward or ``seconds`` have passed; returns the steady force. The physics
+    runs at what the machine's load leaves it (a busy machine presses in more wall time)."""
+    force = steady(move(executor, probe, ABOVE, PRESSED, 0.8))
+    deadline = time.monotonic() + seconds
+    while force[2] <= load and time.monotonic() < deadline:
+        force = steady(move(executor, probe, PRESSED, PRESSED, 0.3))
+    return force
+
+
 def test_bad_tool_poses_change_nothing(graph):
     executor, simulator, probe, _ = graph
-    before = steady(move(executor, probe, ABOVE, PRESSED, 0.8))
+    before = press(executor, probe)
     assert before[2] > 0.1
     tool = simulator.tool_pose
     np.testing.assert_array_equal(tool.position, PRESSED)
@@ -274,7 +285,7 @@ def test_bad_tool_poses_change_nothing(graph):
 
 def test_pause_holds_the_force_reset_goes_back_to_rest_resume_goes_on(graph):
     executor, simulator, probe, model = graph
-    pressed = steady(move(executor, probe, ABOVE, PRESSED, 0.8))
+    pressed = press(executor, probe)
     assert call(executor, probe, 'pause').success and simulator.paused
     held = exchange(executor, probe, PRESSED)
     deformed, organs, _ = next_cloud(executor, probe)
@@ -424,7 +435,7 @@ def test_simulator_process_answers_poses_serves_reset_and_stops_on_sigint(scene,
 
         free = move(executor, probe, ABOVE, ABOVE, 0.1)
         assert free and not free[-1].any()
-        force = move(executor, probe, ABOVE, PRESSED, 0.8)[-1]
+        force = press(executor, probe)
         assert force[2] > 0.1 and force[2] > 3.0 * math.hypot(force[0], force[1]), force
         # reset while pressing: the tissue starts again from rest under the tool, which is
         # then inside it and pushes it out again: the force comes back up
