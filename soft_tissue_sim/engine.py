@@ -14,18 +14,23 @@ One :meth:`Engine.step` with the tool pose of this step (scene frame):
    velocity is their displacement over dt; they are held (not integrated) this step, like the
    particles fixed to hard tissue. Held on the surface, they slide on it without friction
    (**choice**): :data:`SLIDE_SWEEPS` Jacobi sweeps move each one along the tangential part of
-   its internal force (by :data:`SLIDE_RELAXATION` times that force over the summed stiffness of
-   its springs) and set it back onto the closest surface point, so that the tissue under the
-   tool finds its tangential equilibrium over a few steps. Without the sliding, the closest
+   its internal force (by :data:`SLIDE_RELAXATION` times that force over the summed k + c / dt
+   of its springs: a sliding particle's velocity gains its displacement over dt, so its damping
+   resists like a stiffness c / dt) and set it back onto the closest surface point, so that the
+   tissue under the tool finds its tangential equilibrium over a few steps. Each sweep queries
+   the tool once: cheap for the sphere and the capsule, one fcl query per held particle for a
+   mesh tool. Without the sliding, the closest
    point of a tool pressing down lies radially out from the tool's centre: the contact dragged
    the surface outward (by 1.1 mm, 49% radial strain, under a 10 mm sphere 4 mm deep, where
    frictionless Hertz contact moves it slightly inward), compressed the tissue under the tool
    beyond where a spring network inverts tets, and the force fell below Hertz's law
    (test/test_hertz.py).
-3. Release: a contact particle whose internal force points out of the tool (f . n > 0, n the
-   outward tool normal) is being pulled off the tool by the tissue: it is released and
-   integrated freely instead (the tool pushes, it does not glue); if the tool had not pushed it
-   (it came within the skin), it goes back where it was.
+3. Release, judged at placement, before the sliding: a contact particle whose internal force
+   there points out of the tool (f . n > 0, n the outward tool normal) is being pulled off the
+   tool by the tissue: it is released and integrated freely instead (the tool pushes, it does
+   not glue); if the tool had not pushed it (it came within the skin), it goes back where it
+   was. (A particle that the sliding then leaves pulling stays held for this step and is
+   released at the next.)
 4. Forces (steps 6-7): internal forces of every spring at this state, plus gravity.
 5. Update (steps 8-9): the integrator advances every particle that is not held.
 6. Tissue against tissue (step 3 for the next step): particles of one organ that the update moved
@@ -83,10 +88,12 @@ from .tools import Pose, Tool
 
 
 #: Sweeps per step of the frictionless sliding of the held contact particles on the tool, and the
-#: fraction of its tangential force over its springs' summed stiffness that a particle moves by
-#: in one sweep (under-relaxed Jacobi: the summed axial stiffness exceeds the tangential one, so
-#: a sweep never overshoots). Measured on the Hertz indentation (test/test_hertz.py): 3 sweeps of
-#: 0.7 reach tangential equilibrium within 40 quasi-static steps, none inverting a tet.
+#: fraction of its tangential force over the summed k + c / dt of its springs that a particle
+#: moves by in one sweep (under-relaxed Jacobi: that sum exceeds the tangential stiffness of the
+#: particle alone; held neighbours moving together can overshoot by up to 1.4 times, which
+#: still converges). Measured on the Hertz indentation (test/test_hertz.py): 3 sweeps of 0.7
+#: reach tangential equilibrium within 40 quasi-static steps, none inverting a tet. Contact-only
+#: interface springs count even while inactive, which slows the sliding of their particles.
 SLIDE_SWEEPS = 3
 SLIDE_RELAXATION = 0.7
 
@@ -149,7 +156,10 @@ class LinearContactModel:
     between two physics steps). A Euclidean projection onto a convex cone is 1-Lipschitz, so
     the rendered force is continuous in x and never stiffer than K; it never pulls the tool
     into the tissue, and it vanishes where the tool has withdrawn from the tissue (F(x) in the
-    cone's polar cone), lateral terms of K included. Out of contact F0 and K are zero.
+    cone's polar cone), lateral terms of K included. K itself is passive; the projection is not
+    exactly conservative where K is anisotropic (a loop along the cone's boundary can exchange a
+    few per cent of |F| times its length), and the model is replaced at every physics step.
+    Out of contact F0 and K are zero.
     """
 
     position: np.ndarray
@@ -174,6 +184,15 @@ class LinearContactModel:
             return np.zeros(3)
         along = (along + slope * across) / (1.0 + slope * slope)
         return along * u + (slope * along / across) * lateral
+
+    def wrench_at(self, position: np.ndarray) -> np.ndarray:
+        """Feedback force and torque (6,) N, N m for the tool reference point at ``position``
+        (3,) m: :meth:`force_at`, and the torque scaled by the ratio of that force's size to
+        F0's (so that it too vanishes once the tool withdraws)."""
+        force = self.force_at(position)
+        norm = float(np.linalg.norm(self.force))
+        scale = float(np.linalg.norm(force)) / norm if norm > 0.0 else 0.0
+        return np.concatenate([force, scale * self.torque])
 
 
 @numba.njit(**JIT)
@@ -241,25 +260,39 @@ def _place_and_release(x, v, contacts, targets, normals, was_held, dt, first, se
     return held[:h], held_normals[:h], held_forces[:h], released[:r]
 
 
+@numba.njit(inline='always', **JIT)
+def _slide_move(fx, fy, fz, nx, ny, nz, scale):
+    """The move of one sliding sweep, m: scale (m/N) times the tangential part f - (f . n) n of
+    a force f (N) at the tool normal n."""
+    fn = fx * nx + fy * ny + fz * nz
+    return scale * (fx - fn * nx), scale * (fy - fn * ny), scale * (fz - fn * nz)
+
+
+@numba.njit(inline='always', **JIT)
+def _slide_scale(resistance):
+    """SLIDE_RELAXATION over a particle's summed k + c / dt (0 for one without springs)."""
+    return SLIDE_RELAXATION / resistance if resistance > 0.0 else 0.0
+
+
 @numba.njit(**JIT)
-def _slide_targets(x, held, normals, forces, stiffness, relaxation, out):
-    """One Jacobi sweep of the frictionless sliding: out[q] = x[h] + relaxation * f_t / k for
-    each held contact particle h = held[q], f_t = f - (f . n) n the tangential part of its
-    internal force forces[q] (N) at the tool normal normals[q], k = stiffness[h] the summed
-    stiffness of its springs (N/m; a particle without springs stays). out : (h, 3) m, to be
-    set back onto the tool surface."""
+def _slide_targets(x, held, normals, forces, resistance, out):
+    """One Jacobi sweep of the frictionless sliding: out[q] = x[h] + the move
+    (:func:`_slide_move`) of each held contact particle h = held[q] along the tangential part of
+    its internal force forces[q] (N) at the tool normal normals[q], resistance (n,) the summed
+    k + c / dt of each particle's springs (N/m). out : (h, 3) m, to be set back onto the tool
+    surface."""
     for q in range(len(held)):
         h = held[q]
-        fn = (forces[q, 0] * normals[q, 0] + forces[q, 1] * normals[q, 1]
-              + forces[q, 2] * normals[q, 2])
-        scale = relaxation / stiffness[h] if stiffness[h] > 0.0 else 0.0
-        for a in range(3):
-            out[q, a] = x[h, a] + scale * (forces[q, a] - fn * normals[q, a])
+        mx, my, mz = _slide_move(forces[q, 0], forces[q, 1], forces[q, 2], normals[q, 0],
+                                 normals[q, 1], normals[q, 2], _slide_scale(resistance[h]))
+        out[q, 0] = x[h, 0] + mx
+        out[q, 1] = x[h, 1] + my
+        out[q, 2] = x[h, 2] + mz
 
 
 @numba.njit(**JIT)
-def _slide_sweep(x, v, held, surface, normals, forces, stiffness, relaxation, dt, first, second,
-                 k, c, kb, l0, d0, one_sided, start, middle, spring, targets):
+def _slide_sweep(x, v, held, surface, normals, forces, resistance, dt, first, second, k, c, kb,
+                 l0, d0, one_sided, start, middle, spring, targets):
     """Move each held contact particle held[q] to surface[q] (m, its place on the tool), its
     velocity gaining the displacement over dt; recompute its internal force forces[q] (N) there
     and the target of the next sweep (:func:`_slide_targets`, at the tool normals normals)."""
@@ -270,7 +303,7 @@ def _slide_sweep(x, v, held, surface, normals, forces, stiffness, relaxation, dt
             x[h, a] = surface[q, a]
     particle_forces(x, v, held, first, second, k, c, kb, l0, d0, one_sided, start, middle,
                     spring, forces)
-    _slide_targets(x, held, normals, forces, stiffness, relaxation, targets)
+    _slide_targets(x, held, normals, forces, resistance, targets)
 
 
 @numba.njit(**JIT)
@@ -307,7 +340,7 @@ def _held_force_changes(x, held, slot, moves, first, second, k, kb, l0, d0, one_
 
 @numba.njit(**JIT)
 def _feedback(x, f_int, held_contacts, normals, reference, slot, first, second, k, kb, l0, d0,
-              one_sided, start, spring, spring_stiffness, force, torque, jacobian):
+              one_sided, start, spring, resistance, force, torque, jacobian):
     """Feedback force and torque of the held contact particles (in their ascending order) and
     the Jacobian dF/dx of F with respect to the tool position (see :class:`LinearContactModel`),
     at the state x of the force pass. slot : (n,) int scratch, -1 everywhere (restored)."""
@@ -330,7 +363,7 @@ def _feedback(x, f_int, held_contacts, normals, reference, slot, first, second, 
         torque[2] += rx * fy - ry * fx
     # column c: the tool moves by e_c; each held particle q follows it along its normal,
     # (n_q . e_c) n_q, then the sliding sweeps move it by SLIDE_RELAXATION times the tangential
-    # part of its force change over its springs' summed stiffness
+    # part of its force change over its springs' summed k + c / dt (as :meth:`Engine._slide`)
     moves = np.empty((3, h, 3))
     changes = np.empty((3, h, 3))
     for c in range(3):
@@ -341,13 +374,13 @@ def _feedback(x, f_int, held_contacts, normals, reference, slot, first, second, 
     _held_force_changes(x, held_contacts, slot, moves, *args, changes)
     for _ in range(SLIDE_SWEEPS):
         for q in range(h):
-            i = held_contacts[q]
-            scale = SLIDE_RELAXATION / spring_stiffness[i] if spring_stiffness[i] > 0.0 else 0.0
+            scale = _slide_scale(resistance[held_contacts[q]])
             for c in range(3):
-                along = (changes[c, q, 0] * normals[q, 0] + changes[c, q, 1] * normals[q, 1]
-                         + changes[c, q, 2] * normals[q, 2])
-                for a in range(3):
-                    moves[c, q, a] += scale * (changes[c, q, a] - along * normals[q, a])
+                mx, my, mz = _slide_move(changes[c, q, 0], changes[c, q, 1], changes[c, q, 2],
+                                         normals[q, 0], normals[q, 1], normals[q, 2], scale)
+                moves[c, q, 0] += mx
+                moves[c, q, 1] += my
+                moves[c, q, 2] += mz
         _held_force_changes(x, held_contacts, slot, moves, *args, changes)
     # dF/dx: the sum of the held particles' force changes (a spring between two of them adds
     # the same change with opposite signs to both)
@@ -486,8 +519,9 @@ class Engine:
         self.internal_forces = np.zeros((n, 3))
         self._weight = np.ascontiguousarray(gravity_forces(model))
         net = self.network
-        self._spring_stiffness = np.ascontiguousarray(
-            np.bincount(net.first, net.stiffness, n) + np.bincount(net.second, net.stiffness, n))
+        resistance = net.stiffness + net.damping / self.dt
+        self._slide_resistance = np.ascontiguousarray(
+            np.bincount(net.first, resistance, n) + np.bincount(net.second, resistance, n))
         self._held = np.zeros(n, dtype=np.bool_)
         self._slot = np.full(n, -1, dtype=np.int64)
         self._was_held = np.zeros(n, dtype=np.bool_)
@@ -565,7 +599,7 @@ class Engine:
             _feedback(x, f_int, held_contacts, normals, pose.position, self._slot, net.first,
                       net.second, net.stiffness, net.bending, net.rest_length,
                       net.rest_direction, net.one_sided, net.adjacency_start,
-                      net.adjacency_spring, self._spring_stiffness, self._force, self._torque,
+                      net.adjacency_spring, self._slide_resistance, self._force, self._torque,
                       self._jacobian)
             self._model = LinearContactModel(pose.position.copy(), self._force.copy(),
                                              self._torque.copy(), _passive(self._jacobian))
@@ -586,16 +620,14 @@ class Engine:
         ``forces`` (h, 3) N in place; returns the tool normals (h, 3) at their new places."""
         x, v, net = self.positions, self.velocities, self.network
         targets = np.empty((len(held), 3))
-        _slide_targets(x, held, normals, forces, self._spring_stiffness, SLIDE_RELAXATION,
-                       targets)
+        _slide_targets(x, held, normals, forces, self._slide_resistance, targets)
         for _ in range(SLIDE_SWEEPS):
             _, surface, normals = self.tool.signed_distance(pose, targets)
             normals = np.ascontiguousarray(normals)
-            _slide_sweep(x, v, held, surface, normals, forces, self._spring_stiffness,
-                         SLIDE_RELAXATION, self.dt, net.first, net.second, net.stiffness,
-                         net.damping, net.bending, net.rest_length, net.rest_direction,
-                         net.one_sided, net.adjacency_start, net.adjacency_middle,
-                         net.adjacency_spring, targets)
+            _slide_sweep(x, v, held, surface, normals, forces, self._slide_resistance, self.dt,
+                         net.first, net.second, net.stiffness, net.damping, net.bending,
+                         net.rest_length, net.rest_direction, net.one_sided, net.adjacency_start,
+                         net.adjacency_middle, net.adjacency_spring, targets)
         return normals
 
     def contact_model(self) -> LinearContactModel:

@@ -10,10 +10,14 @@ particle j, so that every term conserves linear momentum; the structural and dam
 central and also conserve angular momentum, the flexural term by design does not (it anchors the
 orientation to the rest pose). With s = |d x d0| = sin(theta) and b = (d0 - (d . d0) d) / s, the
 flexural term is computed as -k_b (theta / s) (d0 - (d . d0) d), which is smooth as theta -> 0
-and exactly zero at theta = 0 (MODEL.md's guard: zero where s < 1e-12). theta / s comes from
-cos(theta / 2) = |d + d0| / 2 through an inlined polynomial (relative error below 1e-10,
-:func:`_angle_over_sine`) instead of ``math.atan2``, a scalar library call that keeps the loop
-from vectorising (MEASURED.md), and with one division instead of three.
+and exactly zero at theta = 0 (MODEL.md's guard: zero where s < 1e-12). theta / s comes from an
+inlined polynomial instead of ``math.atan2``, a scalar library call that keeps the loop from
+vectorising (MEASURED.md): up to 90 degrees a polynomial in 1 - cos(theta) with no division and
+no square root (:func:`_theta_over_sine`; the force pass is bound by those: dropping one of each
+took the pass of the default scene from 0.25 to 0.17 ms), beyond it one in tan(theta / 4)
+from cos(theta / 2) = |d + d0| / 2 (:func:`_angle_over_sine`), both with relative errors below
+1e-10. The vectorised passes evaluate the first only and go over the springs again, with both,
+in the rare step in which a spring has turned by more than 90 degrees.
 
 Effective material. A Lloyd spring network represents Poisson's ratio 1/4 only, and its Young's
 modulus depends on the mesh: measured in uniaxial compression, 0.87 E (and nu 0.09) on the
@@ -79,6 +83,28 @@ _ATAN = (0.9999999999412307, -0.3333333157110887, 0.19999912047585114, -0.142839
          0.03420948119126223, -0.016111585110172653, 0.004850893084817599,
          -0.0006847850067838168)
 _A0, _A1, _A2, _A3, _A4, _A5, _A6, _A7, _A8, _A9, _A10, _A11 = _ATAN
+
+
+#: Coefficients of theta / sin(theta) as a polynomial in u = 1 - cos(theta) on u in [0, 1]:
+#: Chebyshev interpolation of degree 13 at 200 nodes of values computed to 40 digits (mpmath),
+#: in monomials of u (all below 1 in size: well conditioned); relative error 9e-12.
+_THETA = (0.9999999999909458, 0.33333333680863975, 0.1333331127649802, 0.0571483517035637,
+          0.025325711770841395, 0.012092313071929841, 0.002608641370593332,
+          0.011555022517686343, -0.019635001450127657, 0.033562400947153966,
+          -0.03546338890078057, 0.025462691576578128, -0.010665893958530695,
+          0.0021390285687626583)
+_T0, _T1, _T2, _T3, _T4, _T5, _T6, _T7, _T8, _T9, _T10, _T11, _T12, _T13 = _THETA
+
+
+@numba.njit(inline='always', **JIT)
+def _theta_over_sine(u: float) -> float:
+    """theta / sin(theta) for u = 1 - cos(theta) in [0, 1] (theta up to 90 degrees), relative
+    error below 1e-11: the polynomial _THETA by Estrin's scheme, no division, no square root."""
+    u2 = u * u
+    u4 = u2 * u2
+    return ((((_T0 + _T1 * u) + (_T2 + _T3 * u) * u2) + ((_T4 + _T5 * u) + (_T6 + _T7 * u) * u2)
+             * u4) + (((_T8 + _T9 * u) + (_T10 + _T11 * u) * u2) + (_T12 + _T13 * u) * u4)
+            * (u4 * u4))
 
 
 @numba.njit(inline='always', **JIT)
@@ -272,10 +298,13 @@ def spring_jacobian(rx, ry, rz, k, kb, l0, d0x, d0y, d0z, one_sided, on, definit
 
 
 @numba.njit(inline='always', **JIT)
-def spring_force(rx, ry, rz, wx, wy, wz, k, c, kb, l0, d0x, d0y, d0z, one_sided):
+def spring_force(rx, ry, rz, wx, wy, wz, k, c, kb, l0, d0x, d0y, d0z, one_sided, wide=True):
     """The force of one spring on its first particle i, from r = x_j - x_i and w = v_j - v_i
-    (w = 0 leaves the damping term out): returns (fx, fy, fz, on), N, ``on`` as
-    :func:`spring_active`."""
+    (w = 0 leaves the damping term out): returns (fx, fy, fz, on, turned), N, ``on`` as
+    :func:`spring_active`, ``turned`` whether the spring has turned by more than 90 degrees from
+    its rest direction. ``wide=False`` (a vectorised pass) computes the flexural term for turns
+    up to 90 degrees only: the caller computes the ``turned`` springs again with ``wide=True``
+    (see the module docstring)."""
     length = _length(rx, ry, rz)
     inv = 1.0 / length if length > 0.0 else 0.0
     dx = rx * inv
@@ -293,29 +322,73 @@ def spring_force(rx, ry, rz, wx, wy, wz, k, c, kb, l0, d0x, d0y, d0z, one_sided)
     cx = dy * d0z - dz * d0y
     cy = dz * d0x - dx * d0z
     cz = dx * d0y - dy * d0x
-    # cos(theta / 2) = |d + d0| / 2; no flexural force where sin(theta) is below 1e-12
-    hx = dx + d0x
-    hy = dy + d0y
-    hz = dz + d0z
-    half = 0.5 * np.sqrt(hx * hx + hy * hy + hz * hz)
-    bend = (kb * _angle_over_sine(half) if cx * cx + cy * cy + cz * cz > 1e-24 else 0.0) * on
+    # theta / sin(theta); no flexural force where sin(theta) is below 1e-12
+    turn = 1.0 - cos
+    turned = turn > 1.0
+    if wide and turned:     # cos(theta / 2) = |d + d0| / 2
+        hx = dx + d0x
+        hy = dy + d0y
+        hz = dz + d0z
+        factor = _angle_over_sine(0.5 * np.sqrt(hx * hx + hy * hy + hz * hz))
+    else:
+        factor = _theta_over_sine(turn)
+    bend = (kb * factor if cx * cx + cy * cy + cz * cz > 1e-24 else 0.0) * on
     along = (k * extension + c * vu) * on
     bend_d = bend * cos
     return (along * ux + bend_d * dx - bend * d0x, along * uy + bend_d * dy - bend * d0y,
-            along * uz + bend_d * dz - bend * d0z, on)
+            along * uz + bend_d * dz - bend * d0z, on, turned)
+
+
+@numba.njit(inline='always', **JIT)
+def _spring_force_of(r, w, k, c, kb, l0, d0, one_sided, e, wide, out):
+    """out[0:3, e] = the force of spring e on its first particle (:func:`spring_force`, from
+    r, w (3, S)); returns whether the spring has turned by more than 90 degrees."""
+    fx, fy, fz, _, turned = spring_force(r[0, e], r[1, e], r[2, e], w[0, e], w[1, e], w[2, e],
+                                         k[e], c[e], kb[e], l0[e], d0[0, e], d0[1, e],
+                                         d0[2, e], one_sided[e], wide)
+    out[0, e] = fx
+    out[1, e] = fy
+    out[2, e] = fz
+    return turned
 
 
 @numba.njit(**JIT)
 def _spring_forces(r, w, k, c, kb, l0, d0, one_sided, out):
     """Per spring e, from r = x_j - x_i and w = v_j - v_i (both (3, S)): out[0:3, e] the force
     on particle i, N (see :func:`spring_force`)."""
+    turned = 0
     for e in range(r.shape[1]):
-        fx, fy, fz, _ = spring_force(r[0, e], r[1, e], r[2, e], w[0, e], w[1, e], w[2, e], k[e],
-                                     c[e], kb[e], l0[e], d0[0, e], d0[1, e], d0[2, e],
-                                     one_sided[e])
-        out[0, e] = fx
-        out[1, e] = fy
-        out[2, e] = fz
+        turned += _spring_force_of(r, w, k, c, kb, l0, d0, one_sided, e, False, out)
+    if turned:      # those again, with the wide flexural term
+        for e in _turned_springs(r, d0):
+            _spring_force_of(r, w, k, c, kb, l0, d0, one_sided, e, True, out)
+
+
+@numba.njit(**JIT)
+def _turned_springs(r, d0):
+    """The springs e whose r[:, e] = x_j - x_i has turned by 90 degrees or more from the rest
+    direction d0[:, e] (r . d0 <= 0), ascending: every spring that :func:`spring_force` calls
+    ``turned``, and those exactly at 90 degrees."""
+    return np.flatnonzero(r[0] * d0[0] + r[1] * d0[1] + r[2] * d0[2] <= 0.0)
+
+
+@numba.njit(inline='always', **JIT)
+def _spring_system_of(rx, ry, rz, k, c, kb, l0, d0, one_sided, dt, e, wide, out, u):
+    """out[:, e] and u[:, e] of spring e (:func:`_spring_forces_and_system`) from its
+    r = x_j - x_i; returns whether the spring has turned by more than 90 degrees."""
+    fx, fy, fz, on, turned = spring_force(rx, ry, rz, 0.0, 0.0, 0.0, k[e], c[e], kb[e], l0[e],
+                                          d0[0, e], d0[1, e], d0[2, e], one_sided[e], wide)
+    ux, uy, uz, along, across = spring_jacobian(rx, ry, rz, k[e], kb[e], l0[e], d0[0, e],
+                                                d0[1, e], d0[2, e], one_sided[e], on, True)
+    out[0, e] = fx
+    out[1, e] = fy
+    out[2, e] = fz
+    out[3, e] = dt * c[e] * on + dt * dt * (along - across)
+    out[4, e] = dt * dt * across
+    u[0, e] = ux
+    u[1, e] = uy
+    u[2, e] = uz
+    return turned
 
 
 @numba.njit(**JIT)
@@ -324,23 +397,16 @@ def _spring_forces_and_system(r, k, c, kb, l0, d0, one_sided, dt, out):
     the damping term, N; out[3, e] = a = dt c + dt^2 (k_along - k_across) and
     out[4, e] = b = dt^2 k_across, and r[:, e] replaced by the unit u, so that
     (dt C_e + dt^2 K_e) w = a (u . w) u + b w for a relative vector w (the positive
-    semidefinite :func:`spring_jacobian`; a = b = 0 for an inactive spring). (Measured: a
-    separate pass over the springs for the coefficients cost 0.11-0.14 ms; a separate output
-    array for u, 3% of a step; a sixth output row of ``out`` stops the vectorisation.)"""
+    semidefinite :func:`spring_jacobian`; a = b = 0 for an inactive spring). Returns the number
+    of springs turned by more than 90 degrees, whose flexural term this pass leaves to
+    :func:`_spring_system` (module docstring). (Measured: a separate pass over the springs for
+    the coefficients cost 0.11-0.14 ms; a separate output array for u, 3% of a step; a sixth
+    output row of ``out`` stops the vectorisation.)"""
+    turned = 0
     for e in range(r.shape[1]):
-        rx, ry, rz = r[0, e], r[1, e], r[2, e]
-        fx, fy, fz, on = spring_force(rx, ry, rz, 0.0, 0.0, 0.0, k[e], c[e], kb[e], l0[e],
-                                      d0[0, e], d0[1, e], d0[2, e], one_sided[e])
-        ux, uy, uz, along, across = spring_jacobian(rx, ry, rz, k[e], kb[e], l0[e], d0[0, e],
-                                                    d0[1, e], d0[2, e], one_sided[e], on, True)
-        out[0, e] = fx
-        out[1, e] = fy
-        out[2, e] = fz
-        out[3, e] = dt * c[e] * on + dt * dt * (along - across)
-        out[4, e] = dt * dt * across
-        r[0, e] = ux
-        r[1, e] = uy
-        r[2, e] = uz
+        turned += _spring_system_of(r[0, e], r[1, e], r[2, e], k, c, kb, l0, d0, one_sided, dt,
+                                    e, False, out, r)
+    return turned
 
 
 @numba.njit(**JIT)
@@ -361,10 +427,10 @@ def particle_forces(x, v, particles, first, second, k, c, kb, l0, d0, one_sided,
             e = spring[m]
             i = first[e]
             j = second[e]
-            fx, fy, fz, _ = spring_force(x[j, 0] - x[i, 0], x[j, 1] - x[i, 1], x[j, 2] - x[i, 2],
-                                         v[j, 0] - v[i, 0], v[j, 1] - v[i, 1], v[j, 2] - v[i, 2],
-                                         k[e], c[e], kb[e], l0[e], d0[0, e], d0[1, e], d0[2, e],
-                                         one_sided[e])
+            fx, fy, fz, _, _ = spring_force(
+                x[j, 0] - x[i, 0], x[j, 1] - x[i, 1], x[j, 2] - x[i, 2], v[j, 0] - v[i, 0],
+                v[j, 1] - v[i, 1], v[j, 2] - v[i, 2], k[e], c[e], kb[e], l0[e], d0[0, e],
+                d0[1, e], d0[2, e], one_sided[e])
             sign = 1.0 if m < middle[p] else -1.0
             a0 += sign * fx
             a1 += sign * fy
@@ -386,7 +452,16 @@ def _internal_forces(x, v, first, second, k, c, kb, l0, d0, one_sided, row_start
 @numba.njit(**JIT)
 def _spring_system(x, first, second, k, c, kb, l0, d0, one_sided, dt, u, per_spring):
     spring_differences(x, first, second, u)
-    _spring_forces_and_system(u, k, c, kb, l0, d0, one_sided, dt, per_spring)
+    if _spring_forces_and_system(u, k, c, kb, l0, d0, one_sided, dt, per_spring):
+        # the springs turned beyond 90 degrees again, with the wide flexural term (u holds unit
+        # directions now, d0 itself for a contact-only spring: r comes from x again)
+        r = np.empty((3, len(first)))
+        spring_differences(x, first, second, r)
+        for e in _turned_springs(r, d0):
+            i = first[e]
+            j = second[e]
+            _spring_system_of(x[j, 0] - x[i, 0], x[j, 1] - x[i, 1], x[j, 2] - x[i, 2], k, c,
+                              kb, l0, d0, one_sided, dt, e, True, per_spring, u)
 
 
 class ForceField:

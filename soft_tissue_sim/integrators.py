@@ -40,7 +40,7 @@ multiply-add fusion, no reassociation: see :mod:`.forces`):
    spring_system` (vectorised: each spring's force and the coefficients a, b, u of its
    dt C_e + dt^2 K_e = a u u^T + b I), then one pass over the rows of the springs
    (:func:`_gather_and_product`) that gathers the forces on the particles, applies the matrix
-   to v for the initial residual and sums its diagonal;
+   to v for the initial residual and sums its diagonal (inverted as each row ends);
 2. one matrix-vector product per CG iteration (:func:`_product`, one pass over the rows).
 
 Measured on this 2-core machine, one thread, best of repeated runs (the figures vary by 10-30%
@@ -149,7 +149,8 @@ def _spring_product(ux, uy, uz, a, b, wx, wy, wz):
 def _gather_and_product(v, masses, u, per_spring, row_start, second, forces, product, diagonal):
     """In one pass over the springs row by row (as :func:`~.forces.gather_springs`): forces,
     the spring forces per_spring[0:3] gathered on every particle, N; product, (M + dt C +
-    dt^2 K) v without the filter; diagonal, the diagonal of M + dt C + dt^2 K.
+    dt^2 K) v without the filter; diagonal, the inverse of the diagonal of M + dt C + dt^2 K
+    (the preconditioner of the solve; each particle's is complete when its row ends).
 
     v, forces, product, diagonal : (n, 3) float; masses : (n,) kg; u : (3, S) unit;
     per_spring : (5, S) (:meth:`~.forces.ForceField.spring_system`)
@@ -215,9 +216,9 @@ def _gather_and_product(v, masses, u, per_spring, row_start, second, forces, pro
         pf[3 * i] = m * vx - (pf[3 * i] + gx)
         pf[3 * i + 1] = m * vy - (pf[3 * i + 1] + gy)
         pf[3 * i + 2] = m * vz - (pf[3 * i + 2] + gz)
-        df[3 * i] += m + dx
-        df[3 * i + 1] += m + dy
-        df[3 * i + 2] += m + dz
+        df[3 * i] = 1.0 / (df[3 * i] + (m + dx))
+        df[3 * i + 1] = 1.0 / (df[3 * i + 1] + (m + dy))
+        df[3 * i + 2] = 1.0 / (df[3 * i + 2] + (m + dz))
 
 
 @numba.njit(**JIT)
@@ -308,7 +309,8 @@ def _implicit_step(x, v, f, g, masses, held, free, first, second, c, l0, d0, one
     x, v, f, g, w, rhs, res, z, p, ap, product, diagonal : (n, 3) float; masses : (n,) kg;
     held : (n,) bool; free : (n,) float buffer, set to 1.0 for a free particle, 0.0 for a held
     one; u, coef : the spring directions and coefficients at this state; product, diagonal :
-    (M + dt C + dt^2 K) v and the diagonal (:func:`_gather_and_product`), modified. Each
+    (M + dt C + dt^2 K) v and its inverse diagonal (:func:`_gather_and_product`); product is
+    modified. Each
     vector update is one pass over the particles with its dot product (summed particle by
     particle in a fixed order: bit-identical from run to run)."""
     n = len(x)
@@ -326,8 +328,7 @@ def _implicit_step(x, v, f, g, masses, held, free, first, second, c, l0, d0, one
         s = 0.0
         t = 0.0
         for a in range(3):
-            inverse = 1.0 / diagonal[i, a]
-            diagonal[i, a] = inverse
+            inverse = diagonal[i, a]
             res[i, a] = rhs[i, a] - product[i, a] * free[i]
             z[i, a] = res[i, a] * inverse
             p[i, a] = z[i, a]
@@ -403,7 +404,7 @@ class ImplicitEuler:
         term, which the solve treats implicitly (arguments as :meth:`SymplecticEuler.forces`).
         The same pass over the springs prepares the solve of :meth:`advance` at this state:
         the spring coefficients (:meth:`~.forces.ForceField.spring_system`), the product of
-        the system matrix with the velocities and its diagonal."""
+        the system matrix with the velocities and its inverse diagonal."""
         field.spring_system(positions, self.dt)
         net = self.network
         _gather_and_product(velocities, self.masses, field.vectors, field.per_spring,

@@ -284,8 +284,9 @@ class Simulator(Node):
     def _answer(self) -> None:
         """Publish the feedback at the latest pose (hold ``_answer_lock``)."""
         model = self.engine.contact_model()
-        force = model.force if self._paused else model.force_at(self._pose.position)
-        self._feedback_pub.publish(self._wrench.encode(self._stamp, (*force, *model.torque)))
+        wrench = (np.concatenate([model.force, model.torque]) if self._paused
+                  else model.wrench_at(self._pose.position))
+        self._feedback_pub.publish(self._wrench.encode(self._stamp, wrench))
 
     # --- the physics thread ----------------------------------------------------------------------
 

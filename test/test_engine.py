@@ -218,6 +218,27 @@ def test_hanging_block_sags_as_the_elastic_formula_predicts():
     assert np.abs(engine.velocities).max() < 1e-4
 
 
+@pytest.mark.parametrize('youngs_modulus, dt', [(1e3, 1e-3), (5e3, 2.5e-4)])
+def test_sliding_contact_stays_smooth_and_pushing_in_strongly_damped_tissue(youngs_modulus, dt):
+    """Critically damped soft tissue (zeta = 1): its damping resists a sliding contact particle
+    like a stiffness c / dt, which the sliding sweeps account for. Pressed 4 mm and slid
+    sideways, the feedback never pulls the tool in and changes smoothly from step to step."""
+    engine = Engine(block(zeta=1.0, beta=0.1, youngs_modulus=youngs_modulus), SphereTool(RADIUS),
+                    dt=dt)
+    steps = int(round(0.6 / dt))
+    forces = []
+    for k in range(steps):
+        s = k / steps
+        forces.append(engine.step(pressing(0.004 * min(1.0, 3 * s),
+                                           0.004 * max(0.0, 3 * s - 1.5))).force.copy())
+    forces = np.array(forces[steps // 3:])              # pressed in, then sliding
+    assert forces[:, 2].min() >= 0.0                    # pushes the tool out, never pulls
+    jumps = np.linalg.norm(np.diff(forces, axis=0), axis=1)
+    # measured 3.4% and 0.1% of the mean force (8% and 12 times it before the sweeps counted c / dt)
+    assert np.percentile(jumps, 99) < 0.05 * np.abs(forces[:, 2]).mean(), (
+        np.percentile(jumps, 99), np.abs(forces[:, 2]).mean())
+
+
 def test_local_contact_model_is_the_stiffness_of_the_next_step():
     """K = dF/dx: two identical engines step from the same state with the tool at x and at
     x + h e_k; their forces differ by K h e_k (undamped, so that only the springs respond)."""
@@ -267,7 +288,9 @@ def test_local_contact_model_is_continuous_and_never_pulls():
     cosine = rendered[size > 0] @ local.force / (size[size > 0] * np.linalg.norm(local.force))
     assert np.all(cosine >= np.cos(np.radians(RENDER_CONE_DEGREES)) - 1e-12)  # within the cone
     assert not size[-1000:].any()                       # withdrawn: nothing rendered
-    assert np.linalg.norm(rendered[-1]) < np.linalg.norm(local.force)
+    np.testing.assert_array_equal(local.wrench_at(local.position),
+                                  np.concatenate([local.force, local.torque]))
+    assert not local.wrench_at(path[-1]).any()          # the torque vanishes with the force
 
 
 def test_engine_refuses_bad_parameters():

@@ -144,6 +144,38 @@ def test_polynomial_angle_over_sine_accuracy():
     got = np.array([forces._angle_over_sine(math.cos(a / 2)) for a in angle])
     assert np.abs(got / (angle / np.sin(angle)) - 1.0).max() < 1e-10
     assert forces._angle_over_sine(1.0) == pytest.approx(1.0, rel=1e-10)
+    up_to_90 = angle[angle <= math.pi / 2]
+    got = np.array([forces._theta_over_sine(1.0 - math.cos(a)) for a in up_to_90])
+    assert np.abs(got / (up_to_90 / np.sin(up_to_90)) - 1.0).max() < 1e-11
+    assert forces._theta_over_sine(0.0) == pytest.approx(1.0, rel=1e-11)
+
+
+def test_springs_turned_beyond_90_degrees_get_the_exact_flexural_force():
+    """The vectorised passes compute the flexural term for turns up to 90 degrees and go over
+    the springs turned further again: every pass matches the reference on a state with both."""
+    model = two_blocks(attached=True)
+    x, v = perturbed_state(model, seed=3, scale=0.004)
+    net = forces.spring_network(model)
+    r = x[net.second] - x[net.first]
+    turn = np.einsum('ij,ij->i', r / np.linalg.norm(r, axis=1)[:, None], net.rest_direction.T)
+    assert (turn < 0.0).sum() >= 10 and (turn > 0.5).sum() >= 10      # beyond and within 90 deg
+    expected = reference_forces(model, x, v)
+    scale = np.abs(expected).max()
+    assert np.allclose(forces.internal_forces(model, x, v), expected, rtol=1e-9,
+                       atol=1e-9 * scale)
+    field = forces.ForceField(net)
+    field.spring_system(x, 1e-3)         # the implicit integrator's pass: no damping term
+    elastic = np.zeros_like(x)
+    forces.gather_springs(net.row_start, net.second, field.per_spring[:3].copy(), elastic)
+    static = reference_forces(model, x, np.zeros_like(v))
+    assert np.allclose(elastic, static, rtol=1e-9, atol=1e-9 * np.abs(static).max())
+    some = np.arange(0, model.n_particles, 7)
+    single = np.zeros((len(some), 3))
+    forces.particle_forces(x, v, some, net.first, net.second, net.stiffness, net.damping,
+                           net.bending, net.rest_length, net.rest_direction, net.one_sided,
+                           net.adjacency_start, net.adjacency_middle, net.adjacency_spring,
+                           single)
+    assert np.allclose(single, expected[some], rtol=1e-9, atol=1e-9 * scale)
 
 
 def test_elastic_energy_is_the_potential_of_the_structural_force():

@@ -1,19 +1,21 @@
 """Hertz contact: a rigid sphere pressed into a block whose bottom is fixed.
 
 F = (4/3) E / (1 - nu^2) sqrt(R) delta^1.5 with nu = 1/4 (the Poisson ratio of a Lloyd spring
-network), bending off, R = 10 mm, depths 0.1-0.4 R, block 80 x 80 x 40 mm (6.3 contact radii
-sqrt(R delta) wide and thick at 0.4 R; the fixed bottom of a layer this thick stiffens a linear
+network), bending off, R = 10 mm, depths 0.1-0.4 R, block 80 x 80 x 40 mm (12.6 contact radii
+sqrt(R delta) wide and 6.3 thick at 0.4 R; the fixed bottom of a layer this thick stiffens a linear
 continuum by about 7% at 0.1 R and 15% at 0.4 R, Dimitriadis et al. 2002). The block is a gmsh
 Delaunay mesh graded from 1.5 mm target size at the contact (every edge within the contact
-radius at most 3 mm, 2 mm on average) to about 10 mm at the far boundary, and the engine's
+radius at most 3 mm, 2 mm on average) to 4.9 mm at the middle of the sides and the bottom and
+8.4 mm at the far corners, and the engine's
 backward Euler with a long step (0.05 s) walks through quasi-static equilibria as the sphere
 goes down in 0.5 mm increments, holding 40 steps at each depth while the contact particles slide
 on the sphere to tangential equilibrium (frictionless contact).
 
-At 0.4 R the tissue under the sphere is compressed by about 30% with lateral compression on top,
-near where a spring network, which has no volume term, loses stability (about 40% compression):
-on some meshes of this size a few dozen tets invert there and the force falls below the trend.
-This mesh keeps every tet upright (asserted).
+Before the contact particles slid (soft_tissue_sim/engine.py, step 2), the contact dragged the
+surface outward and tets under the sphere inverted at 0.4 R, where a spring network, which has
+no volume term, is near its limit of stability under compression; with the sliding some meshes
+of this size (a target of 1.4 or 1.7 mm) still invert a few dozen tets at 0.4 R, and the force
+falls below the trend. This mesh keeps every tet upright (asserted).
 """
 import gmsh
 import numpy as np

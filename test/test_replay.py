@@ -131,8 +131,13 @@ def test_loop_plays_again_until_interrupted(session, listener):
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=10)
     assert proc.returncode == 130 and 'Traceback' not in err, err  # ended by Ctrl-C
-    poses = [data for _, data in received['/measured_cp']]
-    assert poses[:2 * N] == 2 * sent['/measured_cp']
+    # best effort, as recorded: a busy machine may drop a message, never reorder or invent one
+    index = {data: k for k, data in enumerate(sent['/measured_cp'])}
+    order = [index[data] for _, data in received['/measured_cp']]
+    restarts = [k + 1 for k, (a, b) in enumerate(zip(order, order[1:])) if b <= a]
+    assert len(restarts) >= 2                       # played from the start again, twice
+    for run in np.split(np.array(order), restarts)[1:-1]:
+        assert run[0] <= 2 and run[-1] >= N - 3 and len(run) >= 0.95 * N     # a whole round
 
 
 def _cut(path: Path, tmp_path: Path) -> Path:
