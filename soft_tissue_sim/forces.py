@@ -353,23 +353,17 @@ def _spring_force_of(r, w, k, c, kb, l0, d0, one_sided, e, wide, out):
 
 
 @numba.njit(**JIT)
-def _spring_forces(r, w, k, c, kb, l0, d0, one_sided, out):
+def _spring_forces(r, w, k, c, kb, l0, d0, one_sided, out, turned):
     """Per spring e, from r = x_j - x_i and w = v_j - v_i (both (3, S)): out[0:3, e] the force
-    on particle i, N (see :func:`spring_force`)."""
-    turned = 0
+    on particle i, N (see :func:`spring_force`). turned : (S,) uint8 scratch."""
+    count = 0
     for e in range(r.shape[1]):
-        turned += _spring_force_of(r, w, k, c, kb, l0, d0, one_sided, e, False, out)
-    if turned:      # those again, with the wide flexural term
-        for e in _turned_springs(r, d0):
+        flag = _spring_force_of(r, w, k, c, kb, l0, d0, one_sided, e, False, out)
+        turned[e] = flag
+        count += flag
+    if count:       # those turned beyond 90 degrees again, with the wide flexural term
+        for e in np.flatnonzero(turned):
             _spring_force_of(r, w, k, c, kb, l0, d0, one_sided, e, True, out)
-
-
-@numba.njit(**JIT)
-def _turned_springs(r, d0):
-    """The springs e whose r[:, e] = x_j - x_i has turned by 90 degrees or more from the rest
-    direction d0[:, e] (r . d0 <= 0), ascending: every spring that :func:`spring_force` calls
-    ``turned``, and those exactly at 90 degrees."""
-    return np.flatnonzero(r[0] * d0[0] + r[1] * d0[1] + r[2] * d0[2] <= 0.0)
 
 
 @numba.njit(inline='always', **JIT)
@@ -392,21 +386,24 @@ def _spring_system_of(rx, ry, rz, k, c, kb, l0, d0, one_sided, dt, e, wide, out,
 
 
 @numba.njit(**JIT)
-def _spring_forces_and_system(r, k, c, kb, l0, d0, one_sided, dt, out):
+def _spring_forces_and_system(r, k, c, kb, l0, d0, one_sided, dt, out, turned):
     """Per spring e, from r = x_j - x_i (3, S): out[0:3, e] the force on particle i without
     the damping term, N; out[3, e] = a = dt c + dt^2 (k_along - k_across) and
     out[4, e] = b = dt^2 k_across, and r[:, e] replaced by the unit u, so that
     (dt C_e + dt^2 K_e) w = a (u . w) u + b w for a relative vector w (the positive
-    semidefinite :func:`spring_jacobian`; a = b = 0 for an inactive spring). Returns the number
-    of springs turned by more than 90 degrees, whose flexural term this pass leaves to
-    :func:`_spring_system` (module docstring). (Measured: a separate pass over the springs for
+    semidefinite :func:`spring_jacobian`; a = b = 0 for an inactive spring). turned (S,) uint8:
+    set for the springs turned by more than 90 degrees, whose flexural term this pass leaves to
+    :func:`_spring_system` (module docstring); returns their number. (Measured: a separate pass
+    over the springs for
     the coefficients cost 0.11-0.14 ms; a separate output array for u, 3% of a step; a sixth
     output row of ``out`` stops the vectorisation.)"""
-    turned = 0
+    count = 0
     for e in range(r.shape[1]):
-        turned += _spring_system_of(r[0, e], r[1, e], r[2, e], k, c, kb, l0, d0, one_sided, dt,
-                                    e, False, out, r)
-    return turned
+        flag = _spring_system_of(r[0, e], r[1, e], r[2, e], k, c, kb, l0, d0, one_sided, dt, e,
+                                 False, out, r)
+        turned[e] = flag
+        count += flag
+    return count
 
 
 @numba.njit(**JIT)
@@ -442,22 +439,20 @@ def particle_forces(x, v, particles, first, second, k, c, kb, l0, d0, one_sided,
 
 @numba.njit(**JIT)
 def _internal_forces(x, v, first, second, k, c, kb, l0, d0, one_sided, row_start, r, w,
-                     per_spring, out):
+                     per_spring, turned, out):
     spring_differences(x, first, second, r)
     spring_differences(v, first, second, w)
-    _spring_forces(r, w, k, c, kb, l0, d0, one_sided, per_spring)
+    _spring_forces(r, w, k, c, kb, l0, d0, one_sided, per_spring, turned)
     gather_springs(row_start, second, per_spring, out)
 
 
 @numba.njit(**JIT)
-def _spring_system(x, first, second, k, c, kb, l0, d0, one_sided, dt, u, per_spring):
+def _spring_system(x, first, second, k, c, kb, l0, d0, one_sided, dt, u, per_spring, turned):
     spring_differences(x, first, second, u)
-    if _spring_forces_and_system(u, k, c, kb, l0, d0, one_sided, dt, per_spring):
+    if _spring_forces_and_system(u, k, c, kb, l0, d0, one_sided, dt, per_spring, turned):
         # the springs turned beyond 90 degrees again, with the wide flexural term (u holds unit
-        # directions now, d0 itself for a contact-only spring: r comes from x again)
-        r = np.empty((3, len(first)))
-        spring_differences(x, first, second, r)
-        for e in _turned_springs(r, d0):
+        # directions now: r comes from x)
+        for e in np.flatnonzero(turned):
             i = first[e]
             j = second[e]
             _spring_system_of(x[j, 0] - x[i, 0], x[j, 1] - x[i, 1], x[j, 2] - x[i, 2], k, c,
@@ -468,7 +463,8 @@ class ForceField:
     """Internal forces of a :class:`SpringNetwork`, with preallocated buffers.
 
     After :meth:`compute`, ``vectors`` (3, S) holds r = x_j - x_i of every spring, m, and
-    ``per_spring`` (5, S) in rows 0-2 its force on its first particle, N. After
+    ``per_spring`` (5, S) in rows 0-2 its force on its first particle, N; ``turned`` (S,) marks
+    the springs turned by more than 90 degrees (module docstring). After
     :meth:`spring_system`, ``per_spring`` rows 0-2 hold that force without its damping term,
     rows 3-4 the coefficients a, b of the spring's dt C_e + dt^2 K_e = a u u^T + b I, N s/m,
     and ``vectors`` its unit u (see :func:`_spring_forces_and_system`).
@@ -480,6 +476,7 @@ class ForceField:
         self.vectors = np.zeros((3, s))
         self.relative_velocity = np.zeros((3, s))
         self.per_spring = np.zeros((5, s))
+        self.turned = np.zeros(s, np.uint8)
 
     def compute(self, positions: np.ndarray, velocities: np.ndarray,
                 out: np.ndarray) -> np.ndarray:
@@ -492,7 +489,7 @@ class ForceField:
         _internal_forces(positions, velocities, net.first, net.second, net.stiffness,
                          net.damping, net.bending, net.rest_length, net.rest_direction,
                          net.one_sided, net.row_start, self.vectors, self.relative_velocity,
-                         self.per_spring, out)
+                         self.per_spring, self.turned, out)
         return out
 
     def spring_system(self, positions: np.ndarray, dt: float) -> None:
@@ -505,7 +502,7 @@ class ForceField:
         net = self.network
         _spring_system(positions, net.first, net.second, net.stiffness, net.damping,
                        net.bending, net.rest_length, net.rest_direction, net.one_sided, float(dt),
-                       self.vectors, self.per_spring)
+                       self.vectors, self.per_spring, self.turned)
 
 
 def internal_forces(model: TissueModel, positions: np.ndarray,
