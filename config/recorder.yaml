@@ -23,5 +23,5 @@ session_recorder:
     compression_level: 1
     fsync: true
     history_depth: 500                  # reader history per topic between two polls
-    poll_period: 0.01                   # s
+    poll_period: 0.05                   # s (6.2-6.5 % of a core; 7.2-8.5 at 0.01)
     discovery_period: 0.5               # s

@@ -12,11 +12,12 @@ How messages are taken: the EventsExecutor of these rclpy wheels cannot deliver 
 (a subscription callback taking it fails with "SystemError: null argument to internal routine"),
 and the SingleThreadedExecutor that can costs about twice the CPU (MEASURED.md). So the
 subscriptions live on a second node, ``<name>_io``, that no executor spins; a timer of the recorder
-drains them every ``poll_period`` (10 ms) with ``take_message`` and writes the batch in
+drains them every ``poll_period`` (50 ms) with ``take_message`` and writes the batch in
 receive-time order. Nothing is late for it: the times come from the middleware, not from when the
 batch is taken; the reader history (``history_depth``) holds what arrives in between. Measured
-(bench/sessions.py, 1 kHz pose + 1 kHz wrench + 60 Hz 5000-point cloud): 5-7 % of a core, of
-which 2-4.6 % is Fast DDS's receive thread and 2.5 % this Python code (about 12 us a message).
+(bench/sessions.py, 1 kHz pose + 1 kHz wrench + 60 Hz 5000-point cloud): 6-7 % of a core
+(7-8.5 % at a 10 ms poll), of which 2-4.6 % is Fast DDS's receive thread and 2.5 % this Python
+code (about 12 us a message).
 
 Each file starts with a ``haptic_anatomy_session`` metadata record (session id, scene path and
 hash, model hash, the recorder's parameters, software version, ``session_format``) and the scene
@@ -129,7 +130,7 @@ class SessionRecorder(Node):
         fsync = p('fsync', True, 'fsync every chunk (survives power loss, not only a crash)')
         history_depth = p('history_depth', 500, 'reader history of each subscription: holds '
                           'what arrives between two polls', low=1, high=100000)
-        poll_period = p('poll_period', 0.01, 'how often the subscriptions are drained',
+        poll_period = p('poll_period', 0.05, 'how often the subscriptions are drained',
                         low=0.001, high=1.0, unit='s')
         discovery_period = p('discovery_period', 0.5, 'how often missing topics are looked for',
                              low=0.05, high=60.0, unit='s')
