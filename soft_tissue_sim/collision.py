@@ -538,6 +538,7 @@ class TissueCollision:
         self._entry_clearance = cat(clearance, np.float64)
         self._pair_shift = np.zeros((len(pairs), 3))
         self._pair_near_moved = np.zeros((len(pairs), 2))
+        self._moved = np.empty(len(self._entry_particle), dtype=np.int64)     # kernel scratch
 
     @property
     def candidates(self) -> int:
@@ -577,11 +578,11 @@ class TissueCollision:
                 self._blocked[skip] = 0
 
     def _resolve(self, positions: np.ndarray, velocities: np.ndarray) -> int:
-        moved = np.empty(len(self._entry_particle), dtype=np.int64)
         return _resolve(positions, velocities, self._blocked, self._pair_shift,
                         self._pair_near_moved, self._shift_offsets, self._shift_watch,
                         self._watch, self._watch_reference, self._watch_pair,
                         self._watch_side, self._watch_allowance2, self._watch_near,
                         self._entry_particle, self._entry_watch, self._entry_offsets,
                         self._entry_triangles, self._entry_floor, self._entry_clearance,
-                        self._triangles, *self._topology, self.reach, self.tolerance, moved)
+                        self._triangles, *self._topology, self.reach, self.tolerance,
+                        self._moved)

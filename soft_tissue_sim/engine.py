@@ -450,6 +450,22 @@ def _passive(jacobian):
 
 
 @numba.njit(**JIT)
+def _hold(contacts, contact_forces, fixed, f_int, held, was_held):
+    """The held particles of this step: held = fixed ones and the contacts (c,); was_held (for
+    the next step) = the contacts; f_int of the contacts = their complete internal forces
+    contact_forces (c, 3), N."""
+    for i in range(len(fixed)):
+        held[i] = fixed[i]
+        was_held[i] = False
+    for q in range(len(contacts)):
+        i = contacts[q]
+        held[i] = True
+        was_held[i] = True
+        for a in range(3):
+            f_int[i, a] = contact_forces[q, a]
+
+
+@numba.njit(**JIT)
 def _diverged(x, bound):
     """Whether any coordinate of x is non-finite or beyond +-bound."""
     for i in range(x.shape[0]):
@@ -529,6 +545,7 @@ class Engine:
         self._torque = np.zeros(3)
         self._jacobian = np.zeros((3, 3))
         self._none = np.zeros(0, dtype=np.int64)
+        self._no_forces = np.zeros((0, 3))
         self._zero = np.zeros(3)
         self._zero.flags.writeable = False
         self.reset()
@@ -576,6 +593,7 @@ class Engine:
                 normals = self._slide(pose, held_contacts, normals, contact_forces)
         else:
             held_contacts = released = self._none
+            contact_forces = self._no_forces
         field = self.field
         self._pose = pose
         self.time += dt
@@ -585,13 +603,8 @@ class Engine:
             return StepResult(self.time, self._zero, self._zero, held_contacts, released,
                               self.integrator.iterations)
         f_int = self.integrator.forces(field, x, v, self.internal_forces)
-        if len(held_contacts):
-            f_int[held_contacts] = contact_forces
         held = self._held
-        held[:] = self.model.fixed
-        held[held_contacts] = True
-        self._was_held[:] = False
-        self._was_held[held_contacts] = True
+        _hold(held_contacts, contact_forces, self.model.fixed, f_int, held, self._was_held)
         still = (len(held_contacts) == 0 and len(released) == 0
                  and _at_rest(v, f_int, self._weight, held))
         if len(held_contacts):
