@@ -56,11 +56,12 @@ kernels once and keeps them on disk (:mod:`.jit`: a cache named by the package's
 constructor runs one step off the tissue and one on it so that no compilation happens inside the
 stepping loop.
 
-Speed, measured on this 2-core machine (one thread, bench/physics.py): a step of the default
-scene (5.4k particles) in contact with the bench's probing sphere takes 1.09-1.10 ms (the
-sliding of step 2 costs 0.03 ms of it, and 0.3 more CG iterations a step: 1.05 ms without it on
-the same day; 0.95-1.0 ms on the faster machine of an earlier day), 0.69 ms on a 5k-particle
-block, 3.3 ms on a 20k-particle block; at rest 13 us.
+Speed, measured on this 2-core machine (one thread, bench/physics.py, three runs): a step of the
+default scene (5.4k particles) in contact with the bench's probing sphere takes 1.01-1.08 ms
+(the sliding of step 2 costs 0.025 ms of it and 0.3 more CG iterations a step, which the
+faster flexural factor of :mod:`.forces` about pays back: the engine before both took
+0.95-1.14 ms on the same day), 0.64-0.71 ms on a 5k-particle block, 3.2-3.3 ms on a
+20k-particle block; at rest 13 us.
 Most of it is the implicit solve (:mod:`.integrators`); the springs between two fixed
 particles, which never deform, are left out of the engine's network.
 

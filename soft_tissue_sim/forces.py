@@ -62,8 +62,10 @@ pass 15% faster, but numba's cached code then differs from freshly compiled code
 bit, and a session recorded by one would not re-simulate exactly in the other); a spring's
 length has one expression (:func:`_length`), which also gives the rest lengths, so that the
 forces are exactly zero at the rest state. Measured on the default scene (5.4k particles, 30.0k
-springs in the engine), one thread: 0.29 ms for the whole pass with damping (the explicit scheme), 0.20 ms for the
-per-spring pass of the implicit one (:meth:`ForceField.spring_system`).
+springs in the engine), one thread, best of 500: 0.25-0.29 ms for the whole pass with damping
+(the explicit scheme), 0.18-0.20 ms for the per-spring pass of the implicit one
+(:meth:`ForceField.spring_system`; 0.22-0.24 ms with the square root and division of
+:func:`_angle_over_sine` on every spring, the same day).
 """
 from __future__ import annotations
 

@@ -45,9 +45,11 @@ multiply-add fusion, no reassociation: see :mod:`.forces`):
 
 Measured on this 2-core machine, one thread, best of repeated runs (the figures vary by 10-30%
 with the load of the machine): on the default scene (5.4k particles, 30.0k springs in the
-engine) the per-spring pass takes 0.20 ms, the gather with the initial product 0.19 ms, a CG
-product 0.11 ms (0.09 ms on a 5k-particle block with 29.8k springs), and a step in contact with
-the bench's probing sphere 0.90-0.95 ms in all (bench/physics.py: 2.2 CG iterations a step).
+engine) the per-spring pass takes 0.18-0.20 ms, the gather with the initial product 0.21 ms, a
+CG product 0.12 ms (0.09 ms on a 5k-particle block with 29.8k springs); a solve costs about
+0.1 ms plus 0.145 ms an iteration, and a step in contact with the bench's probing sphere
+1.02-1.10 ms in all (bench/physics.py: 2.5 CG iterations a step, the contact particles sliding
+on the tool; see :mod:`.engine`).
 
 Why this default, measured on this machine (one thread, numba; 5k-particle blocks and the
 default scene):
