@@ -16,10 +16,9 @@ One :meth:`Engine.step` with the tool pose of this step (scene frame):
    (**choice**): :data:`SLIDE_SWEEPS` Jacobi sweeps move each one along the tangential part of
    its internal force (by :data:`SLIDE_RELAXATION` times that force over the summed k + c / dt
    of its springs: a sliding particle's velocity gains its displacement over dt, so its damping
-   resists like a stiffness c / dt) and set it back onto the closest surface point, so that the
-   tissue under the tool finds its tangential equilibrium over a few steps. Each sweep queries
-   the tool once: cheap for the sphere and the capsule, one fcl query per held particle for a
-   mesh tool. Without the sliding, the closest
+   resists like a stiffness c / dt), in the tangent plane of the tool where it was placed; then
+   one query of the tool sets each back onto the closest surface point, so that the tissue
+   under the tool finds its tangential equilibrium over a few steps. Without the sliding, the closest
    point of a tool pressing down lies radially out from the tool's centre: the contact dragged
    the surface outward (by 1.1 mm, 49% radial strain, under a 10 mm sphere 4 mm deep, where
    frictionless Hertz contact moves it slightly inward), compressed the tissue under the tool
@@ -276,35 +275,40 @@ def _slide_scale(resistance):
 
 
 @numba.njit(**JIT)
-def _slide_targets(x, held, normals, forces, resistance, out):
-    """One Jacobi sweep of the frictionless sliding: out[q] = x[h] + the move
-    (:func:`_slide_move`) of each held contact particle h = held[q] along the tangential part of
-    its internal force forces[q] (N) at the tool normal normals[q], resistance (n,) the summed
-    k + c / dt of each particle's springs (N/m). out : (h, 3) m, to be set back onto the tool
-    surface."""
-    for q in range(len(held)):
-        h = held[q]
-        mx, my, mz = _slide_move(forces[q, 0], forces[q, 1], forces[q, 2], normals[q, 0],
-                                 normals[q, 1], normals[q, 2], _slide_scale(resistance[h]))
-        out[q, 0] = x[h, 0] + mx
-        out[q, 1] = x[h, 1] + my
-        out[q, 2] = x[h, 2] + mz
+def _slide_sweeps(x, v, held, normals, forces, resistance, dt, first, second, k, c, kb, l0, d0,
+                  one_sided, start, middle, spring):
+    """SLIDE_SWEEPS Jacobi sweeps of the frictionless sliding, in place: each moves every held
+    contact particle h = held[q] by :func:`_slide_move` of its internal force forces[q] (N),
+    in the tangent plane of the tool normal normals[q], its velocity gaining the move over dt,
+    then recomputes the forces. resistance (n,): the summed k + c / dt of each particle's
+    springs, N/m."""
+    for _ in range(SLIDE_SWEEPS):
+        for q in range(len(held)):
+            h = held[q]
+            mx, my, mz = _slide_move(forces[q, 0], forces[q, 1], forces[q, 2], normals[q, 0],
+                                     normals[q, 1], normals[q, 2], _slide_scale(resistance[h]))
+            x[h, 0] += mx
+            x[h, 1] += my
+            x[h, 2] += mz
+            v[h, 0] += mx / dt
+            v[h, 1] += my / dt
+            v[h, 2] += mz / dt
+        particle_forces(x, v, held, first, second, k, c, kb, l0, d0, one_sided, start, middle,
+                        spring, forces)
 
 
 @numba.njit(**JIT)
-def _slide_sweep(x, v, held, surface, normals, forces, resistance, dt, first, second, k, c, kb,
-                 l0, d0, one_sided, start, middle, spring, targets):
-    """Move each held contact particle held[q] to surface[q] (m, its place on the tool), its
-    velocity gaining the displacement over dt; recompute its internal force forces[q] (N) there
-    and the target of the next sweep (:func:`_slide_targets`, at the tool normals normals)."""
+def _move_held(x, v, held, targets, dt, first, second, k, c, kb, l0, d0, one_sided, start,
+               middle, spring, forces):
+    """Move each held contact particle held[q] to targets[q] (m), its velocity gaining the
+    displacement over dt, and recompute its internal force forces[q] (N) there."""
     for q in range(len(held)):
         h = held[q]
         for a in range(3):
-            v[h, a] += (surface[q, a] - x[h, a]) / dt
-            x[h, a] = surface[q, a]
+            v[h, a] += (targets[q, a] - x[h, a]) / dt
+            x[h, a] = targets[q, a]
     particle_forces(x, v, held, first, second, k, c, kb, l0, d0, one_sided, start, middle,
                     spring, forces)
-    _slide_targets(x, held, normals, forces, resistance, targets)
 
 
 @numba.njit(**JIT)
@@ -633,15 +637,13 @@ class Engine:
         held (h,) on the tool at ``pose``: moves them in place, updates their internal forces
         ``forces`` (h, 3) N in place; returns the tool normals (h, 3) at their new places."""
         x, v, net = self.positions, self.velocities, self.network
-        targets = np.empty((len(held), 3))
-        _slide_targets(x, held, normals, forces, self._slide_resistance, targets)
-        for _ in range(SLIDE_SWEEPS):
-            _, surface, normals = self.tool.signed_distance(pose, targets)
-            normals = np.ascontiguousarray(normals)
-            _slide_sweep(x, v, held, surface, normals, forces, self._slide_resistance, self.dt,
-                         net.first, net.second, net.stiffness, net.damping, net.bending,
-                         net.rest_length, net.rest_direction, net.one_sided, net.adjacency_start,
-                         net.adjacency_middle, net.adjacency_spring, targets)
+        springs = (net.first, net.second, net.stiffness, net.damping, net.bending,
+                   net.rest_length, net.rest_direction, net.one_sided, net.adjacency_start,
+                   net.adjacency_middle, net.adjacency_spring)
+        _slide_sweeps(x, v, held, normals, forces, self._slide_resistance, self.dt, *springs)
+        _, surface, normals = self.tool.signed_distance(pose, x[held])
+        _move_held(x, v, held, surface, self.dt, *springs, forces)
+        normals = np.ascontiguousarray(normals)
         return normals
 
     def contact_model(self) -> LinearContactModel:
