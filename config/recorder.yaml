@@ -17,7 +17,8 @@ session_recorder:
     scene_path: ''                      # scene YAML, attached to the file (the simulator's)
     model_hash: ''                      # model content hash (the simulator's)
     chunk_period: 1.0                   # s: a chunk is written and fsynced this long after its
-                                        # first message: the most a crash can lose
+                                        # first message: a crash loses at most this, the
+                                        # poll period and the time of a write
     chunk_max_bytes: 4194304            # a chunk is also written once this large
     compression: zstd                   # zstd, lz4 or none
     compression_level: 1

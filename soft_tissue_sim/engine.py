@@ -13,17 +13,16 @@ One :meth:`Engine.step` with the tool pose of this step (scene frame):
 2. Displacement-driven contact (step 4): those particles are set onto the tool surface, their
    velocity is their displacement over dt; they are held (not integrated) this step, like the
    particles fixed to hard tissue. Held on the surface, they slide on it without friction
-   (**choice**): :data:`SLIDE_SWEEPS` Jacobi sweeps move each one along the tangential part of
-   its internal force (by :data:`SLIDE_RELAXATION` times that force over the summed k + c / dt
-   of its springs: a sliding particle's velocity gains its displacement over dt, so its damping
-   resists like a stiffness c / dt), in the tangent plane of the tool where it was placed; then
-   one query of the tool sets each back onto the closest surface point, so that the tissue
-   under the tool finds its tangential equilibrium over a few steps. Without the sliding, the closest
-   point of a tool pressing down lies radially out from the tool's centre: the contact dragged
-   the surface outward (by 1.1 mm, 49% radial strain, under a 10 mm sphere 4 mm deep, where
-   frictionless Hertz contact moves it slightly inward), compressed the tissue under the tool
-   beyond where a spring network inverts tets, and the force fell below Hertz's law
-   (test/test_hertz.py).
+   (**choice**): :data:`SLIDE_SWEEPS` Jacobi sweeps move each one along the tangential part of its
+   internal force (by :data:`SLIDE_RELAXATION` times that force over the summed k + c / dt of its
+   springs: a sliding particle's velocity gains its displacement over dt, so its damping resists
+   like a stiffness c / dt), in the tangent plane of the tool where it was placed; then one query of
+   the tool sets each back onto the closest surface point, so that the tissue under the tool finds
+   its tangential equilibrium over a few steps. Without the sliding, the closest point of a tool
+   pressing down lies radially out from the tool's centre: the contact dragged the surface outward
+   (by 1.1 mm, 49% radial strain, under a 10 mm sphere 4 mm deep, where frictionless Hertz contact
+   moves it slightly inward), compressed the tissue under the tool beyond where a spring network
+   inverts tets, and the force fell below Hertz's law (test/test_hertz.py).
 3. Release, judged at placement, before the sliding: a contact particle whose internal force
    there points out of the tool (f . n > 0, n the outward tool normal) is being pulled off the
    tool by the tissue: it is released and integrated freely instead (the tool pushes, it does
@@ -138,18 +137,19 @@ class LinearContactModel:
 
     position : (3,) x0, m, the tool reference point of the step
     force : (3,) F0, N; torque : (3,) N m, held constant
-    jacobian : (3, 3) K, N/m: the passive part of dF/dx, the change of the next step's force,
-        which is evaluated before the free particles move (elastic part; the damping term
-        follows the tool's velocity and stays in F0). Moving the tool by dx moves each held
-        contact particle c by (n_c . dx) n_c (n_c the tool normal there), then the sliding
-        sweeps of step 2 move it tangentially; each motion changes the forces on the held
-        particles through the springs' stiffness matrices K_e (:func:`~.forces.
-        spring_jacobian`), the particles out of contact staying where they are. Left out: the
-        tool's curvature (a sideways motion also turns the normals, by dx / R on a sphere of
-        radius R, and so the normal forces: about f_n / R of lateral stiffness per particle,
-        10% of K's largest entry in test/test_engine.py's press). K is the nearest symmetric
-        negative semidefinite matrix to its symmetric part: a conservative spring, so that
-        rendering it is passive, like the contact compliance of SOFA's LCPForceFeedback.
+    jacobian : (3, 3) K, N/m: the passive part of dF/dx, the change of the next step's force, which
+        is evaluated before the free particles move (elastic part; the damping term follows the
+        tool's velocity and stays in F0). Moving the tool by dx moves each held contact particle c
+        by (n_c . dx) n_c (n_c the tool normal there), then the sliding sweeps of step 2 move it
+        tangentially; each motion changes the forces on the held particles through the springs'
+        stiffness matrices K_e (:func:`~.forces.spring_jacobian`), the particles out of contact
+        staying where they are. Left out: the tool's curvature (a sideways motion also turns the
+        normals, by dx / R on a sphere of radius R, and so the normal forces: about f_n / R of
+        lateral stiffness per particle, 10% of K's largest entry in test/test_engine.py's press),
+        and the damping's response to the sliding moves, which the real sweeps feel (4.5% of K's
+        largest entry at zeta = 1). K is the nearest symmetric negative semidefinite matrix to its
+        symmetric part: a conservative spring, so that rendering it is passive, like the contact
+        compliance of SOFA's LCPForceFeedback.
     :meth:`force_at` renders F(x) projected onto the cone of forces within
     :data:`RENDER_CONE_DEGREES` of F0 (**choice**: the resultant of a frictionless contact lies
     among the tool normals of its contact particles, which tilt little over the short motion

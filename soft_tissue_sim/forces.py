@@ -13,11 +13,11 @@ flexural term is computed as -k_b (theta / s) (d0 - (d . d0) d), which is smooth
 and exactly zero at theta = 0 (MODEL.md's guard: zero where s < 1e-12). theta / s comes from an
 inlined polynomial instead of ``math.atan2``, a scalar library call that keeps the loop from
 vectorising (MEASURED.md): up to 90 degrees a polynomial in 1 - cos(theta) with no division and
-no square root (:func:`_theta_over_sine`; the force pass is bound by those: dropping one of each
-took the pass of the default scene from 0.25 to 0.17 ms), beyond it one in tan(theta / 4)
-from cos(theta / 2) = |d + d0| / 2 (:func:`_angle_over_sine`), both with relative errors below
-1e-10. The vectorised passes evaluate the first only and go over the springs again, with both,
-in the rare step in which a spring has turned by more than 90 degrees.
+no square root (:func:`_theta_over_sine`; the force pass is bound by those: see the figures
+below), beyond it one in tan(theta / 4) from cos(theta / 2) = |d + d0| / 2
+(:func:`_angle_over_sine`), both with relative errors below 1e-10. The vectorised passes
+evaluate the first only, flag the springs turned by more than 90 degrees, and compute those
+again with the second (rare: a mesh distorted that far).
 
 Effective material. A Lloyd spring network represents Poisson's ratio 1/4 only, and its Young's
 modulus depends on the mesh: measured in uniaxial compression, 0.87 E (and nu 0.09) on the
@@ -357,7 +357,8 @@ def _spring_force_of(r, w, k, c, kb, l0, d0, one_sided, e, wide, out):
 @numba.njit(**JIT)
 def _spring_forces(r, w, k, c, kb, l0, d0, one_sided, out, turned):
     """Per spring e, from r = x_j - x_i and w = v_j - v_i (both (3, S)): out[0:3, e] the force
-    on particle i, N (see :func:`spring_force`). turned : (S,) uint8 scratch."""
+    on particle i, N (see :func:`spring_force`). turned (S,) uint8, out: the springs turned by
+    more than 90 degrees (computed twice, the second time exactly)."""
     count = 0
     for e in range(r.shape[1]):
         flag = _spring_force_of(r, w, k, c, kb, l0, d0, one_sided, e, False, out)
@@ -393,12 +394,12 @@ def _spring_forces_and_system(r, k, c, kb, l0, d0, one_sided, dt, out, turned):
     the damping term, N; out[3, e] = a = dt c + dt^2 (k_along - k_across) and
     out[4, e] = b = dt^2 k_across, and r[:, e] replaced by the unit u, so that
     (dt C_e + dt^2 K_e) w = a (u . w) u + b w for a relative vector w (the positive
-    semidefinite :func:`spring_jacobian`; a = b = 0 for an inactive spring). turned (S,) uint8:
-    set for the springs turned by more than 90 degrees, whose flexural term this pass leaves to
-    :func:`_spring_system` (module docstring); returns their number. (Measured: a separate pass
-    over the springs for
-    the coefficients cost 0.11-0.14 ms; a separate output array for u, 3% of a step; a sixth
-    output row of ``out`` stops the vectorisation.)"""
+    semidefinite :func:`spring_jacobian`; a = b = 0 for an inactive spring). turned (S,) uint8,
+    out: set for the springs turned by more than 90 degrees, whose force this pass computes with
+    the polynomial beyond its range and :func:`_spring_system` computes again (module
+    docstring); returns their number. (Measured: a separate pass over the springs for the
+    coefficients cost 0.11-0.14 ms; a separate output array for u, 3% of a step; a sixth output
+    row of ``out`` stops the vectorisation.)"""
     count = 0
     for e in range(r.shape[1]):
         flag = _spring_system_of(r[0, e], r[1, e], r[2, e], k, c, kb, l0, d0, one_sided, dt, e,

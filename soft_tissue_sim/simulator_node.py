@@ -19,10 +19,11 @@ Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`; frame = the
   zero quaternion, is ignored (throttled warning, counted); an empty frame id is taken as the
   scene frame.
 - out ``feedback_wrench`` (geometry_msgs/WrenchStamped, scene frame, N and N m; best effort): the
-  force of the tissue on the tool (= on the user's hand: pressing down into an organ gives an
-  upward force), published on every tool pose, at once, from the executor thread: the last
-  step's linear contact model (:meth:`~.engine.LinearContactModel.force_at`) evaluated at the new
-  pose, stamped with the pose's stamp so that round trips can be matched. Nothing waits for a
+  force of the tissue on the tool (= on the user's hand: pressing down into an organ gives an upward
+  force), published on every tool pose, at once, from the executor thread: the last step's linear
+  contact model (:meth:`~.engine.LinearContactModel.wrench_at`: the force within a cone around the
+  step's, its torque scaled with it, both zero once the tool withdraws) evaluated at the new pose,
+  stamped with the pose's stamp so that round trips can be matched. Nothing waits for a
   step: the answer costs tens of microseconds whatever the scene size, and renders the force at
   the pose rate when the physics runs slower than the poses (multirate, as SOFA's
   LCPForceFeedback).
