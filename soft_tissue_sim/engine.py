@@ -169,30 +169,43 @@ class LinearContactModel:
 
     def force_at(self, position: np.ndarray) -> np.ndarray:
         """Feedback force (3,) N for the tool reference point at ``position`` (3,) m."""
-        f = self.force + self.jacobian @ (np.asarray(position, np.float64) - self.position)
-        norm = float(np.linalg.norm(self.force))
-        if norm == 0.0:
-            return f
-        u = self.force / norm
-        along = float(f @ u)
-        lateral = f - along * u
-        across = float(np.linalg.norm(lateral))
-        slope = math.tan(math.radians(RENDER_CONE_DEGREES))
-        if across <= slope * along:            # inside the cone
-            return f
-        if slope * across <= -along:           # in its polar cone: the projection is the apex
-            return np.zeros(3)
-        along = (along + slope * across) / (1.0 + slope * slope)
-        return along * u + (slope * along / across) * lateral
+        return self.wrench_at(position)[:3]
 
     def wrench_at(self, position: np.ndarray) -> np.ndarray:
         """Feedback force and torque (6,) N, N m for the tool reference point at ``position``
-        (3,) m: :meth:`force_at`, and the torque scaled by the ratio of that force's size to
-        F0's (so that it too vanishes once the tool withdraws)."""
-        force = self.force_at(position)
-        norm = float(np.linalg.norm(self.force))
-        scale = float(np.linalg.norm(force)) / norm if norm > 0.0 else 0.0
-        return np.concatenate([force, scale * self.torque])
+        (3,) m: the force of :meth:`force_at`, and the torque scaled by the ratio of that
+        force's size to F0's (so that it too vanishes once the tool withdraws)."""
+        out = np.empty(6)
+        _render(self.position, self.force, self.torque, self.jacobian,
+                np.asarray(position, np.float64), math.tan(math.radians(RENDER_CONE_DEGREES)),
+                out)
+        return out
+
+
+@numba.njit(**JIT)
+def _render(x0, force, torque, jacobian, position, slope, out):
+    """:meth:`LinearContactModel.wrench_at` into out (6,): F = F0 + K (x - x0) projected onto
+    the cone of half-angle atan(slope) around F0, and the torque scaled by |F| / |F0| (a numba
+    kernel: the simulator answers every tool pose with it, at 1 kHz)."""
+    f = force + jacobian @ (position - x0)
+    norm = math.sqrt(force[0] * force[0] + force[1] * force[1] + force[2] * force[2])
+    if norm == 0.0:
+        out[:3] = f
+        out[3:] = 0.0
+        return
+    u = force / norm
+    along = f[0] * u[0] + f[1] * u[1] + f[2] * u[2]
+    lateral = f - along * u
+    across = math.sqrt(lateral[0] ** 2 + lateral[1] ** 2 + lateral[2] ** 2)
+    if across <= slope * along:            # inside the cone
+        out[:3] = f
+    elif slope * across <= -along:         # in its polar cone: the projection is the apex
+        out[:3] = 0.0
+    else:
+        along = (along + slope * across) / (1.0 + slope * slope)
+        out[:3] = along * u + (slope * along / across) * lateral
+    size = math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
+    out[3:] = torque * (size / norm)
 
 
 @numba.njit(**JIT)
@@ -558,8 +571,9 @@ class Engine:
 
     def _warm_up(self) -> None:
         """A step with the tool far from the tissue, then one with the tool on a surface
-        particle, compile (or load from numba's cache) every kernel of the free and the contact
-        paths, so that none compiles while a user is touching the tissue; then back to rest."""
+        particle and its contact model's rendering, compile (or load from numba's cache) every
+        kernel of the free and the contact paths, so that none compiles while a user is touching
+        the tissue; then back to rest."""
         x = self.model.rest_positions
         far = Pose(x.max(axis=0) + 10.0 * (self.tool.bounding_radius
                                            + float(np.ptp(x, axis=0).max())))
@@ -567,6 +581,7 @@ class Engine:
         if len(self.contact.candidates):
             self.reset()  # the contact step starts at its pose: no sweep in from far away
             self.step(Pose(x[self.contact.candidates[0]]))
+            self.contact_model().wrench_at(x[self.contact.candidates[0]])
         self.tool.project(far, x[:1])
         self.reset()
 
