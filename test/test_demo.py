@@ -141,6 +141,9 @@ def test_ctrl_c_stops_every_child_and_closes_the_recording(scene, tmp_path):
     while 'probing for' not in err:
         assert process.poll() is None and time.monotonic() < deadline, err
         err += process.stderr.readline()
+    # a second into the session: the loop closes on the first answer of the simulator's
+    # executor, and its physics thread (at nice 10) may not have stepped yet on a busy machine
+    time.sleep(1.0)
     process.send_signal(signal.SIGINT)
     out, rest = process.communicate(timeout=30)
     assert process.returncode == 130, err + rest
