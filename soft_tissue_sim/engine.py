@@ -99,6 +99,7 @@ SLIDE_RELAXATION = 0.7
 #: degrees; half-angle of the cone around the last step's force within which the local linear
 #: contact model renders (:meth:`LinearContactModel.force_at`)
 RENDER_CONE_DEGREES = 45.0
+_RENDER_SLOPE = math.tan(math.radians(RENDER_CONE_DEGREES))
 
 #: m; particles beyond this from the scene origin (or NaN) mean that the run has diverged (the
 #: explicit scheme beyond its step limit): the tissue-tissue push-out is skipped, the caller sees
@@ -177,8 +178,7 @@ class LinearContactModel:
         force's size to F0's (so that it too vanishes once the tool withdraws)."""
         out = np.empty(6)
         _render(self.position, self.force, self.torque, self.jacobian,
-                np.asarray(position, np.float64), math.tan(math.radians(RENDER_CONE_DEGREES)),
-                out)
+                np.asarray(position, np.float64), _RENDER_SLOPE, out)
         return out
 
 
@@ -452,17 +452,7 @@ def _symmetric_eigen(a):
 def _passive(jacobian):
     """The nearest symmetric negative semidefinite matrix to the symmetric part of a 3x3
     force Jacobian: a conservative spring that rendering cannot draw energy from."""
-    symmetric = 0.5 * (jacobian + jacobian.T)
-    a = -symmetric           # positive semidefinite iff every principal minor is >= 0
-    if (a[0, 0] >= 0.0 and a[1, 1] >= 0.0 and a[2, 2] >= 0.0
-            and a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0] >= 0.0
-            and a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0] >= 0.0
-            and a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1] >= 0.0
-            and a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
-            - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
-            + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]) >= 0.0):
-        return symmetric
-    values, vectors = _symmetric_eigen(symmetric)
+    values, vectors = _symmetric_eigen(0.5 * (jacobian + jacobian.T))
     clamped = (vectors * np.minimum(values, 0.0)) @ vectors.T
     return 0.5 * (clamped + clamped.T)
 
