@@ -46,6 +46,17 @@ A step after which the tissue is exactly at rest (every velocity zero, zero tota
 every particle not held, nothing held by the tool, nothing pushed out) is a fixed point: while
 the tool touches nothing, the next steps skip the force pass, the integrator and the push-out,
 which would leave every bit of the state as it is (the default scene before the first touch).
+After a release the tissue only comes close to rest: its lowest modes are lightly damped (the
+damping acts along the springs), and the default scene still wobbles by tens of micrometres
+10 s after a press. So the tissue also falls asleep (**choice**, as rigid-body engines put
+bodies to sleep): once no particle has moved faster than ``sleep_speed`` for ``sleep_time``
+while the tool touched nothing and nothing was pushed out, every velocity is set to zero and the
+steps are skipped as at rest, until the tool touches the tissue again. Over a window of half the
+lowest period, the speed bounds the amplitude left (0.1 mm/s for 0.5 s at the defaults, under
+16 um for modes above 1 Hz). Measured on the default scene: it falls asleep 11.5 s after the
+release of a 6 mm press, 1.4 um from its rest shape, a few hundredths of a pixel of the demo's
+view, and each step after that costs what one at rest does. The decision depends on the state
+alone, so it is as deterministic as the steps.
 
 The engine is deterministic: the same model, parameters and sequence of poses give bit-identical
 positions and forces on one machine, whatever numba's thread count and in any process
@@ -100,6 +111,10 @@ SLIDE_RELAXATION = 0.7
 #: contact model renders (:meth:`LinearContactModel.force_at`)
 RENDER_CONE_DEGREES = 45.0
 _RENDER_SLOPE = math.tan(math.radians(RENDER_CONE_DEGREES))
+
+#: m/s and s: defaults of the sleeping of the tissue (module docstring)
+SLEEP_SPEED = 1e-4
+SLEEP_TIME = 0.5
 
 #: m; particles beyond this from the scene origin (or NaN) mean that the run has diverged (the
 #: explicit scheme beyond its step limit): the tissue-tissue push-out is skipped, the caller sees
@@ -484,6 +499,16 @@ def _diverged(x, bound):
 
 
 @numba.njit(**JIT)
+def _slower_than(v, speed):
+    """Whether every velocity component is below ``speed`` in magnitude (v (n, 3) m/s)."""
+    for i in range(v.shape[0]):
+        for a in range(3):
+            if not abs(v[i, a]) < speed:
+                return False
+    return True
+
+
+@numba.njit(**JIT)
 def _at_rest(v, f_int, weight, held):
     """Whether every velocity is zero and the total force f_int + weight on every particle not
     held is zero: then an integrator step (and the push-out, which finds nothing new) leaves
@@ -510,6 +535,8 @@ class Engine:
         micrometre would drop every contact for a step and the force would chatter between full
         and zero while the compressed tissue catches up with the tool; the default 0.1 mm keeps
         the contact of a tool that backs off at up to 0.1 m/s at dt = 1 ms.
+    sleep_speed : m/s, sleep_time : s, the sleeping of the tissue (module docstring);
+        sleep_speed 0 keeps it awake
     integrator_options : passed to the integrator (``tolerance``, ``velocity_tolerance``,
         ``max_iterations`` of the implicit one)
 
@@ -522,12 +549,18 @@ class Engine:
     """
 
     def __init__(self, model: TissueModel, tool: Tool, integrator: str = DEFAULT_INTEGRATOR,
-                 dt: float = 1e-3, skin: float = 1e-4, **integrator_options) -> None:
+                 dt: float = 1e-3, skin: float = 1e-4, sleep_speed: float = SLEEP_SPEED,
+                 sleep_time: float = SLEEP_TIME, **integrator_options) -> None:
         if integrator not in INTEGRATORS:
             raise EngineConfigError(f'integrator must be one of {", ".join(INTEGRATORS)}, '
                                     f'got {integrator!r}')
         if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
             raise EngineConfigError(f'dt must be a positive number of seconds, got {dt!r}')
+        for name, value in (('sleep_speed', sleep_speed), ('sleep_time', sleep_time)):
+            if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= 0):
+                raise EngineConfigError(f'{name} must be a number >= 0, got {value!r}')
+        self.sleep_speed = float(sleep_speed)
+        self._sleep_steps = max(1, round(sleep_time / dt))
         self.model = model
         self.tool = tool
         self.dt = float(dt)
@@ -584,6 +617,7 @@ class Engine:
         self.integrator.reset()
         self._was_held[:] = False
         self._still = False
+        self._quiet = 0
         self._pose: Pose | None = None
         self._model = LinearContactModel(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros((3, 3)))
 
@@ -608,8 +642,8 @@ class Engine:
         self._pose = pose
         self.time += dt
         if len(held_contacts) == 0 and len(released) == 0 and self._still:
-            # the last step left the tissue at rest and the tool touches nothing: this step
-            # would leave it as it is
+            # the last step left the tissue at rest or asleep and the tool touches nothing:
+            # this step would leave it as it is (asleep: as it was)
             return StepResult(self.time, self._zero, self._zero, held_contacts, released,
                               self.integrator.iterations)
         f_int = self.integrator.forces(field, x, v, self.internal_forces)
@@ -630,9 +664,15 @@ class Engine:
             self._model = LinearContactModel(pose.position.copy(), self._zero, self._zero,
                                              np.zeros((3, 3)))
         self.integrator.advance(field, x, v, f_int, self._weight, held)
+        pushed = 0
         if self.tissue is not None and not _diverged(x, DIVERGED):
-            still = self.tissue.resolve(x, v, skip=held_contacts) == 0 and still
-        self._still = still
+            pushed = self.tissue.resolve(x, v, skip=held_contacts)
+        quiet = (len(held_contacts) == 0 and len(released) == 0 and pushed == 0
+                 and _slower_than(v, self.sleep_speed))
+        self._quiet = self._quiet + 1 if quiet else 0
+        if self._quiet >= self._sleep_steps:
+            v[:] = 0.0                                   # asleep
+        self._still = (still and pushed == 0) or self._quiet >= self._sleep_steps
         return StepResult(self.time, self._model.force, self._model.torque, held_contacts,
                           released, self.integrator.iterations)
 
@@ -650,6 +690,12 @@ class Engine:
         _move_held(x, v, held, surface, self.dt, *springs, forces)
         normals = np.ascontiguousarray(normals)
         return normals
+
+    @property
+    def resting(self) -> bool:
+        """Whether the last step left the tissue at rest or asleep: until the tool touches it,
+        the next steps leave the state as it is and cost almost nothing."""
+        return self._still
 
     def contact_model(self) -> LinearContactModel:
         """Local linear contact model of the last step (zero before the first step)."""

@@ -373,7 +373,11 @@ class ImplicitEuler:
 
     tolerance : relative residual of the linear solve (preconditioned norm)
     velocity_tolerance : m/s; the solve also stops when the mass-weighted RMS velocity correction
-        it would still make is below this (a model at rest needs no iterations)
+        it would still make is below this (a model at rest needs no iterations). It must stay
+        far below the speeds of a settling tissue: at 1e-5 m/s the solves near rest stopped
+        after 0-1 iterations, which dissipate almost nothing, and the default scene kept
+        wobbling by 60 um at 0.5 mm/s with no end (its energy stalled 10 s after a press);
+        at 1e-8 it decays steadily, and in contact the relative ``tolerance`` decides alone.
     max_iterations : CG iteration cap per step
     After :meth:`advance`, ``iterations`` is the number of CG iterations of that step.
     """
@@ -381,7 +385,7 @@ class ImplicitEuler:
     name = 'implicit'
 
     def __init__(self, network: SpringNetwork, masses: np.ndarray, dt: float,
-                 tolerance: float = 1e-2, velocity_tolerance: float = 1e-5,
+                 tolerance: float = 1e-2, velocity_tolerance: float = 1e-8,
                  max_iterations: int = 30) -> None:
         self.network = network
         self.dt = float(dt)

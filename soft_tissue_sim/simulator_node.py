@@ -47,8 +47,9 @@ Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`; frame = the
   local: late subscribers get them.
 - out ``/diagnostics`` (diagnostic_msgs/DiagnosticArray) at ``diagnostics_rate``: physics rate
   reached, step time, real-time factor, overruns, contacts, force, contact time per organ
-  (wall-clock seconds during which the tool held particles of that organ), model hash and scene
-  path. WARN when the physics cannot keep up (the force is then rendered between steps by the
+  (wall-clock seconds during which the tool held particles of that organ), whether the tissue
+  rests (at rest or asleep: steps then cost almost nothing, :mod:`.engine`), model hash and
+  scene path. WARN when the physics cannot keep up (the force is then rendered between steps by the
   linear contact model), ERROR after a failed or diverged step.
 
 Parameters (read only; ``ros2 param describe /simulator NAME``; ``config/simulator.yaml``):
@@ -484,7 +485,8 @@ class Simulator(Node):
             'step_time_max_ms': f'{step_max * 1e3:.3f}',
             'steps': steps, 'simulated_time_s': f'{simulated:.4f}',
             'running_time_s': f'{now - stats.started:.4f}', 'overruns': overruns,
-            'failed_steps': failures, 'paused': self._paused, 'contacts': contacts,
+            'failed_steps': failures, 'paused': self._paused,
+            'tissue_resting': self.engine.resting, 'contacts': contacts,
             'force_N': f'{force:.4f}', 'tool_poses': self.poses,
             'refused_tool_poses': self.refused_poses,
             'integrator': self._integrator, 'dt_s': self.engine.dt,

@@ -164,6 +164,46 @@ def test_press_hold_release_recovers_the_rest_shape_and_bending_speeds_it_up():
     assert 0 < t_bending < 0.8 * t_plain
 
 
+def settle(engine: Engine, seconds: float) -> list[float]:
+    """Press 6 mm (0.4 s), lift off, and step for ``seconds`` with the tool away; the energy
+    after each of those steps, J."""
+    for k in range(400):
+        engine.step(Pose([0.003, 0.002, TOP + 0.008 - 0.006 * min(1.0, k / 200)]))
+    energy = []
+    for _ in range(round(seconds / engine.dt)):
+        engine.step(Pose([0.0, 0.0, 0.2]))
+        energy.append(engine.energy())
+    return energy
+
+
+def test_released_tissue_keeps_losing_energy_at_the_default_solver_tolerances():
+    # the solver's velocity floor once stopped the solves near rest after 0-1 iterations, which
+    # dissipate nothing: the energy stalled at 1e-8 of the press's (E(4 s) / E(1 s) = 0.05)
+    model = block(zeta=0.2, beta=0.05, gravity=(0.0, 0.0, 0.0))
+    energy = settle(Engine(model, SphereTool(0.008), sleep_speed=0.0), 4.0)
+    assert energy[3999] < 1e-3 * energy[999]
+
+
+def test_released_tissue_falls_asleep_near_its_rest_shape_and_wakes_on_a_touch():
+    model = block(zeta=0.2, beta=0.05, gravity=(0.0, 0.0, 0.0))
+    runs = []
+    for _ in range(2):
+        engine = Engine(model, SphereTool(0.008))
+        settle(engine, 3.0)
+        runs.append(engine.positions.copy())
+        asleep = engine.positions.copy()
+        assert engine.resting
+        assert np.array_equal(engine.velocities, np.zeros_like(engine.velocities))
+        assert np.abs(asleep - model.rest_positions).max() < 1e-5
+        engine.step(Pose([0.0, 0.0, 0.2]))
+        assert np.array_equal(engine.positions, asleep)    # asleep: the step leaves it as it is
+    assert np.array_equal(*runs)                             # and it falls asleep identically
+    for k in range(100):                                     # a touch wakes it
+        result = engine.step(Pose([0.0, 0.0, TOP + 0.008 - 0.002 * min(1.0, k / 50)]))
+    assert len(result.contacts) and result.force[2] > 0.0 and not engine.resting
+    assert not np.array_equal(engine.positions, asleep)
+
+
 def liver_and_gallbladder():
     """A liver-like block (bottom fixed) with a gallbladder-like block resting on it, 1 mm apart,
     joined by contact-only repulsive springs."""
