@@ -279,10 +279,22 @@ def test_sliding_contact_stays_smooth_and_pushing_in_strongly_damped_tissue(youn
         np.percentile(jumps, 99), np.abs(forces[:, 2]).mean())
 
 
-def test_local_contact_model_is_the_stiffness_of_the_next_step():
+def elastic_step(engine: Engine, model, pose: Pose):
+    """One step; returns its result and the elastic part of its feedback force (N): the internal
+    forces without the damping term on its contact particles at the state of the force pass."""
+    x = engine.positions.copy()
+    result = engine.step(pose)
+    c = result.contacts
+    x[c] = engine.positions[c]
+    return result, forces.internal_forces(model, x, np.zeros_like(x))[c].sum(axis=0)
+
+
+@pytest.mark.parametrize('zeta', [0.0, 1.0])
+def test_local_contact_model_is_the_stiffness_of_the_next_step(zeta):
     """K = dF/dx: two identical engines step from the same state with the tool at x and at
-    x + h e_k; their forces differ by K h e_k (undamped, so that only the springs respond)."""
-    model = block(zeta=0.0, beta=0.1, gravity=(0.0, 0.0, 0.0))
+    x + h e_k; the elastic parts of their forces differ by K h e_k (the damping term, which
+    follows the tool's velocity, is left out of K: with zeta = 1 it triples the difference)."""
+    model = block(zeta=zeta, beta=0.1, gravity=(0.0, 0.0, 0.0))
     engines = [Engine(model, SphereTool(0.008)) for _ in range(4)]
     base = Pose([0.0, 0.0, TOP + 0.008 - 0.004])
     for k in range(100):
@@ -295,18 +307,19 @@ def test_local_contact_model_is_the_stiffness_of_the_next_step():
     assert np.linalg.eigvalsh(jacobian).max() <= 1e-12 * np.abs(jacobian).max()
     assert -jacobian[2, 2] > 10.0                       # N/m: pressing deeper pushes back harder
     h = 2e-6
-    reference = engines[0].step(base)
+    reference, reference_force = elastic_step(engines[0], model, base)
     columns = []
     for axis, engine in enumerate(engines[1:]):
-        moved = engine.step(Pose(base.position + h * np.eye(3)[axis]))
+        moved, moved_force = elastic_step(engine, model, Pose(base.position + h * np.eye(3)[axis]))
         assert np.array_equal(moved.contacts, reference.contacts)
-        columns.append((moved.force - reference.force) / h)
+        columns.append((moved_force - reference_force) / h)
     measured = np.column_stack(columns)
     symmetric = 0.5 * (measured + measured.T)
     assert np.linalg.eigvalsh(symmetric).max() < 0.0     # the passive projection changes nothing
     # the normal stiffness within 5% (the flexural term is linearised in K: a few per cent with
-    # beta = 0.1; measured 2.8%), the lateral terms within 10% of it (K leaves out the sphere's
-    # curvature, which turns the normals as it moves sideways: measured 9.2%)
+    # beta = 0.1; measured 2.2% undamped, 3.7% at zeta = 1, where the sliding's damping, left
+    # out of K, shows), the lateral terms within 10% of it (K leaves out the sphere's
+    # curvature, which turns the normals as it moves sideways: measured 9.0% and 4.5%)
     scale = np.abs(jacobian).max()
     assert abs(symmetric[2, 2] - jacobian[2, 2]) < 0.05 * scale
     assert np.abs(symmetric - jacobian).max() < 0.1 * scale
