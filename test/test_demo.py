@@ -92,8 +92,8 @@ def test_demo_runs_the_workstation_and_prints_the_summary(scene, tmp_path):
     assert 0.0 < summary['real_time_factor'] <= 1.05
     assert summary['device_poses'] > 1000                     # 1 kHz device, loaded machine
     assert summary['answered_fraction'] > 0.5
-    assert 0.0 < summary['p50_ms'] <= summary['p99_ms'] < 100.0
-    assert 0.0 < summary['feedback_p50_ms'] <= summary['feedback_p99_ms'] < 100.0
+    assert 0.0 < summary['p50_ms'] <= summary['p99_ms'] < 100.0, summary
+    assert 0.0 < summary['feedback_p50_ms'] <= summary['feedback_p99_ms'] < 100.0, summary
     # it pressed the left block, never the right one
     assert summary['contact_time_s']['left'] > 0.3
     assert summary['contact_time_s']['right'] == 0.0
