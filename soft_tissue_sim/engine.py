@@ -468,7 +468,13 @@ def _passive(jacobian):
     """The nearest symmetric negative semidefinite matrix to the symmetric part of a 3x3
     force Jacobian: a conservative spring that rendering cannot draw energy from."""
     values, vectors = _symmetric_eigen(0.5 * (jacobian + jacobian.T))
-    clamped = (vectors * np.minimum(values, 0.0)) @ vectors.T
+    clamped = np.empty((3, 3))
+    for i in range(3):  # V min(values, 0) V^T in loops: numba's @ calls BLAS, 10 us a step
+        for j in range(3):
+            total = 0.0
+            for k in range(3):
+                total += vectors[i, k] * min(values[k], 0.0) * vectors[j, k]
+            clamped[i, j] = total
     return 0.5 * (clamped + clamped.T)
 
 
@@ -491,11 +497,11 @@ def _hold(contacts, contact_forces, fixed, f_int, held, was_held):
 @numba.njit(**JIT)
 def _diverged(x, bound):
     """Whether any coordinate of x is non-finite or beyond +-bound."""
-    for i in range(x.shape[0]):
-        for a in range(3):
-            if not abs(x[i, a]) < bound:
-                return True
-    return False
+    flat = x.reshape(-1)
+    inside = True
+    for q in range(len(flat)):  # no early exit: the loop vectorises
+        inside &= abs(flat[q]) < bound
+    return not inside
 
 
 @numba.njit(**JIT)
