@@ -58,7 +58,8 @@ def models() -> dict[str, TissueModel]:
 
 
 def kernel_time(engine: Engine) -> float:
-    """Best time of forces + integrator update on a copy of the engine's state, s."""
+    """Best time of forces + integrator update of every island on a copy of the engine's
+    state, s."""
     x, v = engine.positions.copy(), engine.velocities.copy()
     held = engine.model.fixed.copy()
     internal = np.zeros_like(x)
@@ -67,8 +68,11 @@ def kernel_time(engine: Engine) -> float:
     for _ in range(20):
         xs, vs = x.copy(), v.copy()
         start = time.perf_counter()
-        engine.integrator.forces(engine.field, xs, vs, internal)
-        engine.integrator.advance(engine.field, xs, vs, internal, weight, held)
+        for island in engine.islands:
+            p = island.particles
+            island.integrator.forces(island.field, xs[p], vs[p], internal[p])
+            island.integrator.advance(island.field, xs[p], vs[p], internal[p], weight[p],
+                                      held[p])
         best = min(best, time.perf_counter() - start)
     return best
 

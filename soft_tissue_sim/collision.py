@@ -326,7 +326,8 @@ def _resolve(x, v, blocked, pair_shift, pair_near_moved, shift_offsets, shift_wa
         side (0: the pair's first organ, 1: its second), squared allowance, near flag;
         shift_watch : CSR by pair of the watch rows of its near particles; entry_watch : (e,)
         the watch row of each entry's particle
-    returns : the number of distinct particles moved, or -1 - s (nothing changed) if a particle
+    returns : the number of distinct particles moved (listed in moved[:count]), or -1 - s
+        (nothing changed) if a particle
         of pair s has moved farther than its allowance, relative to the pair's mean motion,
         since the pair's lists were built
     """
@@ -382,12 +383,14 @@ def _resolve(x, v, blocked, pair_shift, pair_near_moved, shift_offsets, shift_wa
             v[i, 2] -= vn * nz
         moved[count] = i
         count += 1
-    distinct = 0  # a particle pushed out of two organs counts once
+    distinct = 0  # a particle pushed out of two organs counts once; moved[:distinct] lists them
     for k in range(count):
-        if blocked[moved[k]] == 0:
-            blocked[moved[k]] = 2
+        i = moved[k]
+        if blocked[i] == 0:
+            blocked[i] = 2
+            moved[distinct] = i
             distinct += 1
-    for k in range(count):
+    for k in range(distinct):
         blocked[moved[k]] = 0
     return distinct
 
@@ -539,6 +542,12 @@ class TissueCollision:
         self._pair_shift = np.zeros((len(pairs), 3))
         self._pair_near_moved = np.zeros((len(pairs), 2))
         self._moved = np.empty(len(self._entry_particle), dtype=np.int64)     # kernel scratch
+        self._count = 0
+
+    @property
+    def moved(self) -> np.ndarray:
+        """(m,) int: the particles that the last :meth:`resolve` moved (a view: copy to keep)."""
+        return self._moved[:self._count]
 
     @property
     def candidates(self) -> int:
@@ -560,6 +569,7 @@ class TissueCollision:
                     or array.shape != (self.model.n_particles, 3)):
                 raise ValueError(f'{name} must be a C-contiguous float64 '
                                  f'({self.model.n_particles}, 3) array')
+        self._count = 0
         if len(self._watch) == 0:
             return 0
         if skip is not None:
@@ -568,6 +578,7 @@ class TissueCollision:
             for _ in range(len(self._pairs) + 1):
                 count = self._resolve(positions, velocities)
                 if count >= 0:
+                    self._count = count
                     return count
                 stale = -1 - count
                 self._pairs[stale] = self._build_pair(positions, *self._pairs[stale].organs)

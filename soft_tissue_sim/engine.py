@@ -42,21 +42,25 @@ One :meth:`Engine.step` with the tool pose of this step (scene frame):
 F is the force the tissue exerts on the tool, which the device applies to the user's hand:
 pressing down into an organ gives an upward F.
 
-A step after which the tissue is exactly at rest (every velocity zero, zero total force on
-every particle not held, nothing held by the tool, nothing pushed out) is a fixed point: while
-the tool touches nothing, the next steps skip the force pass, the integrator and the push-out,
-which would leave every bit of the state as it is (the default scene before the first touch).
-After a release the tissue only comes close to rest: its lowest modes are lightly damped (the
-damping acts along the springs), and the default scene still wobbles by tens of micrometres
-10 s after a press. So the tissue also falls asleep (**choice**, as rigid-body engines put
-bodies to sleep): once no particle has moved faster than ``sleep_speed`` for ``sleep_time``
-while the tool touched nothing and nothing was pushed out, every velocity is set to zero and the
-steps are skipped as at rest, until the tool touches the tissue again. Over a window of half the
-lowest period, the speed bounds the amplitude left (0.1 mm/s for 0.5 s at the defaults, under
-16 um for modes above 1 Hz). Measured on the default scene: it falls asleep 11.5 s after the
-release of a 6 mm press, 1.4 um from its rest shape, a few hundredths of a pixel of the demo's
-view, and each step after that costs what one at rest does. The decision depends on the state
-alone, so it is as deterministic as the steps.
+Islands (**choice**, as rigid-body engines keep islands): the organs that interface springs
+join, directly or through others, form an island (:func:`island_ranges`; in the default scene
+the liver with the gallbladder, and the kidney), which no spring joins to the rest, so each has
+its own force pass and its own linear solve (:class:`Island`), and each rests on its own. An
+island after whose step it is exactly at rest (every velocity zero, zero total force on every
+particle not held, the tool holding none of it, nothing of it pushed out) is at a fixed point:
+until the tool touches it or the push-out moves it, the steps skip it, which leaves every bit
+of it as it is (the whole default scene before the first touch; the kidney while the liver is
+pressed, which saves 11% of such a step). After a release an island only comes close to rest:
+its lowest modes are lightly damped (the damping acts along the springs), and the default
+scene's liver still wobbles by tens of micrometres 10 s after a press. So an island also falls
+asleep (**choice**): once none of its particles has moved faster than ``sleep_speed`` for
+``sleep_time`` while the tool touched none of it and nothing of it was pushed out, its
+velocities are set to zero and it is skipped as at rest, until the tool touches it or the
+push-out moves it. Over a window of half the lowest period, the speed bounds the amplitude left
+(0.1 mm/s for 0.5 s at the defaults, under 16 um for modes above 1 Hz). Measured on the default
+scene: it falls asleep 11.5 s after the release of a 6 mm press, 1.4 um from its rest shape, a
+few hundredths of a pixel of the demo's view, and each step after that costs what one at rest
+does. The decisions depend on the state alone, so they are as deterministic as the steps.
 
 The engine is deterministic: the same model, parameters and sequence of poses give bit-identical
 positions and forces on one machine, whatever numba's thread count and in any process
@@ -89,9 +93,9 @@ import numpy as np
 
 from .collision import TissueCollision, ToolContact
 from .errors import InputError
-from .forces import (ForceField, elastic_energy, gravity_forces, kinetic_energy, particle_forces,
-                     spring_active, spring_jacobian, spring_network)
-from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS
+from .forces import (ForceField, SpringNetwork, elastic_energy, gravity_forces, kinetic_energy,
+                     particle_forces, spring_active, spring_jacobian, spring_network)
+from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS, ImplicitEuler, SymplecticEuler
 from .jit import JIT
 from .model import TissueModel
 from .tools import Pose, Tool
@@ -135,7 +139,8 @@ class StepResult:
     torque : (3,) float, N m, its torque about the tool's reference point
     contacts : (c,) int, ascending, the particles the tool held this step
     released : (r,) int, ascending, particles the tool touched but the tissue pulled off it
-    iterations : linear-solver iterations of the step (0 for the explicit scheme)
+    iterations : linear-solver iterations of the step, summed over the islands it simulated (0
+        for the explicit scheme and for a step that skipped them all)
     """
 
     time: float
@@ -526,6 +531,58 @@ def _at_rest(v, f_int, weight, held):
     return True
 
 
+@numba.njit(**JIT)
+def _mark(island_of, particles, flags):
+    """flags[island_of[p]] = True for every particle p of ``particles``."""
+    for q in range(len(particles)):
+        flags[island_of[particles[q]]] = True
+
+
+def island_ranges(model: TissueModel) -> list[tuple[tuple[int, ...], slice]]:
+    """The organs that interface springs join, directly or through others, in the smallest
+    groups whose particles are contiguous ranges (organs lie in the particle array one after
+    the other; groups whose ranges interleave are merged): (organ indices, particle range) in
+    particle order. No spring joins two groups."""
+    organs = len(model.organs)
+    parent = list(range(organs))
+
+    def root(o: int) -> int:
+        while parent[o] != o:
+            o = parent[o]
+        return o
+
+    ends = model.particle_organ[np.asarray(model.interface_pairs, dtype=np.int64).reshape(-1, 2)]
+    for a, b in ends:
+        parent[root(int(a))] = root(int(b))
+    offsets = model.particle_offsets
+    spans: dict[int, list] = {}
+    for o in range(organs):
+        span = spans.setdefault(root(o), [offsets[o], offsets[o + 1], []])
+        span[0], span[1] = min(span[0], offsets[o]), max(span[1], offsets[o + 1])
+        span[2].append(o)
+    groups: list[list] = []
+    for lo, hi, members in sorted(spans.values()):
+        if groups and lo < groups[-1][1]:
+            groups[-1][1] = max(groups[-1][1], hi)
+            groups[-1][2] += members
+        else:
+            groups.append([lo, hi, members])
+    return [(tuple(sorted(members)), slice(int(lo), int(hi))) for lo, hi, members in groups]
+
+
+@dataclass(eq=False)
+class Island:
+    """A part of the model that no spring joins to the rest (:func:`island_ranges`), simulated
+    on its own: its springs, force field and integrator over its particle range (particle
+    ``particles.start`` numbered 0). The engine skips an island at rest or asleep."""
+
+    organs: tuple[int, ...]
+    particles: slice
+    network: SpringNetwork
+    field: ForceField
+    integrator: ImplicitEuler | SymplecticEuler
+
+
 class Engine:
     """The soft-tissue simulation of one model and one tool (see the module docstring).
 
@@ -548,10 +605,11 @@ class Engine:
 
     State (read it, do not replace the arrays): ``positions`` (n, 3) m and ``velocities`` (n, 3)
     m/s of every particle at the end of the last step, ``internal_forces`` (n, 3) N of the last
-    force pass (contact particles on the tool, the others at the start of the step; complete on
+    force pass of each island (contact particles on the tool, the others at the start of that
+    step; complete on
     the contact particles, without the damping term elsewhere for the implicit integrator, which
     solves damping implicitly; without the springs between two fixed particles, which never
-    deform), ``time`` s.
+    deform), ``time`` s; ``islands``, the :class:`Island` list, in particle order.
     """
 
     def __init__(self, model: TissueModel, tool: Tool, integrator: str = DEFAULT_INTEGRATOR,
@@ -571,9 +629,20 @@ class Engine:
         self.tool = tool
         self.dt = float(dt)
         self.network = spring_network(model, rigid=model.fixed)
-        self.field = ForceField(self.network)
-        self.integrator = INTEGRATORS[integrator](self.network, model.masses, self.dt,
-                                                  **integrator_options)
+        self.islands = []
+        for organs, particles in island_ranges(model):
+            network = spring_network(model, rigid=model.fixed, particles=particles)
+            self.islands.append(Island(organs, particles, network, ForceField(network),
+                                       INTEGRATORS[integrator](network, model.masses[particles],
+                                                               self.dt, **integrator_options)))
+        self._island_of = np.zeros(model.n_particles, dtype=np.int64)
+        for index, island in enumerate(self.islands):
+            self._island_of[island.particles] = index
+        k = len(self.islands)
+        self._resting = np.zeros(k, dtype=np.bool_)      # at rest or asleep: skipped
+        self._quiet = np.zeros(k, dtype=np.int64)        # steps in a row it moved slower
+        self._touched = np.zeros(k, dtype=np.bool_)      # the tool holds or released some
+        self._pushed = np.zeros(k, dtype=np.bool_)       # the push-out moved some
         self.contact = ToolContact(model, tool, skin=float(skin))
         self.tissue = TissueCollision(model) if len(model.organs) > 1 else None
         n = model.n_particles
@@ -620,10 +689,11 @@ class Engine:
         self.velocities[:] = 0.0
         self.internal_forces[:] = 0.0
         self.time = 0.0
-        self.integrator.reset()
+        for island in self.islands:
+            island.integrator.reset()
         self._was_held[:] = False
-        self._still = False
-        self._quiet = 0
+        self._resting[:] = False
+        self._quiet[:] = 0
         self._pose: Pose | None = None
         self._model = LinearContactModel(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros((3, 3)))
 
@@ -644,19 +714,26 @@ class Engine:
         else:
             held_contacts = released = self._none
             contact_forces = self._no_forces
-        field = self.field
         self._pose = pose
         self.time += dt
-        if len(held_contacts) == 0 and len(released) == 0 and self._still:
+        touched, pushed, resting, quiet = self._touched, self._pushed, self._resting, self._quiet
+        touched[:] = False
+        _mark(self._island_of, held_contacts, touched)
+        _mark(self._island_of, released, touched)
+        if resting.all() and not touched.any():
             # the last step left the tissue at rest or asleep and the tool touches nothing:
             # this step would leave it as it is (asleep: as it was)
-            return StepResult(self.time, self._zero, self._zero, held_contacts, released,
-                              self.integrator.iterations)
-        f_int = self.integrator.forces(field, x, v, self.internal_forces)
-        held = self._held
+            return StepResult(self.time, self._zero, self._zero, held_contacts, released, 0)
+        awake = [(b, island) for b, island in enumerate(self.islands)
+                 if touched[b] or not resting[b]]
+        f_int, held, weight = self.internal_forces, self._held, self._weight
+        for _, island in awake:
+            p = island.particles
+            island.integrator.forces(island.field, x[p], v[p], f_int[p])
         _hold(held_contacts, contact_forces, self.model.fixed, f_int, held, self._was_held)
-        still = (len(held_contacts) == 0 and len(released) == 0
-                 and _at_rest(v, f_int, self._weight, held))
+        for b, island in awake:   # exactly at rest before the update: a fixed point
+            p = island.particles
+            resting[b] = not touched[b] and _at_rest(v[p], f_int[p], weight[p], held[p])
         if len(held_contacts):
             net = self.network
             _feedback(x, f_int, held_contacts, normals, pose.position, self._slot, net.first,
@@ -669,18 +746,26 @@ class Engine:
         else:
             self._model = LinearContactModel(pose.position.copy(), self._zero, self._zero,
                                              np.zeros((3, 3)))
-        self.integrator.advance(field, x, v, f_int, self._weight, held)
-        pushed = 0
+        iterations = 0
+        for _, island in awake:
+            p = island.particles
+            island.integrator.advance(island.field, x[p], v[p], f_int[p], weight[p], held[p])
+            iterations += island.integrator.iterations
+        pushed[:] = False
         if self.tissue is not None and not _diverged(x, DIVERGED):
-            pushed = self.tissue.resolve(x, v, skip=held_contacts)
-        quiet = (len(held_contacts) == 0 and len(released) == 0 and pushed == 0
-                 and _slower_than(v, self.sleep_speed))
-        self._quiet = self._quiet + 1 if quiet else 0
-        if self._quiet >= self._sleep_steps:
-            v[:] = 0.0                                   # asleep
-        self._still = (still and pushed == 0) or self._quiet >= self._sleep_steps
+            if self.tissue.resolve(x, v, skip=held_contacts):
+                _mark(self._island_of, self.tissue.moved, pushed)
+        for b, island in awake:
+            p = island.particles
+            still = not (touched[b] or pushed[b]) and _slower_than(v[p], self.sleep_speed)
+            quiet[b] = quiet[b] + 1 if still else 0
+            if quiet[b] >= self._sleep_steps:
+                v[p] = 0.0                                   # asleep
+            resting[b] = (resting[b] and not pushed[b]) or quiet[b] >= self._sleep_steps
+        resting[pushed] = False           # an island pushed while it rested wakes up
+        quiet[pushed] = 0
         return StepResult(self.time, self._model.force, self._model.torque, held_contacts,
-                          released, self.integrator.iterations)
+                          released, iterations)
 
     def _slide(self, pose: Pose, held: np.ndarray, normals: np.ndarray,
                forces: np.ndarray) -> np.ndarray:
@@ -699,9 +784,9 @@ class Engine:
 
     @property
     def resting(self) -> bool:
-        """Whether the last step left the tissue at rest or asleep: until the tool touches it,
-        the next steps leave the state as it is and cost almost nothing."""
-        return self._still
+        """Whether the last step left every island at rest or asleep: until the tool touches
+        the tissue, the next steps leave the state as it is and cost almost nothing."""
+        return bool(self._resting.all())
 
     def contact_model(self) -> LinearContactModel:
         """Local linear contact model of the last step (zero before the first step)."""

@@ -174,26 +174,38 @@ class SpringNetwork:
         return len(self.adjacency_start) - 1
 
 
-def spring_network(model: TissueModel, rigid: np.ndarray | None = None) -> SpringNetwork:
+def spring_network(model: TissueModel, rigid: np.ndarray | None = None,
+                   particles: slice | None = None) -> SpringNetwork:
     """Flatten the structural and interface springs of ``model`` for the kernels.
 
     rigid : (n,) bool, optional; the springs between two of these particles are left out (for
         particles that never move, such as the fixed ones of an engine: those springs never
         deform, their forces are exactly zero)
+    particles : optional range of particles (``slice(lo, hi)``): the network of the springs
+        between them alone, particle lo numbered 0 (for a part of the model that no spring joins
+        to the rest: a spring with one end outside is an error)
     """
     pairs = np.concatenate([model.springs, model.interface_pairs]).astype(np.int64)
     # a spring turned end for end is the same spring (r and d0 change sign together)
     pairs = np.sort(pairs, axis=1)
     order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    n, lo = model.n_particles, 0
+    if particles is not None:
+        lo, hi, _ = particles.indices(n)
+        inside = (pairs[order] >= lo) & (pairs[order] < hi)
+        if np.any(inside[:, 0] != inside[:, 1]):
+            raise ValueError(f'springs join particles {lo}-{hi - 1} to the rest of the model')
+        order, n = order[inside[:, 0]], hi - lo
     if rigid is not None:
         order = order[~(rigid[pairs[order, 0]] & rigid[pairs[order, 1]])]
     pairs = pairs[order]
     x = model.rest_positions
     rest = np.ascontiguousarray((x[pairs[:, 1]] - x[pairs[:, 0]]).T)       # (3, S)
+    pairs -= lo
     length = _lengths(rest)
     direction = np.divide(rest, length, out=np.zeros_like(rest), where=length > 0)
     one_sided = np.concatenate([np.zeros(len(model.springs), bool), ~model.interface_attached])
-    n, count = model.n_particles, len(pairs)
+    count = len(pairs)
     # sort key: particle, then first (0) / second (1) role, then spring index
     role = np.repeat([0, 1], count)
     ends = pairs.T.ravel()

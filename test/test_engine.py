@@ -204,6 +204,56 @@ def test_released_tissue_falls_asleep_near_its_rest_shape_and_wakes_on_a_touch()
     assert not np.array_equal(engine.positions, asleep)
 
 
+def separate_blocks(count: int, apart: np.ndarray = np.array([0.06, 0.0, 0.0]),
+                    fixed: bool = True):
+    """``count`` blocks like :func:`block` (zeta 0.3, beta 0.1, no gravity), each ``apart``
+    from the last, no spring between them (one island each); the first's bottom fixed, and
+    the others' if ``fixed``."""
+    parts = []
+    for index in range(count):
+        x, tets = box_tetmesh(np.array([0.04, 0.04, 0.02]), 0.004, center=index * apart)
+        bottom = x[:, 2] <= index * apart[2] - 0.0099
+        parts.append(OrganPart(f'block{index}', x, tets, Material(5e3, 1000.0, 0.3, 0.1),
+                               fixed=bottom if fixed or index == 0 else np.zeros(len(x), bool)))
+    return assemble_model(parts, [], [], 'scene', np.zeros(3))
+
+
+def test_an_island_is_simulated_on_its_own_and_one_at_rest_is_skipped():
+    alone, pair = separate_blocks(1), separate_blocks(2)
+    n = alone.n_particles
+    engines = [Engine(alone, SphereTool(RADIUS)), Engine(pair, SphereTool(RADIUS))]
+    assert [island.particles for island in engines[1].islands] == [slice(0, n),
+                                                                   slice(n, 2 * n)]
+    for pose in press_slide_retract(400):
+        one, two = (engine.step(pose) for engine in engines)
+        # the same bits as the first block alone, the second never leaves its rest state
+        assert np.array_equal(one.force, two.force) and one.iterations == two.iterations
+        assert np.array_equal(engines[0].positions, engines[1].positions[:n])
+        assert np.array_equal(engines[1].positions[n:], pair.rest_positions[n:])
+    # the second wakes when the tool presses it
+    engine = engines[1]
+    for k in range(100):
+        result = engine.step(Pose([0.06, 0.0, TOP + RADIUS - 0.003 * min(1.0, k / 50)]))
+    assert result.force[2] > 0.0 and np.all(result.contacts >= n)
+    assert not np.array_equal(engine.positions[n:], pair.rest_positions[n:])
+
+
+def test_an_island_at_rest_wakes_when_another_organ_pushes_into_it():
+    # a free block 1 mm above a block with its bottom fixed; the tool pushes it down into it
+    model = separate_blocks(2, apart=np.array([0.0, 0.0, 0.021]), fixed=False)
+    n = model.n_particles // 2
+    engine = Engine(model, SphereTool(0.008))
+    pushed = False
+    for k in range(300):
+        engine.step(Pose([0.0, 0.0, 0.021 + TOP + 0.008 - 0.004 * min(1.0, k / 150)]))
+        pushed = pushed or np.any(engine.tissue.moved < n)
+    assert pushed
+    # below its top face, only its springs can have moved the lower block: it woke up
+    lower = model.rest_positions[:n]
+    inner = lower[:, 2] < TOP - 0.001
+    assert np.abs(engine.positions[:n][inner] - lower[inner]).max() > 1e-4
+
+
 def liver_and_gallbladder():
     """A liver-like block (bottom fixed) with a gallbladder-like block resting on it, 1 mm apart,
     joined by contact-only repulsive springs."""
