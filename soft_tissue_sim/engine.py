@@ -70,11 +70,10 @@ constructor runs one step off the tissue and one on it so that no compilation ha
 stepping loop.
 
 Speed, measured on this 2-core machine (one thread, bench/physics.py, three runs): a step of the
-default scene (5.4k particles) in contact with the bench's probing sphere takes 1.01-1.08 ms
-(the sliding of step 2 costs 0.025 ms of it and 0.3 more CG iterations a step, which the
-faster flexural factor of :mod:`.forces` about pays back: the engine before both took
-0.95-1.14 ms on the same day), 0.64-0.71 ms on a 5k-particle block, 3.2-3.3 ms on a
-20k-particle block; at rest 13 us.
+default scene (5.4k particles) in contact with the bench's probing sphere on the liver takes
+0.94-0.95 ms, the kidney's island resting (1.01-1.08 ms with every island simulated; the
+sliding of step 2 costs 0.025 ms of it), 0.67-0.76 ms on a 5k-particle block, 3.3-3.4 ms on a
+20k-particle block; at rest 13-16 us.
 Most of it is the implicit solve (:mod:`.integrators`); the springs between two fixed
 particles, which never deform, are left out of the engine's network.
 
@@ -718,9 +717,10 @@ class Engine:
         self.time += dt
         touched, pushed, resting, quiet = self._touched, self._pushed, self._resting, self._quiet
         touched[:] = False
-        _mark(self._island_of, held_contacts, touched)
-        _mark(self._island_of, released, touched)
-        if resting.all() and not touched.any():
+        if len(held_contacts) or len(released):
+            _mark(self._island_of, held_contacts, touched)
+            _mark(self._island_of, released, touched)
+        elif resting.all():
             # the last step left the tissue at rest or asleep and the tool touches nothing:
             # this step would leave it as it is (asleep: as it was)
             return StepResult(self.time, self._zero, self._zero, held_contacts, released, 0)
