@@ -45,7 +45,9 @@ pressing down into an organ gives an upward F.
 Islands (**choice**, as rigid-body engines keep islands): the organs that interface springs
 join, directly or through others, form an island (:func:`island_ranges`; in the default scene
 the liver with the gallbladder, and the kidney), which no spring joins to the rest, so each has
-its own force pass and its own linear solve (:class:`Island`), and each rests on its own. An
+its own force pass and its own linear solve (:class:`Island`; the solver's tolerance is then
+relative to that island alone: while several islands move, their steps differ in the last digits
+from those of one solve of them all), and each rests on its own. An
 island after whose step it is exactly at rest (every velocity zero, zero total force on every
 particle not held, the tool holding none of it, nothing of it pushed out) is at a fixed point:
 until the tool touches it or the push-out moves it, the steps skip it, which leaves every bit
@@ -56,9 +58,10 @@ scene's liver still wobbles by tens of micrometres 10 s after a press. So an isl
 asleep (**choice**): once none of its particles has moved faster than ``sleep_speed`` for
 ``sleep_time`` while the tool touched none of it and nothing of it was pushed out, its
 velocities are set to zero and it is skipped as at rest, until the tool touches it or the
-push-out moves it. Over a window of half the lowest period, the speed bounds the amplitude left
+push-out moves it (organs that touch with no spring between them and push each other every
+step never rest). Over a window of half the lowest period, the speed bounds the amplitude left
 (0.1 mm/s for 0.5 s at the defaults, under 16 um for modes above 1 Hz). Measured on the default
-scene: it falls asleep 11.5 s after the release of a 6 mm press, 1.4 um from its rest shape, a
+scene: it falls asleep 11.7 s after the release of a 6 mm press, 1.6 um from its rest shape, a
 few hundredths of a pixel of the demo's view, and each step after that costs what one at rest
 does. The decisions depend on the state alone, so they are as deterministic as the steps.
 
@@ -510,11 +513,11 @@ def _diverged(x, bound):
 
 @numba.njit(**JIT)
 def _slower_than(v, speed):
-    """Whether every velocity component is below ``speed`` in magnitude (v (n, 3) m/s)."""
+    """Whether every particle moves slower than ``speed`` (v (n, 3) m/s; speed m/s)."""
+    limit = speed * speed
     for i in range(v.shape[0]):
-        for a in range(3):
-            if not abs(v[i, a]) < speed:
-                return False
+        if not v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2] < limit:
+            return False
     return True
 
 
@@ -538,10 +541,11 @@ def _mark(island_of, particles, flags):
 
 
 def island_ranges(model: TissueModel) -> list[tuple[tuple[int, ...], slice]]:
-    """The organs that interface springs join, directly or through others, in the smallest
-    groups whose particles are contiguous ranges (organs lie in the particle array one after
-    the other; groups whose ranges interleave are merged): (organ indices, particle range) in
-    particle order. No spring joins two groups."""
+    """The organs that springs join (interface springs, and structural springs of a model that
+    has any between two organs), directly or through others, in the smallest groups whose
+    particles are contiguous ranges (organs lie in the particle array one after the other;
+    groups whose ranges interleave are merged): (organ indices, particle range) in particle
+    order. No spring joins two groups."""
     organs = len(model.organs)
     parent = list(range(organs))
 
@@ -550,8 +554,9 @@ def island_ranges(model: TissueModel) -> list[tuple[tuple[int, ...], slice]]:
             o = parent[o]
         return o
 
-    ends = model.particle_organ[np.asarray(model.interface_pairs, dtype=np.int64).reshape(-1, 2)]
-    for a, b in ends:
+    pairs = np.concatenate([model.springs, model.interface_pairs]).astype(np.int64)
+    ends = model.particle_organ[pairs.reshape(-1, 2)]
+    for a, b in np.unique(ends[ends[:, 0] != ends[:, 1]], axis=0):
         parent[root(int(a))] = root(int(b))
     offsets = model.particle_offsets
     spans: dict[int, list] = {}

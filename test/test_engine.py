@@ -1,5 +1,7 @@
 """The simulation loop: feedback force, contact release, fixed particles, determinism, recovery,
 organ interfaces, sag under gravity and the local contact model."""
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
@@ -7,7 +9,7 @@ import trimesh
 from soft_tissue_sim import forces
 from soft_tissue_sim.assembly import OrganPart, assemble_model
 from soft_tissue_sim.creation import block_model, box_tetmesh
-from soft_tissue_sim.engine import RENDER_CONE_DEGREES, Engine, EngineConfigError
+from soft_tissue_sim.engine import RENDER_CONE_DEGREES, Engine, EngineConfigError, island_ranges
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.model import InterfaceInfo, Material
 from soft_tissue_sim.tools import Pose, SphereTool
@@ -216,6 +218,50 @@ def separate_blocks(count: int, apart: np.ndarray = np.array([0.06, 0.0, 0.0]),
         parts.append(OrganPart(f'block{index}', x, tets, Material(5e3, 1000.0, 0.3, 0.1),
                                fixed=bottom if fixed or index == 0 else np.zeros(len(x), bool)))
     return assemble_model(parts, [], [], 'scene', np.zeros(3))
+
+
+def test_islands_are_the_organs_that_springs_join_and_split_the_network_exactly():
+    def part(name, center, fixed=False):
+        x, tets = box_tetmesh(np.array([0.02, 0.02, 0.01]), 0.004, center=np.array(center))
+        return OrganPart(name, x, tets, Material(5e3, 1000.0, 0.3, 0.1),
+                         fixed=x[:, 2] <= center[2] - 0.0049 if fixed else None)
+
+    # A and B side by side, C on A and D on B, E apart; organ particle ranges in that order
+    parts = [part('A', [0.0, 0.0, 0.0], fixed=True), part('B', [0.0205, 0.0, 0.0]),
+             part('C', [0.0, 0.0, 0.0105]), part('D', [0.0205, 0.0, 0.0105]),
+             part('E', [0.2, 0.0, 0.0])]
+    attached_ac = InterfaceInfo(('A', 'C'), 0.002, 100.0, 0.3, 0.1, True)
+    contact_db = InterfaceInfo(('D', 'B'), 0.002, 100.0, 0.3, 0.0, False)
+    for interfaces, expected in (([], [(0,), (1,), (2,), (3,), (4,)]),
+                                 ([contact_db], [(0,), (1, 2, 3), (4,)]),  # B-D spans C
+                                 ([attached_ac, contact_db], [(0, 1, 2, 3), (4,)])):
+        model = assemble_model(parts, interfaces, [], 'scene', np.zeros(3))
+        ranges = island_ranges(model)
+        assert [organs for organs, _ in ranges] == expected
+        whole = forces.spring_network(model, rigid=model.fixed)
+
+        def springs(net, start):
+            return {(int(i) + start, int(j) + start): (
+                net.stiffness[e], net.damping[e], net.bending[e], net.rest_length[e],
+                tuple(net.rest_direction[:, e]), net.one_sided[e])
+                for e, (i, j) in enumerate(zip(net.first, net.second))}
+
+        union = {}
+        for _, particles in ranges:
+            union.update(springs(forces.spring_network(model, rigid=model.fixed,
+                                                       particles=particles), particles.start))
+        assert union == springs(whole, 0) and len(union) == whole.n_springs
+    # a structural spring between two organs (a hand-made model) joins their islands too
+    model = assemble_model(parts[:2], [], [], 'scene', np.zeros(3))
+    boundary = int(model.particle_offsets[1])
+    model = dataclasses.replace(
+        model, springs=np.vstack([model.springs, [[boundary - 1, boundary]]]),
+        spring_stiffness=np.append(model.spring_stiffness, 10.0),
+        spring_damping=np.append(model.spring_damping, 0.01),
+        spring_bending=np.append(model.spring_bending, 0.0))
+    assert [organs for organs, _ in island_ranges(model)] == [(0, 1)]
+    with pytest.raises(ValueError, match='join'):
+        forces.spring_network(model, particles=slice(0, boundary))
 
 
 def test_an_island_is_simulated_on_its_own_and_one_at_rest_is_skipped():

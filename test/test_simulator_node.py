@@ -363,6 +363,9 @@ def test_diagnostics_report_rate_hash_scene_and_contact_time_per_organ(graph):
     assert float(last['contact_time_s/left']) > 0.05            # simulated seconds
     assert float(last['contact_time_s/right']) == 0.0
     assert int(last['failed_steps']) == 0 and last['paused'] == 'False'
+    # left alone, the pressed block settles and falls asleep (the steps then cost nothing)
+    assert last['tissue_resting'] == 'False'
+    assert spin_until(executor, lambda: probe.diagnostics[-1]['tissue_resting'] == 'True', 20.0)
 
 
 def test_rest_topology_reaches_a_late_subscriber(graph):
