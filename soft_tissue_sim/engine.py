@@ -74,9 +74,9 @@ stepping loop.
 
 Speed, measured on this 2-core machine (one thread, bench/physics.py, three runs): a step of the
 default scene (5.4k particles) in contact with the bench's probing sphere on the liver takes
-0.94-0.95 ms, the kidney's island resting (1.01-1.08 ms with every island simulated; the
-sliding of step 2 costs 0.025 ms of it), 0.67-0.76 ms on a 5k-particle block, 3.3-3.4 ms on a
-20k-particle block; at rest 13-16 us.
+0.90-0.95 ms, the kidney's island resting (five runs; 1.01-1.08 ms with every island
+simulated; the sliding of step 2 costs 0.025 ms of it), 0.65-0.76 ms on a 5k-particle block,
+3.2-3.4 ms on a 20k-particle block; at rest 14-15 us.
 Most of it is the implicit solve (:mod:`.integrators`); the springs between two fixed
 particles, which never deform, are left out of the engine's network.
 

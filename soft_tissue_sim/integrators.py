@@ -49,7 +49,7 @@ engine) the per-spring pass takes 0.18-0.20 ms, the gather with the initial prod
 CG product 0.12 ms (0.09 ms on a 5k-particle block with 29.8k springs); a solve costs about
 0.1 ms plus 0.145 ms an iteration, and a step in contact with the bench's probing sphere
 1.02-1.10 ms in all with every island of :mod:`.engine` simulated (bench/physics.py: 2.5 CG
-iterations a step, the contact particles sliding on the tool), 0.94-0.95 ms with the kidney's
+iterations a step, the contact particles sliding on the tool), 0.90-0.95 ms with the kidney's
 resting.
 
 Why this default, measured on this machine (one thread, numba; 5k-particle blocks and the
