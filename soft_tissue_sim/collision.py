@@ -327,9 +327,8 @@ def _resolve(x, v, blocked, pair_shift, pair_near_moved, shift_offsets, shift_wa
         shift_watch : CSR by pair of the watch rows of its near particles; entry_watch : (e,)
         the watch row of each entry's particle
     returns : the number of distinct particles moved (listed in moved[:count]), or -1 - s
-        (nothing changed) if a particle
-        of pair s has moved farther than its allowance, relative to the pair's mean motion,
-        since the pair's lists were built
+        (nothing changed) if a particle of pair s has moved farther than its allowance,
+        relative to the pair's mean motion, since the pair's lists were built
     """
     for s in range(pair_shift.shape[0]):
         pair_shift[s, :] = 0.0

@@ -92,6 +92,8 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from .collision import TissueCollision, ToolContact
 from .errors import InputError
@@ -547,31 +549,22 @@ def island_ranges(model: TissueModel) -> list[tuple[tuple[int, ...], slice]]:
     groups whose ranges interleave are merged): (organ indices, particle range) in particle
     order. No spring joins two groups."""
     organs = len(model.organs)
-    parent = list(range(organs))
-
-    def root(o: int) -> int:
-        while parent[o] != o:
-            o = parent[o]
-        return o
-
     pairs = np.concatenate([model.springs, model.interface_pairs]).astype(np.int64)
     ends = model.particle_organ[pairs.reshape(-1, 2)]
-    for a, b in np.unique(ends[ends[:, 0] != ends[:, 1]], axis=0):
-        parent[root(int(a))] = root(int(b))
+    cross = ends[ends[:, 0] != ends[:, 1]]
+    graph = coo_matrix((np.ones(len(cross)), (cross[:, 0], cross[:, 1])), (organs, organs))
+    _, label = connected_components(graph, directed=False)
     offsets = model.particle_offsets
-    spans: dict[int, list] = {}
-    for o in range(organs):
-        span = spans.setdefault(root(o), [offsets[o], offsets[o + 1], []])
-        span[0], span[1] = min(span[0], offsets[o]), max(span[1], offsets[o + 1])
-        span[2].append(o)
-    groups: list[list] = []
-    for lo, hi, members in sorted(spans.values()):
+    groups: list[list] = []   # [lo, hi, organs]; a component's organs span first to last
+    components = (np.flatnonzero(label == c) for c in range(label.max() + 1))
+    for members in sorted(components, key=lambda m: m[0]):
+        lo, hi = int(offsets[members[0]]), int(offsets[members[-1] + 1])
         if groups and lo < groups[-1][1]:
             groups[-1][1] = max(groups[-1][1], hi)
-            groups[-1][2] += members
+            groups[-1][2] += members.tolist()
         else:
-            groups.append([lo, hi, members])
-    return [(tuple(sorted(members)), slice(int(lo), int(hi))) for lo, hi, members in groups]
+            groups.append([lo, hi, members.tolist()])
+    return [(tuple(sorted(members)), slice(lo, hi)) for lo, hi, members in groups]
 
 
 @dataclass(eq=False)
