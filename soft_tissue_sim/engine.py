@@ -665,18 +665,25 @@ class Engine:
         self._warm_up()
 
     def _warm_up(self) -> None:
-        """A step with the tool far from the tissue, then one with the tool on a surface
-        particle and its contact model's rendering, compile (or load from numba's cache) every
-        kernel of the free and the contact paths, so that none compiles while a user is touching
-        the tissue; then back to rest."""
+        """Steps that compile (or load from numba's cache) every kernel of the free and the
+        contact paths, so that none compiles while a user is touching the tissue (a
+        compilation holds the GIL for up to seconds); then back to rest: one with the tool far
+        from the tissue, one with it on a surface particle, one moved sideways by its bounding
+        radius from there (it meets particles on the way and releases others), each with its
+        contact model's rendering (out of contact the model's force and torque are read-only
+        zeros, a kernel signature of their own)."""
         x = self.model.rest_positions
         far = Pose(x.max(axis=0) + 10.0 * (self.tool.bounding_radius
                                            + float(np.ptp(x, axis=0).max())))
-        self.step(far)
+        poses = [far]
         if len(self.contact.candidates):
-            self.reset()  # the contact step starts at its pose: no sweep in from far away
-            self.step(Pose(x[self.contact.candidates[0]]))
-            self.contact_model().wrench_at(x[self.contact.candidates[0]])
+            on = x[self.contact.candidates[0]]
+            poses += [Pose(on), Pose(on + [self.tool.bounding_radius, 0.0, 0.0])]
+        for pose in poses:
+            if pose is poses[1]:
+                self.reset()  # the contact step starts at its pose: no sweep in from far away
+            self.step(pose)
+            self.contact_model().wrench_at(pose.position)
         self.tool.project(far, x[:1])
         self.reset()
 

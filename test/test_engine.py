@@ -1,18 +1,22 @@
 """The simulation loop: feedback force, contact release, fixed particles, determinism, recovery,
 organ interfaces, sag under gravity and the local contact model."""
 import dataclasses
+import importlib
+import pkgutil
 
+import numba
 import numpy as np
 import pytest
 import trimesh
 
+import soft_tissue_sim
 from soft_tissue_sim import forces
 from soft_tissue_sim.assembly import OrganPart, assemble_model
 from soft_tissue_sim.creation import block_model, box_tetmesh
 from soft_tissue_sim.engine import RENDER_CONE_DEGREES, Engine, EngineConfigError, island_ranges
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.model import InterfaceInfo, Material
-from soft_tissue_sim.tools import Pose, SphereTool
+from soft_tissue_sim.tools import CapsuleTool, MeshTool, Pose, SphereTool
 
 RADIUS = 0.006
 TOP = 0.01                      # top face of the test blocks, m
@@ -312,6 +316,39 @@ def liver_and_gallbladder():
     interface = InterfaceInfo(('gallbladder', 'liver'), capture_distance=0.002, stiffness=200.0,
                               damping_ratio=0.5, bending_ratio=0.0, attached=False)
     return assemble_model(parts, [interface], [], 'scene', np.array([0.0, 0.0, -9.8]))
+
+
+def kernel_signatures() -> dict[str, int]:
+    """The number of compiled signatures of every numba kernel of the physics core."""
+    counts = {}
+    for info in pkgutil.iter_modules(soft_tissue_sim.__path__):
+        module = importlib.import_module(f'soft_tissue_sim.{info.name}')
+        for name, value in vars(module).items():
+            if isinstance(value, numba.core.registry.CPUDispatcher):
+                counts[f'{value.__module__}.{name}'] = len(value.signatures)
+    return counts
+
+
+@pytest.mark.parametrize('integrator, tool', [
+    ('implicit', SphereTool(RADIUS)), ('explicit', CapsuleTool(RADIUS, 0.02)),
+    ('implicit', MeshTool(trimesh.creation.icosphere(2, RADIUS).vertices,
+                          trimesh.creation.icosphere(2, RADIUS).faces))])
+def test_no_kernel_compiles_after_the_engine_is_built(integrator, tool):
+    # a compilation holds the GIL for up to seconds: in the simulator, the poses would go
+    # unanswered meanwhile
+    engine = Engine(liver_and_gallbladder(), tool, integrator)
+    built = kernel_signatures()
+    poses = [Pose([0.0, 0.0, 0.5])] + press_slide_retract(600) + [Pose([0.0, 0.0, 0.5])]
+    # then down through the gallbladder into the liver, tilted
+    poses += [Pose([0.0, 0.0, TOP + 0.013 + RADIUS - 0.006 * k / 200], [0.1, 0.0, 0.0, 1.0])
+              for k in range(200)]
+    for pose in poses:
+        engine.step(pose)
+        engine.contact_model().wrench_at(pose.position + 1e-4)
+    engine.reset()
+    engine.step(poses[0])
+    assert engine.tissue.builds > 1                  # the push-out's lists were rebuilt
+    assert kernel_signatures() == built
 
 
 def test_gallbladder_pressed_into_liver_moves_it_without_interpenetration():
