@@ -161,19 +161,25 @@ class StampedCodec:
 
     def decode(self, data: bytes) -> tuple[np.ndarray, int, str]:
         """(payload (k,) float64, stamp ns, frame id) of a serialised message; MessageError
-        for bytes that are not one."""
+        for bytes that are not one, or whose stamp is not a time (nanosec of 1e9 or more: the
+        stamp would not encode again)."""
         template = self._template
         if (len(data) == len(template) and data[:4] == template[:4]
                 and data[12:self._frame_end] == template[12:self._frame_end]):
             sec, nanosec = _HEADER_STAMP.unpack_from(data, 4)
-            return (np.array(self._values.unpack_from(data, self._at)),
-                    sec * NS_PER_S + nanosec, self.frame_id)
-        try:
-            message = deserialize_message(data, self.msg_type)
-        except RuntimeError as exc:     # rclpy's RMWError
-            raise MessageError(f'{len(data)} bytes that are not a '
-                               f'{self.msg_type.__name__}: {exc}') from None
-        return self._payload(message), stamp_ns(message.header.stamp), message.header.frame_id
+            values, frame_id = np.array(self._values.unpack_from(data, self._at)), self.frame_id
+        else:
+            try:
+                message = deserialize_message(data, self.msg_type)
+            except RuntimeError as exc:     # rclpy's RMWError
+                raise MessageError(f'{len(data)} bytes that are not a '
+                                   f'{self.msg_type.__name__}: {exc}') from None
+            sec, nanosec = message.header.stamp.sec, message.header.stamp.nanosec
+            values, frame_id = self._payload(message), message.header.frame_id
+        if nanosec >= NS_PER_S:
+            raise MessageError(f'a {self.msg_type.__name__} stamped {sec} s {nanosec} ns (the '
+                               'nanoseconds must be below 1e9)')
+        return values, sec * NS_PER_S + nanosec, frame_id
 
 
 # --- stamped messages in bulk --------------------------------------------------------------------

@@ -20,6 +20,7 @@ from rclpy.context import Context
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Joy
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
@@ -259,17 +260,24 @@ def test_bad_poses_and_feedback_change_nothing(graph):
     assert set(accepted) <= set(probe.tool)
     assert not set(refused) & set(probe.tool)
     assert bridge.refused_poses == 5 and bridge.refused_feedback == 2
-    # bytes that are no message at all: refused too, and the bridge goes on
-    for publisher in (probe.pose_pub, probe.feedback_pub):
-        publisher.publish(b'\x00\x01\x00\x00 not a message')
-    assert spin_until(executor, lambda: bridge.refused_poses == 6
-                      and bridge.refused_feedback == 3, REPLY_TIMEOUT)
+    # bytes that are no message at all, then messages whose stamp is not a time (it would not
+    # encode again: this stopped the bridge): refused too, and the bridge goes on
+    late = pose_stamped(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), 0, 'device')
+    late.header.stamp.sec, late.header.stamp.nanosec = 2 ** 31 - 1, 2 ** 32 - 1
+    stale = wrench_stamped(np.zeros(3), np.zeros(3), 0, 'scene')
+    stale.header.stamp.nanosec = 10 ** 9
+    for count, bad in ((6, (b'\x00\x01\x00\x00 not a message',) * 2),
+                       (7, (bytes(serialize_message(late)), bytes(serialize_message(stale))))):
+        probe.pose_pub.publish(bad[0])
+        probe.feedback_pub.publish(bad[1])
+        assert spin_until(executor, lambda: bridge.refused_poses == count
+                          and bridge.refused_feedback == count - 3, REPLY_TIMEOUT)
     # after poses were stale for pose_timeout, an earlier stamp starts a new timeline (a driver
     # that restarted): accepted
     spin_until(executor, lambda: False, 0.1)
     restarted = exchange(executor, probe, (0.0, 0.0, 0.0), stamp=7).stamp
     assert spin_until(executor, lambda: restarted in probe.tool, REPLY_TIMEOUT)
-    assert bridge.refused_poses == 6
+    assert bridge.refused_poses == 7
 
 
 def test_workspace_clamp_and_jump_limit_over_dds(graph):

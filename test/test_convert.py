@@ -9,8 +9,8 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import Marker, MarkerArray
 
-from msgs_util.convert import (MarkerArrayEncoder, StampedCodec, point_cloud, point_cloud_arrays,
-                               pose_stamped_arrays, wrench_stamped_arrays,
+from msgs_util.convert import (MarkerArrayEncoder, MessageError, StampedCodec, point_cloud,
+                               point_cloud_arrays, pose_stamped_arrays, wrench_stamped_arrays,
                                point_cloud_fields, pose_from_msg, pose_stamped, stamp_ns,
                                time_msg, wrench, wrench_array, wrench_from_msg, wrench_stamped,
                                wrench_stamped_from_msg)
@@ -243,3 +243,10 @@ def test_stamped_codec_writes_and_reads_what_rclpy_does(msg_type, build):
     other = bytes(serialize_message(build(values, 42, 'world')))
     decoded, stamp, frame = codec.decode(other)
     assert frame == 'world' and stamp == 42 and np.isnan(decoded).all()
+    # a stamp that is not a time (nanosec >= 1e9) is refused, by either path: it would not
+    # encode again
+    for frame in ('scene', 'world'):
+        bad = build(np.zeros(size), 0, frame)
+        bad.header.stamp.sec, bad.header.stamp.nanosec = 2 ** 31 - 1, 10 ** 9
+        with pytest.raises(MessageError, match='nanoseconds must be below 1e9'):
+            codec.decode(bytes(serialize_message(bad)))
