@@ -8,20 +8,24 @@ floats to 6 significant digits) and a self-contained ``<out>/<session_id>.html``
 (:mod:`.report`); several files also give ``<out>/sessions.csv``, one row per session.
 :func:`grade_session` gives the JSON report as a dict (``bench/sessions.py``).
 
-Definitions (SI units; times are header stamps, in s from the first physics step):
+Definitions (SI units). Times are receive times: the log time the recorder gave each message
+(when the middleware delivered it), in s from the first physics step. Header stamps order
+nothing: they follow the device's clock, which repeats a stamp while the device sends no pose
+(the simulator steps on at the last one) and may jump back (a restarted driver).
 
-- **Steps.** Each ``/physics_step`` message is one physics step, at the stamp of the tool pose it
-  used, with force F (the tissue on the tool = on the hand, scene frame). A step lasts until the
-  next step's stamp, at most :data:`~soft_tissue_sim.simulator_node.MAX_CONTACT_GAP_S` (a longer
-  gap is a pause or a stall and counts no more); the last step lasts the simulator's ``dt``.
-  Every time below is a sum of step durations. **Duration**: from the first step's stamp to the
-  end of the last step (pauses included).
+- **Steps.** Each ``/physics_step`` message is one physics step, with force F (the tissue on the
+  tool = on the hand, scene frame). A step lasts until the next step is received, at most
+  :data:`~soft_tissue_sim.simulator_node.MAX_CONTACT_GAP_S` (a longer gap is a pause or a stall
+  and counts no more); the last step lasts the simulator's ``dt``. Every time below is a sum of
+  step durations. **Duration**: from the first step to the end of the last step (pauses
+  included).
 - **In contact.** A step is in contact iff its force is not exactly zero (the simulator sends
-  exactly zero out of contact). A **contact** is a run of steps in contact; runs separated by
-  less than the rubric's ``contact_debounce_s`` count as one (the tool bounced).
+  exactly zero out of contact). A **contact** is a run of steps in contact, split where no step
+  was received for more than ``MAX_CONTACT_GAP_S``; runs separated by less than the rubric's
+  ``contact_debounce_s`` count as one (the tool bounced).
 - **Organs in contact.** A ``/particles`` frame holds an organ in contact if any of its particles
   has ``contact`` = 1. Particle frames come at 10 Hz, steps at 1 kHz, so each step in contact is
-  attributed to the organs of the frame nearest to it by stamp *within its own run of contact*
+  attributed to the organs of the frame nearest to it in time *within its own run of contact*
   (a frame of another run, or of no contact, says nothing about this one): the organ set is
   resolved to a frame period (0.1 s), contact time to a step (1 ms). A run in which no frame
   shows contact (a touch shorter than a frame period) is attributed to the organ of the rest
@@ -42,10 +46,12 @@ Definitions (SI units; times are header stamps, in s from the first physics step
   IEEE Trans Biomed Eng 59:2126, 2012; "On the analysis of movement smoothness", J NeuroEng
   Rehabil 12:112, 2015), with the 2015 paper's recommended parameters (cut-off 10 Hz,
   amplitude threshold 0.05, zero padding 4). It is defined per movement, so the filtered speed
-  is cut into movements (runs above :data:`MOVEMENT_SPEED_M_S` lasting at least
-  :data:`MIN_MOVEMENT_S`), each movement's SPARC is computed on the speed at :data:`SPARC_HZ`,
-  and the session's smoothness is their duration-weighted mean (null without a movement). 0 is
-  smoothest; a minimum-jerk reach scores about -1.4, one with a 1 mm tremor at 6 Hz about -2.2.
+  is cut into movements (:func:`movements`: runs above :data:`MOVEMENT_SPEED_M_S` lasting at
+  least :data:`MIN_MOVEMENT_S`, reaching out on both sides while the speed keeps falling), each
+  movement's SPARC is computed on the speed at :data:`SPARC_HZ`, and the session's smoothness
+  is their duration-weighted mean (null without a movement). 0 is smoothest; a minimum-jerk
+  reach scores about -1.4 whatever its size and speed, one with a 1 mm tremor at 6 Hz about
+  -2.2.
   SPARC is insensitive to measurement noise (unlike jerk-based measures, which need a third
   derivative of 1 kHz positions).
 
@@ -241,12 +247,13 @@ def load_rubric(path: str | os.PathLike) -> Rubric:
 
 @dataclass
 class Session:
-    """What grading reads from a session file (times: int ns stamps unless named ``_s``).
+    """What grading reads from a session file (times: int ns receive times, the messages' log
+    times, unless named ``_s``).
 
-    step_stamps (n,), step_forces (n, 3) N: the physics steps by stamp;
-    tool_stamps (m,), tool_positions (m, 3) m: the tool poses by stamp;
-    frame_stamps (f,), frame_log_times (f,), frame_organs (f, k) bool (organs in contact),
-    frame_indentation (f, k) m: the particle frames by stamp;
+    step_times (n,), step_forces (n, 3) N: the physics steps in receive order;
+    tool_times (m,), tool_positions (m, 3) m: the tool poses in receive order;
+    frame_times (f,), frame_stamps (f,) header stamps, frame_organs (f, k) bool (organs in
+    contact), frame_indentation (f, k) m: the particle frames in receive order;
     rest_positions (p, 3) m, rest_organs (p,) organ index; organ_names, organ_colors (k, 4);
     surfaces: per organ (t, 3) int, rest particle index of each triangle corner;
     dt_s: the simulator's step; events: event name -> count; warnings: text.
@@ -256,13 +263,13 @@ class Session:
     metadata: dict[str, str]
     session_id: str
     dt_s: float
-    step_stamps: np.ndarray
+    step_times: np.ndarray
     step_forces: np.ndarray
-    tool_stamps: np.ndarray
+    tool_times: np.ndarray
     tool_positions: np.ndarray
     tool_frames: tuple[str, ...]
+    frame_times: np.ndarray
     frame_stamps: np.ndarray
-    frame_log_times: np.ndarray
     frame_organs: np.ndarray
     frame_indentation: np.ndarray
     rest_positions: np.ndarray
@@ -299,7 +306,7 @@ def _session_id(meta: dict[str, str], path: Path) -> str:
     return safe or 'session'
 
 
-def _step_dt(summary: Summary, stamps: np.ndarray, warnings: list[str]) -> float:
+def _step_dt(summary: Summary, times: np.ndarray, warnings: list[str]) -> float:
     """The simulator's ``dt`` (s) from its parameters, else the median step interval."""
     try:
         dt = float(recorded_parameters(summary, 'simulator')['dt'])
@@ -307,7 +314,7 @@ def _step_dt(summary: Summary, stamps: np.ndarray, warnings: list[str]) -> float
         dt = None
     if dt is not None and math.isfinite(dt) and dt > 0:
         return dt
-    steps = np.diff(stamps)
+    steps = np.diff(times)
     steps = steps[steps > 0]
     dt = float(np.median(steps)) / NS_PER_S if len(steps) else 1e-3
     warnings.append(f'no valid simulator parameter dt in the recording: a step is taken as '
@@ -396,7 +403,7 @@ def read_session(path: str | os.PathLike) -> Session:
     organs = int(rest_organs.max()) + 1
     names, colors, triangles = _surfaces(markers, rest, organs, warnings)
 
-    frame_stamps, frame_log_times, frame_organs, frame_indentation = [], [], [], []
+    frame_times, frame_stamps, frame_organs, frame_indentation = [], [], [], []
     bad_frames = 0
     step_id, pose_id, particles_id = ids['physics_step'], ids['tool_pose'], ids['particles']
     streams = read_channels(summary, [step_id, pose_id, particles_id], on_problem)
@@ -420,8 +427,8 @@ def read_session(path: str | os.PathLike) -> Session:
             in_contact[rest_organs[held]] = True
             np.maximum.at(indentation, rest_organs[held],
                           np.linalg.norm(positions[held] - rest[held], axis=1))
+        frame_times.append(log_time)
         frame_stamps.append(stamp_ns(cloud.header.stamp))
-        frame_log_times.append(log_time)
         frame_organs.append(in_contact)
         frame_indentation.append(indentation)
     warnings += problems
@@ -441,8 +448,8 @@ def read_session(path: str | os.PathLike) -> Session:
         if not usable[topic].any():
             raise SessionError(f'{path}: no readable {topic} message: nothing to grade')
     keep = usable['/physics_step']
-    order = np.argsort(step_arrays.stamps[keep], kind='stable')
-    step_stamps = step_arrays.stamps[keep][order]
+    order = np.argsort(streams[step_id].log_times[keep], kind='stable')
+    step_times = streams[step_id].log_times[keep][order]
     step_forces = step_arrays.values[keep][order, :3]
     jumps = np.diff(np.sort(np.asarray(step_sequence, np.int64)[keep]))
     lost = int((jumps[jumps > 1] - 1).sum())
@@ -453,18 +460,18 @@ def read_session(path: str | os.PathLike) -> Session:
         warnings.append(f'{lost} physics steps are not in the recording (gaps in the '
                         '/physics_step sequence numbers); the metrics cover the recorded steps')
     keep = usable['/tool_pose']
-    tool_stamps, first = np.unique(pose_arrays.stamps[keep], return_index=True)
+    tool_times, first = np.unique(streams[pose_id].log_times[keep], return_index=True)
     tool_positions = pose_arrays.values[keep][first, :3]
-    if not frame_stamps:
+    if not frame_times:
         raise SessionError(f'{path}: no readable /particles frame: nothing to grade')
-    frame_order = np.argsort(np.asarray(frame_stamps, np.int64), kind='stable')
+    frame_order = np.argsort(np.asarray(frame_times, np.int64), kind='stable')
     return Session(
         path=path, summary=summary, metadata=meta, session_id=_session_id(meta, path),
-        dt_s=_step_dt(summary, step_stamps, warnings), step_stamps=step_stamps,
-        step_forces=step_forces, tool_stamps=tool_stamps,
+        dt_s=_step_dt(summary, step_times, warnings), step_times=step_times,
+        step_forces=step_forces, tool_times=tool_times,
         tool_positions=tool_positions, tool_frames=pose_arrays.frame_ids,
+        frame_times=np.asarray(frame_times, np.int64)[frame_order],
         frame_stamps=np.asarray(frame_stamps, np.int64)[frame_order],
-        frame_log_times=np.asarray(frame_log_times, np.int64)[frame_order],
         frame_organs=np.array(frame_organs)[frame_order],
         frame_indentation=np.array(frame_indentation)[frame_order],
         rest_positions=rest, rest_organs=rest_organs, organ_names=names, organ_colors=colors,
@@ -475,7 +482,7 @@ def frame_positions(session: Session, frame: int) -> np.ndarray | None:
     """Particle positions (p, 3) m of particle frame ``frame`` (index into the sorted frames),
     read again from the one chunk that holds it; None if it cannot be read."""
     summary = session.summary
-    log_time, stamp = session.frame_log_times[frame], session.frame_stamps[frame]
+    log_time, stamp = session.frame_times[frame], session.frame_stamps[frame]
     chunks = [c for c in summary.chunk_indexes
               if c.message_start_time <= log_time <= c.message_end_time]
     particles = topic_channels(summary, ['particles'])['particles'].id
@@ -500,7 +507,7 @@ def nearest(times: np.ndarray, query: np.ndarray | float) -> np.ndarray:
 
 
 def step_durations(t: np.ndarray, dt: float) -> np.ndarray:
-    """(n,) s each step lasts: to the next stamp, at most MAX_CONTACT_GAP_S; the last: dt.
+    """(n,) s each step lasts: to the next step, at most MAX_CONTACT_GAP_S; the last: dt.
     t : (n,) sorted step times, s."""
     if not len(t):
         return np.zeros(0)
@@ -515,16 +522,19 @@ def runs(flags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def episodes(flags: np.ndarray, t: np.ndarray, w: np.ndarray,
              debounce: float) -> list[tuple[float, float]]:
-    """Contacts: (start, end) s of the runs of ``flags``, runs less than ``debounce`` s apart
-    merged. t : (n,) step times, s; w : (n,) step durations, s."""
+    """Contacts: (start, end) s of the runs of ``flags``, split where no step was recorded for
+    more than MAX_CONTACT_GAP_S (a pause or a gap in the recording), runs less than
+    ``debounce`` s apart merged. t : (n,) step times, s; w : (n,) step durations, s."""
     first, last = runs(flags)
     merged: list[tuple[float, float]] = []
     for a, b in zip(first.tolist(), last.tolist()):
-        start, end = float(t[a]), float(t[b] + w[b])
-        if merged and start - merged[-1][1] < debounce:
-            merged[-1] = (merged[-1][0], end)
-        else:
-            merged.append((start, end))
+        cuts = a + np.flatnonzero(np.diff(t[a:b + 1]) > MAX_CONTACT_GAP_S)
+        for c, d in zip([a, *(cuts + 1).tolist()], [*cuts.tolist(), b]):
+            start, end = float(t[c]), float(t[d] + w[d])
+            if merged and start - merged[-1][1] < debounce:
+                merged[-1] = (merged[-1][0], end)
+            else:
+                merged.append((start, end))
     return merged
 
 
@@ -547,7 +557,7 @@ def attribute_steps(t: np.ndarray, in_contact: np.ndarray, frame_t: np.ndarray,
     run_of = np.full(n, -1)
     for r, (a, b) in enumerate(zip(first.tolist(), last.tolist())):
         run_of[a:b + 1] = r
-    # the run of each frame that shows contact: that of the step nearest to it by stamp
+    # the run of each frame that shows contact: that of the step nearest to it in time
     ft = frame_t[shown]
     frame_run = run_of[nearest(t, ft)]
     # for each step: the frames just before and after it, if they are of its run
@@ -599,6 +609,27 @@ class ToolTrack:
     movements: int
 
 
+def movements(speed: np.ndarray) -> list[tuple[int, int]]:
+    """The movements of a speed profile (n,) m/s at RESAMPLE_HZ: (first, last) sample indices,
+    both inclusive. A movement is found as a run above MOVEMENT_SPEED_M_S lasting at least
+    MIN_MOVEMENT_S, and reaches out on both sides for as long as the speed keeps falling: to
+    rest, or to the slowest point between two movements. (Cut at the threshold, a small or slow
+    movement would lose the flanks of its speed profile, a large part of it, and score as less
+    smooth than the same movement made larger: a minimum-jerk reach of 5 mm scored -1.93 against
+    -1.41 for 5 cm.)"""
+    found = []
+    first, last = runs(speed > MOVEMENT_SPEED_M_S)
+    for i, j in zip(first.tolist(), last.tolist()):
+        if (j - i + 1) / RESAMPLE_HZ < MIN_MOVEMENT_S:
+            continue
+        while i > 0 and speed[i - 1] < speed[i]:
+            i -= 1
+        while j < len(speed) - 1 and speed[j + 1] < speed[j]:
+            j += 1
+        found.append((i, j))
+    return found
+
+
 def tool_track(t: np.ndarray, positions: np.ndarray) -> ToolTrack:
     """Path length, speeds and smoothness of a tool track (the rules of the module docstring).
 
@@ -625,12 +656,9 @@ def tool_track(t: np.ndarray, positions: np.ndarray) -> ToolTrack:
         length += float(np.linalg.norm(np.diff(track, axis=0), axis=1).sum())
         tracked += float(grid[-1] - grid[0])
         fastest = max(fastest, float(speed.max()))
-        first, last = runs(speed > MOVEMENT_SPEED_M_S)
-        for i, j in zip(first.tolist(), last.tolist()):
-            duration = (j - i + 1) / RESAMPLE_HZ
-            if duration >= MIN_MOVEMENT_S:
-                scores.append(sparc(speed[i:j + 1:step], RESAMPLE_HZ / step))
-                weights.append(duration)
+        for i, j in movements(speed):
+            scores.append(sparc(speed[i:j + 1:step], RESAMPLE_HZ / step))
+            weights.append((j - i + 1) / RESAMPLE_HZ)
     smoothness = float(np.average(scores, weights=weights)) if scores else None
     return ToolTrack(pieces, length, tracked, fastest, smoothness, len(scores))
 
@@ -658,6 +686,9 @@ def _weighted(values: np.ndarray, w: np.ndarray) -> tuple[float | None, float | 
 
 def _item(item: str, value: float | None, limit: float, at_most: bool, text: str,
           organ: str | None = None) -> dict[str, Any]:
+    """One rubric item, judged on the value as the report gives it (rounded: a sum of 300 steps
+    of 1 ms is 0.30000000000000004 s, and must pass a limit of 0.3 s)."""
+    value = _rounded(value)
     passed = None if value is None else bool(value <= limit if at_most else value >= limit)
     entry = {'item': item} if organ is None else {'item': item, 'organ': organ}
     entry.update({'value': value, 'limit': limit, 'comparison': '<=' if at_most else '>=',
@@ -707,13 +738,13 @@ def grade(path: str | os.PathLike, rubric: Rubric) -> Graded:
     """Grade one session file against a rubric (the module docstring defines every metric)."""
     session = read_session(path)
     warnings = list(session.warnings)
-    t0 = session.step_stamps[0]
-    t = (session.step_stamps - t0) / NS_PER_S
+    t0 = session.step_times[0]
+    t = (session.step_times - t0) / NS_PER_S
     w = step_durations(t, session.dt_s)
     magnitude = np.linalg.norm(session.step_forces, axis=1)
     in_contact = (session.step_forces != 0).any(axis=1)
-    tool_t = (session.tool_stamps - t0) / NS_PER_S
-    frame_t = (session.frame_stamps - t0) / NS_PER_S
+    tool_t = (session.tool_times - t0) / NS_PER_S
+    frame_t = (session.frame_times - t0) / NS_PER_S
 
     step_organs, unresolved = attribute_steps(t, in_contact, frame_t, session.frame_organs)
     if len(unresolved):  # touches no particle frame saw: the organ nearest to the tool

@@ -108,13 +108,20 @@ def frames(n: int = N_STEPS) -> list[tuple[int, np.ndarray, np.ndarray]]:
 
 
 def write_session(path: Path, *, session_id: str = 'known', n: int = N_STEPS,
-                  metadata: dict | None = None, topics=None) -> Path:
+                  metadata: dict | None = None, topics=None, forces: np.ndarray | None = None,
+                  stamps: np.ndarray | None = None, received: np.ndarray | None = None) -> Path:
     """The known session as the recorder writes it (real messages, serialised by rclpy).
 
     metadata : replaces the session metadata (None: the default of format 1)
     topics : only these topics (None: all). A chunk holds 0.5 s (the rest topics: the first).
+    forces : (n, 3) N, instead of the known session's; stamps, received : (n,) int ns, the
+    header stamps and receive times of step k and of the tool pose and particle frame sent with
+    it (default: 1 kHz from T0, received 0.2 ms later)
     """
-    forces, poses = step_forces(n), tool_positions(n)
+    forces = step_forces(n) if forces is None else forces
+    poses = tool_positions(n)
+    stamps = T0 + np.arange(n) * MS if stamps is None else stamps
+    received = stamps + 200_000 if received is None else received
     clouds = {k: (p, c) for k, p, c in frames(n)}
     wanted = set(topics) if topics is not None else None
     types = {'/physics_step': 'geometry_msgs/msg/WrenchStamped',
@@ -131,10 +138,11 @@ def write_session(path: Path, *, session_id: str = 'known', n: int = N_STEPS,
                             if metadata is None else metadata)
         writer.add_metadata('parameters:/simulator', {'dt': '0.001'})
 
-        def add(topic: str, stamp: int, msg, sequence: int = 0) -> None:
+        def add(topic: str, stamp: int, msg, sequence: int = 0, log: int | None = None) -> None:
             if topic in ch:
                 data = msg if isinstance(msg, bytes) else bytes(serialize_message(msg))
-                writer.add_message(ch[topic], stamp + 200_000, stamp, data, sequence)
+                writer.add_message(ch[topic], stamp + 200_000 if log is None else log, stamp,
+                                   data, sequence)
 
         add('/rest_particles', T0, point_cloud(REST, REST_ORGANS, T0, 'scene'))
         encoder = MarkerArrayEncoder(TRIANGLES, OFFSETS, COLORS, ORGANS, 'scene')
@@ -142,15 +150,15 @@ def write_session(path: Path, *, session_id: str = 'known', n: int = N_STEPS,
         add('/simulator_events', T0, String(data=json.dumps({'event': 'start', 'steps': 0})))
         writer.flush_chunk()
         for k in range(n):
-            stamp = T0 + k * MS
+            stamp, log = int(stamps[k]), int(received[k])
             add('/tool_pose', stamp, pose_stamped(poses[k], np.array([0, 0, 0, 1.0]), stamp,
-                                                  'scene'))
+                                                  'scene'), log=log)
             add('/physics_step', stamp, wrench_stamped(forces[k], np.zeros(3), stamp, 'scene'),
-                k + 1)
+                k + 1, log)
             if k in clouds:
                 positions, contact = clouds[k]
                 add('/particles', stamp, point_cloud(positions, REST_ORGANS, stamp, 'scene',
-                                                     contact))
+                                                     contact), log=log)
             if k % 500 == 499:
                 writer.flush_chunk()
     return path
@@ -255,6 +263,54 @@ def test_a_step_held_on_two_organs_counts_for_both_and_debounce_joins_runs():
     assert len(grade.episodes(in_contact, t, w, 0.0)) == 3
 
 
+def test_times_are_receive_times_whatever_the_stamps_say(tmp_path, rubric_file):
+    # 1.5 s at 1 N in the liver, 2 N from 0.5 to 1 s (liver safe force 1.5 N); the steps are
+    # received at 1 kHz throughout
+    forces = np.zeros((1500, 3))
+    forces[:, 1] = 1.0
+    forces[500:1000, 1] = 2.0
+    received = T0 + np.arange(1500) * MS
+    # the device sent no pose from 0.5 to 1 s: the simulator stepped on at the last one, and
+    # each step bears its stamp
+    stall = received.copy()
+    stall[500:1000] = stall[499]
+    # a restarted driver: its stamps start 100 s earlier, after a 0.2 s pause of the steps
+    restart = received.copy()
+    restart[750:] += 200 * MS
+    restart_stamps = restart.copy()
+    restart_stamps[750:] -= 100_000 * MS
+    for name, stamps, times in (('stall', stall, received), ('restart', restart_stamps, restart)):
+        report = grade.grade_session(write_session(tmp_path / f'{name}.mcap', n=1500,
+                                                   forces=forces, stamps=stamps,
+                                                   received=times), rubric_file)
+        liver = report['organs']['liver']
+        if name == 'stall':
+            assert report['duration_s'] == pytest.approx(1.5)
+            assert liver['contact_time_s'] == pytest.approx(1.5)
+            assert liver['time_above_safe_s'] == pytest.approx(0.5)
+            assert report['force']['mean_n'] == pytest.approx(4 / 3, rel=1e-4)
+            assert report['contact']['contacts'] == 1
+        else:   # the pause (longer than a step may last) splits the contact
+            assert report['duration_s'] == pytest.approx(1.7)
+            # the step before the pause lasts 0.1 s (the longest a step may), not 1 ms
+            assert liver['contact_time_s'] == pytest.approx(1.5 - 0.001 + 0.1)
+            assert report['contact']['contacts'] == 2
+
+
+def test_a_value_at_its_limit_passes_as_the_report_shows_it(tmp_path):
+    # exactly 300 steps of 1 ms above the safe force: 0.30000000000000004 s summed
+    forces = np.zeros((2000, 3))
+    forces[1000:1400, 1] = 1.0     # on the liver (the particle frames show it)
+    forces[1007:1307, 1] = 2.0
+    rubric = tmp_path / 'rubric.yaml'
+    rubric.write_text(yaml.safe_dump({'organs': {'liver': {'safe_force_n': 1.5,
+                                                           'max_time_above_safe_s': 0.3}}}))
+    report = grade.grade_session(write_session(tmp_path / 'limit.mcap', n=2000, forces=forces),
+                                 rubric)
+    item, = report['items']
+    assert item['value'] == item['limit'] == 0.3 and item['passed'] and report['passed']
+
+
 def test_sparc_of_a_gaussian_speed_profile_is_its_analytic_arc_length():
     sigma, fs = 0.2, 100.0
     t = np.arange(-1.5, 1.5, 1 / fs)
@@ -279,6 +335,19 @@ def test_tremor_makes_a_reach_less_smooth_and_jitter_does_not():
     assert grade.tool_track(t, tremor).smoothness_sparc < smooth - 0.5
     assert grade.tool_track(t, jitter).smoothness_sparc == pytest.approx(smooth, abs=0.05)
     assert grade.tool_track(t, line).path_length_m == pytest.approx(0.2, rel=1e-3)
+
+
+def test_smoothness_of_a_minimum_jerk_reach_does_not_depend_on_its_size():
+    # a small, slow reach keeps its whole speed profile (cut at the movement threshold of
+    # 5 mm/s, a 5 mm reach in 1 s scored -1.93 against -1.41 for 5 cm)
+    t = np.arange(0, 1.0 + 1e-9, 1e-3)
+    shape = 10 * t ** 3 - 15 * t ** 4 + 6 * t ** 5
+    whole = grade.sparc(np.gradient(shape, 1e-3)[::10], 100.0)
+    assert whole == pytest.approx(-1.406, abs=0.002)
+    for size in (0.005, 0.05, 0.2):
+        line = np.stack([size * shape, np.zeros_like(t), np.zeros_like(t)], axis=1)
+        track = grade.tool_track(t, line)
+        assert track.movements == 1 and track.smoothness_sparc == pytest.approx(whole, abs=0.01)
 
 
 # --- reports -------------------------------------------------------------------------------------
