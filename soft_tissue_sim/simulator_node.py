@@ -62,9 +62,10 @@ recorder: ``scene_path`` (the absolute scene file) and ``model_hash`` (the model
 
 Services (std_srvs/Trigger): ``~/reset`` (tissue back to rest, time 0; the next step starts at
 the current tool pose, and a tool inside the tissue then pushes it out again), ``~/pause`` (a step
-under way ends, then the physics stops; each tool pose is still answered, with the force of the
-last step held: the frozen tissue keeps pushing as it did, with no jump at the pause, and the
-bridge's limits still apply), ``~/resume`` (the tool's motion while paused is swept in the next
+under way ends, then the physics stops; each tool pose is still answered, by the last step's
+linear contact model: the frozen tissue pushes as it did where the tool was, with no jump at the
+pause, and the force vanishes when the tool withdraws, so that a released stylus is not pushed
+while the physics is paused; the bridge's limits still apply), ``~/resume`` (the tool's motion while paused is swept in the next
 step, as any motion between two steps).
 
 Never crashes on bad input: refused poses change nothing; a step that raises or goes non-finite
@@ -285,9 +286,7 @@ class Simulator(Node):
 
     def _answer(self) -> None:
         """Publish the feedback at the latest pose (hold ``_answer_lock``)."""
-        model = self.engine.contact_model()
-        wrench = (np.concatenate([model.force, model.torque]) if self._paused
-                  else model.wrench_at(self._pose.position))
+        wrench = self.engine.contact_model().wrench_at(self._pose.position)
         self._feedback_pub.publish(self._wrench.encode(self._stamp, wrench))
 
     # --- the physics thread ----------------------------------------------------------------------
@@ -419,7 +418,7 @@ class Simulator(Node):
 
     def _on_pause(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         response.success = True
-        response.message = 'was paused' if self._paused else 'paused: last force held'
+        response.message = 'was paused' if self._paused else 'paused: the tissue is frozen'
         with self._engine_lock:      # a step under way ends first
             if not self._paused:
                 self._publish_event('pause')

@@ -288,16 +288,19 @@ def test_bad_tool_poses_change_nothing(graph):
     np.testing.assert_allclose(after, before, rtol=0.25, atol=0.02)
 
 
-def test_pause_holds_the_force_reset_goes_back_to_rest_resume_goes_on(graph):
+def test_pause_freezes_the_tissue_reset_goes_back_to_rest_resume_goes_on(graph):
     executor, simulator, probe, model = graph
     pressed = press(executor, probe)
     assert call(executor, probe, 'pause').success and simulator.paused
     held = exchange(executor, probe, PRESSED)
     deformed, organs, _ = next_cloud(executor, probe)
-    # while paused: nothing moves, and every pose gets the force of the last step, even away
+    # while paused: nothing moves; the frozen tissue pushes as it did where the tool was, the
+    # same answer at the same pose, and nothing once the tool has withdrawn (a released stylus
+    # was pushed with the last force for as long as the pause lasted)
     np.testing.assert_allclose(held, pressed, rtol=0.25, atol=0.02)
+    assert np.array_equal(exchange(executor, probe, PRESSED), held)
     away = move(executor, probe, PRESSED, ABOVE, 0.2)
-    assert all(np.array_equal(f, held) for f in away)
+    assert not away[-1].any()
     np.testing.assert_array_equal(next_cloud(executor, probe)[0], deformed)
     rest = model.rest_positions.astype(np.float32).astype(np.float64)
     assert np.abs(deformed - rest).max() > 0.003          # pressed 6 mm deep
