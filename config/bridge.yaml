@@ -28,7 +28,7 @@ haptic_bridge:
     feedback_timeout: 0.05              # s without simulator feedback -> ramp to zero
     pose_timeout: 0.05                  # s without device poses -> ramp to zero
     stale_ramp_time: 0.02               # s, peak -> zero when stale
-    watchdog_rate: 200.0                # Hz, ramp messages when device poses stop
+    watchdog_rate: 200.0                # Hz (100 or more), ramp messages when device poses stop
     clutch_button: -1                   # Joy button index of the clutch (-1: none)
     wrench_adapter: false               # also geometry_msgs/Wrench on servo_cf_wrench (Touch X)
     array_adapter: 0                    # Float64MultiArray on servo_cf_array: 0, 3 or 6 values

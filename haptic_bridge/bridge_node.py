@@ -5,12 +5,16 @@ Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`):
 - in  ``measured_cp`` (geometry_msgs/PoseStamped, device frame, m; best effort, depth 1): the
   stylus pose (CRTK name). Every message is answered by one ``servo_cf`` message.
 - out ``tool_pose`` (geometry_msgs/PoseStamped, frame ``scene_frame``, stamped with the device
-  pose's stamp): the mapped tool pose, the simulator's displacement constraint. Not published
+  pose's stamp, or with the bridge's ``time.time_ns()`` if the device pose's stamp is 0): the
+  mapped tool pose, the simulator's displacement constraint. Not published
   for a refused pose. Offered reliable with a second of history (``RECORD_QOS``), so that a
   session recording holds every one (re-simulation needs the pose of each physics step); the
   simulator takes it best effort, depth 1, the newest pose only.
 - in  ``feedback_wrench`` (geometry_msgs/WrenchStamped, scene frame, N and N m; best effort): the
-  simulator's feedback force on the hand.
+  simulator's feedback force on the hand, stamped with the stamp of the tool pose it answers.
+  Feedback stamped before the tool poses of the last ``feedback_timeout`` or after the latest one
+  is refused (:mod:`.safety`, rule 1): a replayed recording, or a simulator answering poses of
+  another bridge or none, never reaches the device.
 - out ``servo_cf`` (geometry_msgs/WrenchStamped, frame ``device_frame``; best effort, depth 1): the
   filtered device wrench (CRTK name), stamped with the stamp of the device pose it answers.
 - out ``servo_cf_wrench`` (geometry_msgs/Wrench) if ``wrench_adapter``, for drivers that take an
@@ -28,12 +32,15 @@ Bad input never crashes the node and never reaches the device: a device pose wit
 quaternion, a frame other than ``device_frame`` or a stamp earlier than the previous pose's is
 refused (no tool pose; the reply is the filter's current output, which ramps to zero if valid poses
 stop; once poses have been stale for ``pose_timeout``, a stamp that went back is taken as a new
-timeline, e.g. a restarted driver); an empty frame id is taken as ``device_frame``;
-out-of-workspace poses are clamped and pose jumps slowed (:mod:`.mapping`); feedback with NaN/Inf
-or another frame is refused and the watchdog ramps the force to zero when it stays away
-(:mod:`.safety`). Each case logs a throttled warning.
-If device poses stop, a watchdog timer keeps publishing the ramp to zero. On shutdown (SIGINT,
-SIGTERM) a zero wrench is published before the node ends.
+timeline, e.g. a restarted driver, and feedback of the old one is refused); an empty frame id is
+taken as ``device_frame``; out-of-workspace poses are clamped and pose jumps slowed
+(:mod:`.mapping`); feedback with NaN/Inf or a magnitude beyond the float64 range, in another frame,
+or with a stamp the bridge did not cause is refused and the watchdog ramps the force to zero when
+it stays away (:mod:`.safety`). Each case logs a throttled warning.
+If device poses stop, a watchdog timer keeps publishing the ramp to zero at ``watchdog_rate``
+(100 Hz or more): the device holds each command until the next, so the zero reaches it at most
+``pose_timeout + stale_ramp_time + 1 / watchdog_rate`` after the last device pose. On shutdown
+(SIGINT, SIGTERM) a zero wrench is published before the node ends.
 """
 from __future__ import annotations
 
@@ -79,7 +86,7 @@ class HapticBridge(Node):
     refused_poses: int              # device poses refused (NaN, frame, time, quaternion)
     clamped_poses: int              # tool poses clamped into the workspace
     jumps: int                      # tool poses slowed by the jump limit
-    refused_feedback: int           # feedback wrenches refused (frame, NaN)
+    refused_feedback: int           # feedback wrenches refused (message, frame, NaN, stamp)
 
     def __init__(self, **node_options) -> None:
         """node_options : passed to rclpy's Node (e.g. context, parameter_overrides)."""
@@ -141,8 +148,11 @@ class HapticBridge(Node):
             'also publish std_msgs/Float64MultiArray on servo_cf_array: 0 no, 3 force, '
             '6 force and torque', low=0, high=6, step=3)
         watchdog_rate = declare(self, 'watchdog_rate', 200.0,
-                                'rate of the ramp to zero sent when device poses stop',
-                                low=1.0, high=2000.0, unit='Hz')
+                                'rate of the ramp to zero sent when device poses stop; the '
+                                'device holds each command until the next, so the zero reaches '
+                                'it at most pose_timeout + stale_ramp_time + 1 / watchdog_rate '
+                                'after the last pose (at least 100 Hz: 10 ms late at most)',
+                                low=100.0, high=2000.0, unit='Hz')
         diagnostics_rate = declare(self, 'diagnostics_rate', 1.0,
                                    'rate of /diagnostics (0: none)', low=0.0, high=100.0,
                                    unit='Hz')
@@ -197,6 +207,8 @@ class HapticBridge(Node):
         position = pose[:3]
         quaternion = self._accept_pose(position, pose[3:], stamp, frame, now)
         if quaternion is not None:
+            tool_stamp = stamp or time.time_ns()
+            self.safety.note_pose(now, tool_stamp)
             tool = self.mapping.update(position, quaternion, self.clutch)
             if tool.clamped:
                 self.clamped_poses += 1
@@ -207,7 +219,7 @@ class HapticBridge(Node):
                 self.get_logger().warning(f'device pose jumped more than '
                                           f'{self.mapping.max_step} m: tool slowed down',
                                           throttle_duration_sec=WARN_PERIOD_S)
-            self._tool_pub.publish(self._tool_pose.encode(stamp or time.time_ns(),
+            self._tool_pub.publish(self._tool_pose.encode(tool_stamp,
                                                           (*tool.position, *tool.quaternion)))
         self._ramping = False
         force, torque = self.safety.output(now, engaged=not self.clutch)
@@ -215,7 +227,8 @@ class HapticBridge(Node):
 
     def _accept_pose(self, position: np.ndarray, quaternion: np.ndarray, stamp: int,
                      frame: str, now: float) -> np.ndarray | None:
-        """Checks of one device pose: its unit quaternion, or None if refused (counted, warned)."""
+        """Checks of one device pose: its unit quaternion, or None if refused (counted, warned);
+        the caller notes an accepted pose to the safety filter."""
         log = self.get_logger()
         unit, problem = check_device_pose(position, quaternion, frame, self.device_frame)
         if unit is None:
@@ -229,7 +242,6 @@ class HapticBridge(Node):
                 log.warning(f'device pose with an empty frame id: taken as '
                             f'{self.device_frame!r}', throttle_duration_sec=WARN_PERIOD_S)
             self._last_stamp = stamp or self._last_stamp
-            self.safety.note_pose(now)
             return unit
         self.refused_poses += 1
         return None
@@ -238,7 +250,7 @@ class HapticBridge(Node):
 
     def _on_feedback(self, data: bytes) -> None:
         try:
-            wrench, _, frame = self._feedback.decode(data)
+            wrench, stamp, frame = self._feedback.decode(data)
         except InputError as exc:
             self.refused_feedback += 1
             self.get_logger().warning(f'feedback wrench of {exc}: refused',
@@ -252,9 +264,10 @@ class HapticBridge(Node):
                                       throttle_duration_sec=WARN_PERIOD_S)
             return
         force, torque = self.mapping.force_to_device(force, torque)
-        if not self.safety.set_feedback(force, torque, time.monotonic()):
+        problem = self.safety.set_feedback(force, torque, time.monotonic(), stamp)
+        if problem is not None:
             self.refused_feedback += 1
-            self.get_logger().warning('feedback wrench with NaN/Inf: refused',
+            self.get_logger().warning(f'feedback wrench {problem}: refused',
                                       throttle_duration_sec=WARN_PERIOD_S)
 
     def _on_joy(self, msg: Joy) -> None:

@@ -5,29 +5,42 @@ so the filter is tested without clocks. Forces are in the device frame (newtons,
 
 Rules, in the order they apply to the target (the latest accepted feedback wrench):
 
-1. Rejection: a feedback wrench with a NaN or Inf component is refused (``set_feedback`` returns
-   False) and the previous target stays; it does not count as fresh feedback.
+1. Rejection: a feedback wrench is refused (``set_feedback`` returns why) and the previous target
+   stays; it does not count as fresh feedback. Refused are a force or torque whose magnitude is
+   not a finite float64 (a NaN or Inf component, or a magnitude beyond ~1.8e308; a finite one is
+   clamped by rule 4, in its direction), and a wrench whose stamp is not one the filter could
+   have caused: each device pose is noted with the stamp of the tool pose it gave (which the
+   simulator copies onto the feedback that answers it), and the stamp must lie between the
+   oldest and the newest stamp noted in the last ``feedback_timeout``. A replayed recording
+   (stamps from the past), feedback answering no recent pose, or a stamp never sent is refused.
+   A noted stamp earlier than the previous one (a new timeline: a restarted driver) forgets the
+   earlier stamps, so that feedback of the old timeline is refused too.
 2. Staleness: if no feedback was accepted for longer than ``feedback_timeout``, or no device pose
    for longer than ``pose_timeout``, the target is zero and the output ramps down at least at
    ``peak_force / stale_ramp_time`` (and ``peak_torque / stale_ramp_time``), counted from the
    moment the input became stale (not from the previous output, which may be long before when
-   device poses stop): it is zero at most ``timeout + stale_ramp_time`` after the last fresh
-   input, and never drops in one step.
+   device poses stop): any output computed ``timeout + stale_ramp_time`` or more after the last
+   fresh input is zero, however long after the previous output (rule 5); an output drops at most
+   by that rate times the time since the previous output, so it ramps, without one step to zero,
+   when outputs come more often than every ``stale_ramp_time``.
 3. Disengaged (the clutch is held): the target is zero; the output ramps at the normal rate.
 4. Magnitude: the target is clamped to ``peak_force`` (``peak_torque``). With a continuous limit,
    the RMS force over ``continuous_window`` (an exponential average of |F|^2) is tracked, and
    while it exceeds ``continuous_force`` the target is clamped to ``continuous_force``: peaks are
    allowed for short times only, as a device's motors are rated.
 5. Rate: the output moves toward the target by at most ``max_force_rate * dt`` (vector norm;
-   ``max_torque_rate`` for torque), dt = time since the previous output (0 if time went back),
-   at most ``max_output_interval``: after a pause the force comes back at the rate limit instead
-   of in one step.
+   ``max_torque_rate`` for torque), dt = time since the previous output (0 if time went back).
+   Toward a non-zero target dt is at most ``max_output_interval``: after a pause the force comes
+   back at the rate limit instead of in one step. Toward zero (stale inputs, clutch held) dt is
+   not capped: lowering the force is the safe direction, and the ramp to zero keeps its rate in
+   real time however seldom the output is computed (a slow device, a watchdog).
 6. The output itself never exceeds ``peak_force`` / ``peak_torque``.
 7. Emergency stop: the output is exactly zero, at once, until ``reset``.
 """
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,7 +62,8 @@ class SafetyLimits:
     max_force_rate : N/s, > 0
     peak_torque : N m, >= 0 (0: torque always zero); max_torque_rate : N m/s, > 0
     feedback_timeout, pose_timeout : s, > 0; stale_ramp_time : s, > 0
-    max_output_interval : s, > 0, the longest dt one output step is granted (rule 5)
+    max_output_interval : s, > 0, the longest dt one output step toward a non-zero target is
+        granted (rule 5)
     """
 
     peak_force: float = 3.3
@@ -80,14 +94,20 @@ class SafetyLimits:
                                     f'peak_force {self.peak_force} N')
 
 
+def _norm(v: np.ndarray) -> float:
+    """Euclidean norm of a (3,) vector without overflow of the squares (inf only beyond the
+    float64 range; NaN if a component is NaN)."""
+    return math.hypot(*v)
+
+
 def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
-    norm = float(np.sqrt(v @ v))
+    norm = _norm(v)
     return v * (limit / norm) if norm > limit else v
 
 
 def _toward(current: np.ndarray, target: np.ndarray, max_change: float) -> np.ndarray:
     step = target - current
-    norm = float(np.sqrt(step @ step))
+    norm = _norm(step)
     return target.copy() if norm <= max_change else current + step * (max_change / norm)
 
 
@@ -99,30 +119,59 @@ class SafetyFilter:
         self.force = _ZERO.copy()           # (3,) N, last output
         self.torque = _ZERO.copy()          # (3,) N m, last output
         self.stopped = False                # emergency stop latched
-        self.rejected = 0                   # feedback wrenches refused (NaN/Inf)
+        self.rejected = 0                   # feedback wrenches refused (rule 1)
         self.mean_square_force = 0.0        # N^2, exponential average of |output|^2
         self._target_force = _ZERO.copy()
         self._target_torque = _ZERO.copy()
         self._t_feedback = -math.inf
         self._t_pose = -math.inf
         self._t_output: float | None = None
+        # (s noted, ns stamp) of the poses of the last feedback_timeout, stamps non-decreasing
+        self._stamps: deque[tuple[float, int]] = deque()
 
-    def set_feedback(self, force: np.ndarray, torque: np.ndarray, now: float) -> bool:
-        """Offer a new target wrench (device frame: force (3,) N, torque (3,) N m) at ``now`` (s).
+    def set_feedback(self, force: np.ndarray, torque: np.ndarray, now: float,
+                     stamp: int) -> str | None:
+        """Offer a new target wrench (device frame: force (3,) N, torque (3,) N m) at ``now`` (s),
+        stamped ``stamp`` (int ns, the stamp of the tool pose it answers).
 
-        Returns False, keeping the previous target, if any component is NaN or Inf.
+        Returns None if accepted; else why it was refused (rule 1), keeping the previous target.
         """
-        if not (np.isfinite(force).all() and np.isfinite(torque).all()):
+        problem = None
+        if not (math.isfinite(_norm(force)) and math.isfinite(_norm(torque))):
+            problem = 'with NaN/Inf or a magnitude beyond the float64 range'
+        else:
+            self._forget_stamps(now)
+            window = self.limits.feedback_timeout
+            if not self._stamps:
+                problem = f'stamped {stamp} ns, with no device pose in the last {window} s'
+            elif stamp < self._stamps[0][1]:
+                problem = (f'stamped {(self._stamps[0][1] - stamp) / 1e6:.3f} ms before the '
+                           f'oldest device pose of the last {window} s')
+            elif stamp > self._stamps[-1][1]:
+                problem = (f'stamped {(stamp - self._stamps[-1][1]) / 1e6:.3f} ms after the '
+                           f'latest device pose')
+        if problem is not None:
             self.rejected += 1
-            return False
+            return problem
         self._target_force = np.array(force, dtype=float)
         self._target_torque = np.array(torque, dtype=float)
         self._t_feedback = now
-        return True
+        return None
 
-    def note_pose(self, now: float) -> None:
-        """A valid device pose arrived at ``now`` (s): the device is alive."""
+    def note_pose(self, now: float, stamp: int) -> None:
+        """A valid device pose arrived at ``now`` (s) and gave the tool pose stamped ``stamp``
+        (int ns): the device is alive, and feedback stamped like it may be accepted (rule 1)."""
         self._t_pose = now
+        if self._stamps and stamp < self._stamps[-1][1]:
+            self._stamps.clear()                 # a new timeline
+        self._stamps.append((now, stamp))
+        self._forget_stamps(now)
+
+    def _forget_stamps(self, now: float) -> None:
+        """Drop the stamps of poses noted more than ``feedback_timeout`` before ``now`` (s)."""
+        oldest = now - self.limits.feedback_timeout
+        while self._stamps and self._stamps[0][0] < oldest:
+            self._stamps.popleft()
 
     def feedback_age(self, now: float) -> float:
         """s since the last accepted feedback (inf if none yet)."""
@@ -148,8 +197,8 @@ class SafetyFilter:
         engaged : False while the clutch is held (the target is then zero)
         """
         lim = self.limits
-        dt = 0.0 if self._t_output is None else min(max(0.0, now - self._t_output),
-                                                    lim.max_output_interval)
+        elapsed = 0.0 if self._t_output is None else max(0.0, now - self._t_output)
+        dt = min(elapsed, lim.max_output_interval)
         self._t_output = now if self._t_output is None else max(now, self._t_output)
         if self.stopped:
             self.force, self.torque = _ZERO.copy(), _ZERO.copy()
@@ -163,11 +212,12 @@ class SafetyFilter:
                 force_limit = lim.continuous_force
             target_f = _clip_norm(self._target_force, force_limit)
             target_t = _clip_norm(self._target_torque, lim.peak_torque)
-        force_rate, torque_rate, ramp_dt = lim.max_force_rate, lim.max_torque_rate, dt
+        force_rate, torque_rate = lim.max_force_rate, lim.max_torque_rate
+        ramp_dt = dt if engaged else elapsed          # toward zero (rule 5): not capped
         if stale:
             force_rate = max(force_rate, lim.peak_force / lim.stale_ramp_time)
             torque_rate = max(torque_rate, lim.peak_torque / lim.stale_ramp_time)
-            ramp_dt = min(dt, max(0.0, now - self._stale_since()))
+            ramp_dt = min(elapsed, max(0.0, now - self._stale_since()))
         self.force = _clip_norm(_toward(self.force, target_f, force_rate * ramp_dt),
                                 lim.peak_force)
         self.torque = _clip_norm(_toward(self.torque, target_t, torque_rate * ramp_dt),

@@ -63,6 +63,7 @@ class Probe(Node):
         self.by_stamp: dict[int, Reply] = {}
         self.sent_at: dict[int, float] = {}          # pose stamp -> monotonic s it was sent
         self.tool: dict[int, tuple[np.ndarray, np.ndarray, str]] = {}
+        self.tool_stamp = 0                          # ns, stamp of the latest tool pose
         self.feedback_seen: list[float] = []
         self.adapters: dict[str, list] = {'wrench': [], 'array': []}
         self.create_subscription(WrenchStamped, 'servo_cf', self._on_reply, STREAM_QOS)
@@ -84,6 +85,7 @@ class Probe(Node):
     def _on_tool(self, msg: PoseStamped) -> None:
         p, q, stamp, frame = pose_from_msg(msg)
         self.tool[stamp] = (p, q, frame)
+        self.tool_stamp = stamp
 
     def send_pose(self, position, quaternion=IDENTITY, frame='device', stamp=None) -> int:
         self._stamp += 1_000_000
@@ -93,9 +95,12 @@ class Probe(Node):
                                            np.asarray(quaternion, float), stamp, frame))
         return stamp
 
-    def send_feedback(self, force, torque=(0.0, 0.0, 0.0), frame='scene') -> None:
+    def send_feedback(self, force, torque=(0.0, 0.0, 0.0), frame='scene', stamp=None) -> None:
+        """Feedback stamped ``stamp`` (ns); by default that of the latest tool pose, which a
+        simulator answers."""
         self.feedback_pub.publish(wrench_stamped(np.asarray(force, float),
-                                                 np.asarray(torque, float), time.time_ns(),
+                                                 np.asarray(torque, float),
+                                                 self.tool_stamp if stamp is None else stamp,
                                                  frame))
 
 
@@ -247,8 +252,10 @@ def test_bad_poses_and_feedback_change_nothing(graph):
         assert reply is not None, f'{pose} was not answered'
         np.testing.assert_allclose(reply.force, steady.force)            # the last safe wrench
         refused.append(reply.stamp)
-    # NaN feedback, and feedback in another frame, are refused: the force stays
-    for feedback in ({'force': (math.nan, 0.0, 0.0)}, {'force': (0.0, 3.0, 0.0), 'frame': 'x'}):
+    # NaN feedback, feedback whose magnitude overflows, and feedback in another frame, are
+    # refused: the force stays
+    for feedback in ({'force': (math.nan, 0.0, 0.0)}, {'force': (1.5e308, 1.5e308, 0.0)},
+                     {'force': (0.0, 3.0, 0.0), 'frame': 'x'}):
         probe.send_feedback(**feedback)
         reply = exchange(executor, probe, (0.0, 0.0, 0.0))
         np.testing.assert_allclose(reply.force, steady.force)
@@ -259,7 +266,7 @@ def test_bad_poses_and_feedback_change_nothing(graph):
     spin_until(executor, lambda: set(accepted) <= set(probe.tool), REPLY_TIMEOUT)
     assert set(accepted) <= set(probe.tool)
     assert not set(refused) & set(probe.tool)
-    assert bridge.refused_poses == 5 and bridge.refused_feedback == 2
+    assert bridge.refused_poses == 5 and bridge.refused_feedback == 3
     # bytes that are no message at all, then messages whose stamp is not a time (it would not
     # encode again: this stopped the bridge): refused too, and the bridge goes on
     late = pose_stamped(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), 0, 'device')
@@ -271,13 +278,70 @@ def test_bad_poses_and_feedback_change_nothing(graph):
         probe.pose_pub.publish(bad[0])
         probe.feedback_pub.publish(bad[1])
         assert spin_until(executor, lambda: bridge.refused_poses == count
-                          and bridge.refused_feedback == count - 3, REPLY_TIMEOUT)
+                          and bridge.refused_feedback == count - 2, REPLY_TIMEOUT)
     # after poses were stale for pose_timeout, an earlier stamp starts a new timeline (a driver
     # that restarted): accepted
     spin_until(executor, lambda: False, 0.1)
     restarted = exchange(executor, probe, (0.0, 0.0, 0.0), stamp=7).stamp
     assert spin_until(executor, lambda: restarted in probe.tool, REPLY_TIMEOUT)
     assert bridge.refused_poses == 7
+
+
+def test_feedback_that_answers_no_recent_tool_pose_is_refused(graph):
+    # the simulator stamps its feedback with the stamp of the tool pose it answers: feedback
+    # stamped before the tool poses of the last feedback_timeout (a replayed recording, an hour
+    # ago) or after the latest one (a stamp the bridge never sent) is refused and counted, and
+    # the force ramps to zero as if no feedback came
+    executor, bridge, probe = graph(**FAST)
+    steady = run_for(executor, probe, 0.1, feedback=(0.0, 0.0, 1.0))[-1]
+    np.testing.assert_allclose(steady.force, [0.0, 0.0, 1.0])
+    hour = 3600 * 10 ** 9
+    for offset in (-hour, hour):
+        refused, replies = bridge.refused_feedback, []
+        end = time.monotonic() + 0.2
+        while time.monotonic() < end:
+            probe.send_feedback((0.0, 0.0, 3.0), stamp=probe.tool_stamp + offset)
+            replies.append(exchange(executor, probe, (0.0, 0.0, 0.0)))
+        magnitude = [_norm(r.force) for r in replies if r is not None]
+        assert max(magnitude) <= 1.0 + 1e-9 and magnitude[-1] == 0.0
+        assert bridge.refused_feedback - refused >= len(replies) // 2
+        # feedback that answers a tool pose is rendered again
+        back = run_for(executor, probe, 0.1, feedback=(0.0, 0.0, 1.0))[-1]
+        np.testing.assert_allclose(back.force, [0.0, 0.0, 1.0])
+
+
+def test_feedback_follows_a_restarted_driver_and_a_device_without_stamps(graph):
+    executor, bridge, probe = graph(**FAST, feedback_timeout=1.0)
+    run_for(executor, probe, 0.1, feedback=(0.0, 0.0, 1.0))
+    old = probe.tool_stamp
+    # the driver restarts: after poses were stale for pose_timeout, its stamps start again from
+    # 1 ms; feedback of the old timeline is refused, although it is younger than feedback_timeout
+    spin_until(executor, lambda: False, 0.1)
+    refused, forces = bridge.refused_feedback, []
+    for k in range(1, 30):
+        forces.append(_norm(exchange(executor, probe, (0.0, 0.0, 0.0), stamp=k * 10 ** 6).force))
+        probe.send_feedback((0.0, 0.0, 2.0), stamp=old)
+    assert max(forces) <= 1.0 + 1e-9 and bridge.refused_feedback - refused >= 10
+    # the feedback of the new timeline is rendered
+    for k in range(30, 60):
+        reply = exchange(executor, probe, (0.0, 0.0, 0.0), feedback=(0.0, 0.0, 2.0),
+                         stamp=k * 10 ** 6)
+    np.testing.assert_allclose(reply.force, [0.0, 0.0, 2.0])
+    # a device without stamps (0): the bridge stamps the tool poses with its clock; feedback
+    # with those stamps is rendered, feedback stamped 0 is refused
+
+    def unstamped(feedback, stamp=None):
+        probe.by_stamp.pop(0, None)
+        probe.send_feedback(feedback, stamp=stamp)
+        return exchange(executor, probe, (0.0, 0.0, 0.0), stamp=0)
+    for _ in range(30):
+        reply = unstamped((0.0, 0.0, 0.5))
+    np.testing.assert_allclose(reply.force, [0.0, 0.0, 0.5])
+    refused = bridge.refused_feedback
+    for _ in range(30):
+        reply = unstamped((0.0, 0.0, 3.0), stamp=0)
+    np.testing.assert_allclose(reply.force, [0.0, 0.0, 0.5])
+    assert bridge.refused_feedback - refused >= 10
 
 
 def test_workspace_clamp_and_jump_limit_over_dds(graph):
@@ -293,9 +357,14 @@ def test_workspace_clamp_and_jump_limit_over_dds(graph):
     assert bridge.jumps >= 4 and bridge.clamped_poses >= 8
 
 
-def test_watchdog_ramps_to_zero_when_device_poses_stop(graph):
+@pytest.mark.parametrize('watchdog_rate', [100.0, 200.0])    # the lowest allowed, the default
+def test_watchdog_ramps_to_zero_when_device_poses_stop(graph, watchdog_rate):
+    # the feedback goes on (it answers the last tool pose, within feedback_timeout): the device
+    # poses alone stop, and the watchdog's ramp reaches zero within pose_timeout +
+    # stale_ramp_time + 1 / watchdog_rate
     executor, bridge, probe = graph(**dict(FAST, max_force_rate=20.0), pose_timeout=0.05,
-                                    stale_ramp_time=0.02)
+                                    stale_ramp_time=0.02, feedback_timeout=1.0,
+                                    watchdog_rate=watchdog_rate)
     steady = run_for(executor, probe, 0.2, feedback=(0.0, 0.0, 1.0))[-1]
     np.testing.assert_allclose(steady.force, [0.0, 0.0, 1.0])
     last_pose = time.monotonic()
@@ -309,7 +378,7 @@ def test_watchdog_ramps_to_zero_when_device_poses_stop(graph):
             sent.append(time.monotonic())
         return len(probe.replies) > count and not probe.replies[-1].force.any()
     assert spin_until(executor, keep_feedback_until_zero, 2.0)
-    assert probe.replies[-1].received <= last_pose + 0.05 + 0.02 + SLACK
+    assert probe.replies[-1].received <= last_pose + 0.05 + 0.02 + 1 / watchdog_rate + SLACK
     assert len(probe.replies) - count >= 2              # a ramp, not one jump to zero
 
 
@@ -361,7 +430,8 @@ def test_parameters_out_of_range_are_refused():
     context = Context()
     rclpy.init(context=context)
     try:
-        for name, value in (('scale', 0.0), ('peak_force', 500.0), ('array_adapter', 4)):
+        for name, value in (('scale', 0.0), ('peak_force', 500.0), ('array_adapter', 4),
+                            ('watchdog_rate', 50.0)):       # too slow to ramp in time
             with pytest.raises(rclpy.exceptions.InvalidParameterValueException):
                 HapticBridge(context=context, parameter_overrides=[Parameter(name, value=value)])
         with pytest.raises(ParameterError, match='offset'):
@@ -373,19 +443,21 @@ def test_parameters_out_of_range_are_refused():
 # --- across processes ----------------------------------------------------------------------------
 
 FAKE_SIMULATOR = r'''
-import sys, time
+import sys
 import rclpy
-from geometry_msgs.msg import WrenchStamped
-from msgs_util.convert import wrench_stamped
+from geometry_msgs.msg import PoseStamped, WrenchStamped
+from msgs_util.convert import pose_from_msg, wrench_stamped
 from msgs_util.nodes import STREAM_QOS
 rclpy.init()
 node = rclpy.create_node('fake_simulator')
 pub = node.create_publisher(WrenchStamped, 'feedback_wrench', STREAM_QOS)
 force = [float(v) for v in sys.argv[1:4]]
+node.create_subscription(        # answers every tool pose at once, stamped like it
+    PoseStamped, 'tool_pose',
+    lambda m: pub.publish(wrench_stamped(force, [0.0, 0.0, 0.0], pose_from_msg(m)[2], 'scene')),
+    STREAM_QOS)
 try:
-    while rclpy.ok():
-        pub.publish(wrench_stamped(force, [0.0, 0.0, 0.0], time.time_ns(), 'scene'))
-        time.sleep(0.001)
+    rclpy.spin(node)
 except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
     pass
 finally:
@@ -406,13 +478,12 @@ def test_watchdog_zeroes_force_when_the_simulator_process_dies(graph, processes,
     simulator = _spawn(processes, ['-c', FAKE_SIMULATOR, '0.0', '2.0', '0.0'],
                        tmp_path / 'simulator.log')
     connect(executor, probe, subscribers=1)
-    assert spin_until(executor, lambda: bool(probe.feedback_seen), CONNECT_TIMEOUT), \
-        (tmp_path / 'simulator.log').read_text()
 
     def answering_with_force():
         reply = exchange(executor, probe, (0.0, 0.0, 0.0))
         return reply is not None and np.allclose(reply.force, [2.0, 0.0, 0.0])
-    assert spin_until(executor, answering_with_force, CONNECT_TIMEOUT)  # scene +y = device +x
+    assert spin_until(executor, answering_with_force, CONNECT_TIMEOUT), \
+        (tmp_path / 'simulator.log').read_text()                      # scene +y = device +x
     count = len(probe.replies)
     simulator.send_signal(signal.SIGINT)
     deadline = time.monotonic() + 10.0

@@ -1,4 +1,5 @@
-"""Device-safety filter: NaN rejection, clamps, rate limit, watchdog ramps, emergency stop."""
+"""Device-safety filter: rejection (NaN, overflow, stamps), clamps, rate limit, watchdog ramps,
+emergency stop."""
 import math
 
 import numpy as np
@@ -10,14 +11,23 @@ DT = 0.001  # s, a 1 kHz device
 ZERO = np.zeros(3)
 
 
+def _stamp(t: float) -> int:
+    """ns, the stamp of the device pose of time t (s): the device clock is the filter's."""
+    return round(t * 1e9)
+
+
 def _run(filt, force, t0, t1, torque=ZERO, feedback=True, pose=True, engaged=True):
-    """Drive the filter at 1 kHz from t0 to t1 (s); returns times and output forces (k, 3)."""
+    """Drive the filter at 1 kHz from t0 to t1 (s); returns times and output forces (k, 3).
+
+    Each feedback answers the latest pose: stamped like it (the pose of t0 - DT if pose is False).
+    """
     times, out = [], []
     for t in np.arange(t0, t1, DT):
-        if feedback:
-            filt.set_feedback(np.asarray(force, float), np.asarray(torque, float), t)
         if pose:
-            filt.note_pose(t)
+            filt.note_pose(t, _stamp(t))
+        if feedback:
+            filt.set_feedback(np.asarray(force, float), np.asarray(torque, float), t,
+                              _stamp(t if pose else t0 - DT))
         times.append(t)
         out.append(filt.output(t, engaged=engaged)[0].copy())
     return np.array(times), np.array(out)
@@ -50,19 +60,20 @@ def test_force_comes_back_at_the_rate_limit_after_a_pause():
     limits = SafetyLimits(continuous_force=0.0, max_force_rate=10.0, max_output_interval=0.01)
     filt = SafetyFilter(limits)
     filt.output(0.0)
-    filt.set_feedback(np.array([0.0, 0.0, 3.0]), ZERO, 5.0)    # 5 s later, poses and feedback
-    filt.note_pose(5.0)
+    filt.note_pose(5.0, _stamp(5.0))                           # 5 s later, poses and feedback
+    filt.set_feedback(np.array([0.0, 0.0, 3.0]), ZERO, 5.0, _stamp(5.0))
     assert np.linalg.norm(filt.output(5.0)[0]) == pytest.approx(10.0 * 0.01)
 
 
 def test_nan_and_inf_feedback_are_refused_and_the_last_target_stays():
     filt = SafetyFilter(SafetyLimits(continuous_force=0.0, max_force_rate=1e4))
     _run(filt, [0.0, 1.0, 0.0], 0.0, 0.01)
-    assert not filt.set_feedback(np.array([math.nan, 0.0, 0.0]), ZERO, 0.0105)
-    assert not filt.set_feedback(np.array([0.0, math.inf, 0.0]), ZERO, 0.0106)
-    assert not filt.set_feedback(ZERO, np.array([0.0, 0.0, -math.inf]), 0.0107)
+    for force, torque in (([math.nan, 0.0, 0.0], ZERO), ([0.0, math.inf, 0.0], ZERO),
+                          (ZERO, [0.0, 0.0, -math.inf])):
+        assert 'NaN/Inf' in filt.set_feedback(np.array(force), np.array(torque), 0.0105,
+                                              _stamp(0.009))
     assert filt.rejected == 3
-    filt.note_pose(0.011)
+    filt.note_pose(0.011, _stamp(0.011))
     force, torque = filt.output(0.011)
     np.testing.assert_allclose(force, [0.0, 1.0, 0.0])
     assert np.isfinite(torque).all()
@@ -162,8 +173,8 @@ def test_time_going_back_changes_nothing():
     filt = SafetyFilter(SafetyLimits(continuous_force=0.0, max_force_rate=10.0))
     _run(filt, [0.0, 0.0, 1.0], 0.0, 0.05)
     before = filt.force.copy()
-    filt.set_feedback(np.array([0.0, 0.0, 1.0]), ZERO, 0.01)
-    filt.note_pose(0.01)
+    filt.note_pose(0.01, _stamp(0.049))
+    filt.set_feedback(np.array([0.0, 0.0, 1.0]), ZERO, 0.01, _stamp(0.049))
     np.testing.assert_array_equal(filt.output(0.01)[0], before)
 
 
@@ -175,3 +186,80 @@ def test_time_going_back_changes_nothing():
 def test_bad_limits_are_refused(kwargs):
     with pytest.raises(SafetyConfigError):
         SafetyLimits(**kwargs)
+
+
+def test_ramp_to_zero_keeps_its_rate_however_seldom_the_output_is_computed():
+    # a slow caller (a watchdog tick long after the previous output): the ramp to zero is not
+    # slowed by max_output_interval (10 ms), it falls at peak / stale_ramp_time in real time
+    limits = SafetyLimits(peak_force=3.3, continuous_force=0.0, max_force_rate=20.0,
+                          pose_timeout=0.05, stale_ramp_time=0.1)
+    filt = SafetyFilter(limits)
+    _run(filt, [0.0, 0.0, 1.5], 0.0, 0.1)                      # last pose at 0.099 s
+    np.testing.assert_allclose(filt.force, [0.0, 0.0, 1.5])
+    stale_since = 0.099 + 0.05
+    force, _ = filt.output(stale_since + 0.03)                 # 80 ms after the previous output
+    assert np.linalg.norm(force) == pytest.approx(1.5 - 3.3 / 0.1 * 0.03, abs=1e-9)
+    assert not filt.output(stale_since + 0.05)[0].any()        # 1.5 N take 45 ms at 33 N/s
+
+
+def test_clutch_ramp_keeps_the_rate_limit_in_real_time_when_poses_are_slow():
+    # a 20 Hz device with the clutch held: the force falls at max_force_rate per second
+    filt = SafetyFilter(SafetyLimits(continuous_force=0.0, max_force_rate=10.0))
+    _run(filt, [0.0, 0.0, 1.0], 0.0, 0.2)
+    magnitudes = []
+    for t in (0.25, 0.28):
+        filt.note_pose(t, _stamp(t))
+        filt.set_feedback(np.array([0.0, 0.0, 1.0]), ZERO, t, _stamp(t))
+        magnitudes.append(np.linalg.norm(filt.output(t, engaged=False)[0]))
+    np.testing.assert_allclose(magnitudes, [1.0 - 10.0 * 0.051, 1.0 - 10.0 * 0.081])
+
+
+def test_huge_finite_feedback_is_clamped_in_its_direction():
+    filt = SafetyFilter(SafetyLimits(continuous_force=0.0, max_force_rate=1e5, peak_torque=0.1,
+                                     max_torque_rate=1e3))
+    _run(filt, [3e200, 0.0, -4e200], 0.0, 0.05, torque=[1e308, 1e308, 1e308])
+    np.testing.assert_allclose(filt.force, [3.3 * 0.6, 0.0, -3.3 * 0.8])
+    np.testing.assert_allclose(filt.torque, np.full(3, 0.1 / math.sqrt(3)))
+
+
+def test_feedback_whose_magnitude_overflows_is_refused():
+    filt = SafetyFilter(SafetyLimits(continuous_force=0.0, max_force_rate=1e4))
+    _run(filt, [0.0, 1.0, 0.0], 0.0, 0.01)
+    # |F| = 2.1e308 is beyond the largest float64 (1.8e308); every component is finite
+    assert 'float64 range' in filt.set_feedback(np.array([1.5e308, -1.5e308, 0.0]), ZERO,
+                                                0.0105, _stamp(0.009))
+    assert 'float64 range' in filt.set_feedback(ZERO, np.array([0.0, 1.5e308, 1.5e308]), 0.0106,
+                                                _stamp(0.009))
+    assert filt.rejected == 2
+    filt.note_pose(0.011, _stamp(0.011))
+    np.testing.assert_allclose(filt.output(0.011)[0], [0.0, 1.0, 0.0])
+
+
+def test_feedback_stamped_outside_the_recent_poses_is_refused():
+    filt = SafetyFilter(SafetyLimits(continuous_force=0.0, max_force_rate=1e4,
+                                     feedback_timeout=0.05))
+    force = np.array([0.0, 0.0, 1.0])
+    assert 'no device pose' in filt.set_feedback(force, ZERO, 0.0, 0)       # none noted yet
+    _run(filt, [0.0, 0.0, 0.5], 0.0, 0.2)                      # poses 0 ... 0.199 s
+    hour = 3600 * 10 ** 9
+    for stamp in (_stamp(0.199) - hour,                         # a replayed recording
+                  _stamp(0.149) - 1,                            # older than feedback_timeout
+                  _stamp(0.199) + 1, 0):                        # never sent; unstamped
+        assert filt.set_feedback(3 * force, ZERO, 0.1995, stamp) is not None, stamp
+    assert filt.rejected == 5
+    filt.note_pose(0.2, _stamp(0.2))
+    np.testing.assert_allclose(filt.output(0.2)[0], [0.0, 0.0, 0.5])   # the target stayed
+    for stamp in (_stamp(0.151), _stamp(0.1805), _stamp(0.2)):   # within the recent poses
+        assert filt.set_feedback(force, ZERO, 0.2, stamp) is None
+    np.testing.assert_allclose(filt.output(0.201)[0], [0.0, 0.0, 1.0])
+
+
+def test_a_stamp_that_goes_back_starts_a_new_timeline():
+    # a restarted driver: its stamps start again from 0; feedback of the old timeline is refused
+    # although its poses are younger than feedback_timeout, that of the new one is accepted
+    filt = SafetyFilter(SafetyLimits(continuous_force=0.0, max_force_rate=1e4,
+                                     feedback_timeout=0.5))
+    _run(filt, [0.0, 0.0, 0.5], 1.0, 1.1)
+    filt.note_pose(1.2, 1000)
+    assert 'after the latest' in filt.set_feedback(np.ones(3), ZERO, 1.2, _stamp(1.05))
+    assert filt.set_feedback(np.ones(3), ZERO, 1.2, 1000) is None
