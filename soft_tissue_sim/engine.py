@@ -37,7 +37,14 @@ One :meth:`Engine.step` with the tool pose of this step (scene frame):
 7. Output (step 10): positions, and the feedback force on the tool, F = sum of the internal forces
    (structural, damping, flexural, repulsive) on the held contact particles at the state of step
    4 (claims 1, 2), in the scene frame, with its torque about the tool's reference point; F is
-   exactly zero when nothing is held.
+   exactly zero when nothing is held. F is also zero (**choice**, for the user's safety) where
+   it points into the tissue: against the sum of the held particles' outward surface normals at
+   rest. Contact is between the tool and the particles, not the surface triangles between them,
+   so a tool pressed in deeper than the spacing of the surface particles resolves slips in
+   between them (a 5 mm sphere on the default scene's 8 mm liver, about 6 mm deep: it holds a
+   single particle, which slides round it and over its top), and the tissue closing over it
+   pushes it further in (0.08 N there). Rendered, that force would pull the hand into the organ;
+   zero, the organ feels as if it gave way. The tissue itself is simulated as before.
 
 F is the force the tissue exerts on the tool, which the device applies to the user's hand:
 pressing down into an organ gives an upward F.
@@ -102,6 +109,7 @@ from .forces import (ForceField, SpringNetwork, elastic_energy, gravity_forces, 
 from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS, ImplicitEuler, SymplecticEuler
 from .jit import JIT
 from .model import TissueModel
+from .proximity import vertex_normals
 from .tools import Pose, Tool
 
 
@@ -437,6 +445,18 @@ def _feedback(x, f_int, held_contacts, normals, reference, slot, first, second, 
 
 
 @numba.njit(**JIT)
+def _pulls_in(force, held, outward):
+    """Whether the feedback force (3,) N points into the tissue: F . sum of the outward surface
+    normals at rest of the held particles held (h,) (outward (n, 3)) is negative."""
+    nx = ny = nz = 0.0
+    for i in held:
+        nx += outward[i, 0]
+        ny += outward[i, 1]
+        nz += outward[i, 2]
+    return force[0] * nx + force[1] * ny + force[2] * nz < 0.0
+
+
+@numba.njit(**JIT)
 def _symmetric_eigen(a):
     """Eigenvalues (3,) and eigenvectors (columns of a (3, 3) orthogonal matrix) of a symmetric
     3x3 matrix by cyclic Jacobi rotations (Golub and Van Loan, 8.5), in place of LAPACK, whose
@@ -647,6 +667,7 @@ class Engine:
         self.velocities = np.zeros((n, 3))
         self.internal_forces = np.zeros((n, 3))
         self._weight = np.ascontiguousarray(gravity_forces(model))
+        self._outward = vertex_normals(model.rest_positions, model.surface_triangles)
         net = self.network
         resistance = net.stiffness + net.damping / self.dt
         self._slide_resistance = np.ascontiguousarray(
@@ -675,15 +696,15 @@ class Engine:
         x = self.model.rest_positions
         far = Pose(x.max(axis=0) + 10.0 * (self.tool.bounding_radius
                                            + float(np.ptp(x, axis=0).max())))
-        poses = [far]
+        paths = [[far]]
         if len(self.contact.candidates):
             on = x[self.contact.candidates[0]]
-            poses += [Pose(on), Pose(on + [self.tool.bounding_radius, 0.0, 0.0])]
-        for pose in poses:
-            if pose is poses[1]:
-                self.reset()  # the contact step starts at its pose: no sweep in from far away
-            self.step(pose)
-            self.contact_model().wrench_at(pose.position)
+            paths.append([Pose(on), Pose(on + [self.tool.bounding_radius, 0.0, 0.0])])
+        for path in paths:
+            self.reset()  # the contact step starts at its pose: no sweep in from far away
+            for pose in path:
+                self.step(pose)
+                self.contact_model().wrench_at(pose.position)
         self.tool.project(far, x[:1])
         self.reset()
 
@@ -746,9 +767,10 @@ class Engine:
                       net.rest_direction, net.one_sided, net.adjacency_start,
                       net.adjacency_spring, self._slide_resistance, self._force, self._torque,
                       self._jacobian)
+        if len(held_contacts) and not _pulls_in(self._force, held_contacts, self._outward):
             self._model = LinearContactModel(pose.position.copy(), self._force.copy(),
                                              self._torque.copy(), _passive(self._jacobian))
-        else:
+        else:   # nothing held, or the tool slipped in between the surface particles (module doc)
             self._model = LinearContactModel(pose.position.copy(), self._zero, self._zero,
                                              np.zeros((3, 3)))
         iterations = 0

@@ -163,6 +163,29 @@ def _vertex_pseudo_normal(x, triangles, vertex_offsets, vertex_triangles, v):
     return sx, sy, sz
 
 
+@numba.njit(**JIT)
+def _vertex_normals(x, triangles, vertex_offsets, vertex_triangles, out):
+    for v in range(len(out)):
+        sx, sy, sz = _vertex_pseudo_normal(x, triangles, vertex_offsets, vertex_triangles, v)
+        norm = math.sqrt(sx * sx + sy * sy + sz * sz)
+        if norm > 0.0:
+            out[v, 0], out[v, 1], out[v, 2] = sx / norm, sy / norm, sz / norm
+
+
+def vertex_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Unit outward normals (n, 3) of the vertices of a consistently outward-wound surface: the
+    angle-weighted pseudo-normals; zero for a vertex of no triangle (or only degenerate ones).
+
+    positions : (n, 3) float, m; triangles : (t, 3) int
+    """
+    positions = np.ascontiguousarray(positions, dtype=np.float64)
+    triangles = np.ascontiguousarray(triangles, dtype=np.int64)
+    _, vertex_offsets, vertex_triangles = surface_topology(triangles, len(positions))
+    out = np.zeros((len(positions), 3))
+    _vertex_normals(positions, triangles, vertex_offsets, vertex_triangles, out)
+    return out
+
+
 @numba.njit(inline='always', **JIT)
 def feature_normal(x, triangles, neighbours, vertex_offsets, vertex_triangles, t, region):
     """Pseudo-normal (not normalised) of the feature ``region`` of triangle t."""

@@ -178,7 +178,7 @@ class Simulator(Node):
                                     'to the pose answers and the other haptic-rate processes',
                                     low=0, high=19)
         shape = declare(self, 'tool_shape', 'sphere', 'tool shape: sphere, capsule or mesh')
-        radius = declare(self, 'tool_radius', 0.005, 'sphere or capsule radius',
+        radius = declare(self, 'tool_radius', 0.008, 'sphere or capsule radius',
                          low=1e-4, high=0.1, unit='m')
         length = declare(self, 'tool_length', 0.02, 'capsule length (shaft, +z of the tool)',
                          low=0.0, high=0.5, unit='m')

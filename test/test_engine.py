@@ -82,6 +82,24 @@ def test_force_is_exactly_zero_out_of_contact_and_pushes_the_hand_up():
     assert np.array_equal(result.force, np.zeros(3))
 
 
+def test_a_tool_that_slips_in_between_the_particles_never_pulls_the_hand_in():
+    # a 3 mm sphere on a block of 8 mm edges, pressed 12 mm at a top particle: the particle
+    # slides round it and over its top, where it pushed the tool in (-0.076 N)
+    model = block_model(np.array([0.048, 0.048, 0.024]), 0.008,
+                        Material(5e3, 1000.0, 0.3, 0.1), fixed_below=-0.0119, gravity=(0, 0, 0))
+    top = model.rest_positions[:, 2].max()
+    engine = Engine(model, SphereTool(0.003))
+    held_without_force = 0
+    for k in range(700):
+        result = engine.step(Pose([0.0, 0.0, top + 0.003 - 0.012 * min(1.0, k / 1000)]))
+        assert result.force[2] >= 0.0
+        if len(result.contacts) and not result.force.any():
+            held_without_force += 1
+            assert not result.torque.any() and not engine.contact_model().jacobian.any()
+    assert held_without_force > 20     # the rule was needed
+    assert engine.contact_model().force_at([0.0, 0.0, top - 0.004]).tolist() == [0.0, 0.0, 0.0]
+
+
 def test_the_tool_does_not_glue_tissue_that_pulls_away():
     model = block()
     engine = Engine(model, SphereTool(RADIUS))
@@ -477,6 +495,18 @@ def test_local_contact_model_is_continuous_and_never_pulls():
     np.testing.assert_array_equal(local.wrench_at(local.position),
                                   np.concatenate([local.force, local.torque]))
     assert not local.wrench_at(path[-1]).any()          # the torque vanishes with the force
+
+
+def test_a_model_fixed_everywhere_builds_and_steps():
+    # no particle the tool can move (anchors over the whole organ): the warm-up has no contact
+    # step to make, and the tool feels nothing
+    model = block(youngs_modulus=1e3)
+    model = dataclasses.replace(model, fixed=np.ones(model.n_particles, bool))
+    engine = Engine(model, SphereTool(RADIUS))
+    assert len(engine.contact.candidates) == 0
+    result = engine.step(pressing(0.004))
+    assert not result.force.any() and len(result.contacts) == 0
+    assert np.array_equal(engine.positions, model.rest_positions)
 
 
 def test_engine_refuses_bad_parameters():
