@@ -133,8 +133,8 @@ SLEEP_SPEED = 1e-4
 SLEEP_TIME = 0.5
 
 #: m; particles beyond this from the scene origin (or NaN) mean that the run has diverged (the
-#: explicit scheme beyond its step limit): the tissue-tissue push-out is skipped, the caller sees
-#: the non-finite or absurd positions and forces and resets.
+#: explicit scheme beyond its step limit): the tissue-tissue push-out is skipped, and
+#: :attr:`Engine.diverged` tells the caller, which resets.
 DIVERGED = 1e3
 
 
@@ -808,6 +808,13 @@ class Engine:
         _move_held(x, v, held, surface, self.dt, *springs, forces)
         normals = np.ascontiguousarray(normals)
         return normals
+
+    @property
+    def diverged(self) -> bool:
+        """Whether the last step left a particle non-finite or farther than DIVERGED from the
+        scene origin (the explicit scheme beyond its step limit): the state means nothing any
+        more; reset."""
+        return bool(_diverged(self.positions, DIVERGED))
 
     @property
     def resting(self) -> bool:

@@ -25,7 +25,9 @@ from .errors import InputError
 from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS
 from .trajectory import UNITS, read_trajectory
 
-DEFAULT_TOOL = {'shape': 'sphere', 'radius': 0.005}
+DEFAULT_TOOL = {'shape': 'sphere', 'radius': 0.008}
+#: the most physics steps one run takes (an hour at 1 kHz; the result is held in memory)
+MAX_STEPS = 3_600_000
 COLUMNS = ('t', 'x', 'y', 'z', 'fx', 'fy', 'fz', 'contacts')
 
 
@@ -60,12 +62,21 @@ def run(args: argparse.Namespace) -> int:
     engine = Engine(model, tool, args.integrator, args.dt)
 
     steps = int(np.floor((trajectory.end - trajectory.start) / engine.dt + 1e-9)) + 1
+    if steps > MAX_STEPS:
+        raise InputError(f'{args.trajectory}: {trajectory.end - trajectory.start:g} s at dt = '
+                         f'{engine.dt:g} s is {steps} steps, more than {MAX_STEPS} (are its '
+                         'times in seconds?)')
     rows = np.zeros((steps, len(COLUMNS)))
     start = time.perf_counter()
     for k in range(steps):
         t = trajectory.start + k * engine.dt
         pose = trajectory.pose(t)
         result = engine.step(pose)
+        if engine.diverged:
+            raise InputError(f'the simulation diverged at t = {t:.4f} s (the tissue beyond 1 km '
+                             f'or non-finite): the {args.integrator} integrator is unstable at '
+                             f'dt = {engine.dt:g} s for this scene; use a smaller --dt or the '
+                             'implicit integrator')
         row = rows[k]
         row[0] = t
         row[1:4] = pose.position

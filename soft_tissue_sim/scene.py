@@ -164,6 +164,10 @@ class _Fields:
         if not isinstance(data, dict):
             raise SceneError(f'{file}: {where or "the scene"} must be a mapping, '
                              f'got {type(data).__name__}')
+        for key in data:
+            if not isinstance(key, str):
+                raise SceneError(f'{file}: {where or "the scene"}: the name {key!r} is not a '
+                                 'text (names are words: quote a number)')
         self.data, self.where, self.file, self.used = data, where, file, set()
 
     def _name(self, key: str) -> str:
@@ -187,7 +191,14 @@ class _Fields:
                high: float = math.inf, positive: bool = False) -> float:
         value = self.get(key, default)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.error(key, f'must be a number, got {value!r}')
+            hint = ''
+            if isinstance(value, str):
+                try:
+                    float(value)
+                    hint = f' (YAML reads {value} as text: write it with a point, e.g. 5.0e3)'
+                except ValueError:
+                    pass
+            raise self.error(key, f'must be a number, got {value!r}{hint}')
         value = float(value)
         if not math.isfinite(value) or not low <= value <= high or (positive and value <= 0):
             bound = 'a positive number' if positive else f'in [{low}, {high}]'
@@ -389,5 +400,8 @@ def load(path: str | Path) -> Scene:
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise SceneError(f'{path}: not valid YAML ({exc})') from exc
+        mark = getattr(exc, 'problem_mark', None)
+        at = f' at line {mark.line + 1}, column {mark.column + 1}' if mark else ''
+        problem = getattr(exc, 'problem', None) or str(exc).replace('\n', ' ')
+        raise SceneError(f'{path}: not valid YAML{at}: {problem}') from exc
     return parse(data, path)

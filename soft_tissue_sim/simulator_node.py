@@ -15,9 +15,9 @@ Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`; frame = the
 ``frame_id``, ``scene`` in the default scene):
 
 - in  ``tool_pose`` (geometry_msgs/PoseStamped, scene frame, m; best effort, depth 1): the tool's
-  reference point, the displacement constraint. A pose in another frame, or with NaN/Inf or a
-  zero quaternion, is ignored (throttled warning, counted); an empty frame id is taken as the
-  scene frame.
+  reference point, the displacement constraint. A pose in another frame, with NaN/Inf, a zero
+  quaternion or a position more than ``MAX_TOOL_DISTANCE_M`` (1 km) from the origin, is ignored
+  (throttled warning, counted); an empty frame id is taken as the scene frame.
 - out ``feedback_wrench`` (geometry_msgs/WrenchStamped, scene frame, N and N m; best effort): the
   force of the tissue on the tool (= on the user's hand: pressing down into an organ gives an upward
   force), published on every tool pose, at once, from the executor thread: the last step's linear
@@ -109,6 +109,9 @@ TOOL_SHAPES = ('sphere', 'capsule', 'mesh')
 TOOL_PARAMETERS = ('tool_shape', 'tool_radius', 'tool_length', 'tool_mesh', 'tool_mesh_units')
 #: s between two warnings of the same kind
 WARN_PERIOD_S = 1.0
+#: m: a tool pose farther than this from the scene's origin is refused (no scene is that large,
+#: and at 1e155 m the contact model's arithmetic overflows)
+MAX_TOOL_DISTANCE_M = 1000.0
 #: Colour of hard tissue (bone) in ``hard_tissue``.
 BONE_COLOR = (0.9, 0.88, 0.8)
 #: A wall-clock gap between two steps longer than this (a stall) counts no more contact time.
@@ -277,6 +280,11 @@ class Simulator(Node):
             log.warning('tool pose with NaN/Inf or a zero quaternion: ignored',
                         throttle_duration_sec=WARN_PERIOD_S)
             return
+        if np.abs(pose.position).max() > MAX_TOOL_DISTANCE_M:
+            self.refused_poses += 1
+            log.warning(f'tool pose {pose.position} m, more than {MAX_TOOL_DISTANCE_M:g} m from '
+                        'the scene origin: ignored', throttle_duration_sec=WARN_PERIOD_S)
+            return
         if not frame:
             log.warning(f'tool pose with an empty frame id: taken as {self.frame_id!r}',
                         throttle_duration_sec=WARN_PERIOD_S)
@@ -335,9 +343,8 @@ class Simulator(Node):
             start = time.perf_counter()
             try:
                 result = engine.step(pose)
-                failure = None if (np.isfinite(result.force).all()
-                                   and math.isfinite(float(engine.positions.sum()))) \
-                    else 'the state went non-finite'
+                failure = None if np.isfinite(result.force).all() and not engine.diverged \
+                    else 'the tissue diverged (a particle non-finite or beyond 1 km)'
             except Exception:   # an engine bug must not end the node: log it, start afresh
                 failure = traceback.format_exc()
             if failure is None:

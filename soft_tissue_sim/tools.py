@@ -68,6 +68,9 @@ ENTRY_BISECTIONS = 16
 #: ``MAX_SUBSTEPS * SUBSTEP_FRACTION * min_thickness`` in one step (51 cm for a 1 mm radius) is
 #: a jump, not a stroke: it is sampled more coarsely.
 MAX_SUBSTEPS = 1024
+#: m, the largest size of a tool (radius or length of a sphere or capsule, bounding radius of a
+#: mesh): a hand-held instrument; a larger one is a mistake (a mesh in millimetres read as metres)
+MAX_TOOL_SIZE_M = 0.5
 
 
 class ToolConfigError(InputError):
@@ -216,13 +219,15 @@ def _check_points(points: np.ndarray) -> np.ndarray:
 
 
 def _positive(value: object, name: str) -> float:
-    """A finite positive length (m); the message starts with the field's name."""
+    """A positive length (m) of at most MAX_TOOL_SIZE_M; the message starts with the field's
+    name."""
     ok = isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
     if ok:
         value = float(value)
-        ok = math.isfinite(value) and value > 0.0
+        ok = math.isfinite(value) and 0.0 < value <= MAX_TOOL_SIZE_M
     if not ok:
-        raise ToolConfigError(f'{name} must be a positive number of metres, got {value!r}')
+        raise ToolConfigError(f'{name} must be a positive number of metres, at most '
+                              f'{MAX_TOOL_SIZE_M:g}, got {value!r}')
     return value
 
 
@@ -468,6 +473,10 @@ class MeshTool:
         self.vertices = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
         self.faces = np.ascontiguousarray(mesh.faces, dtype=np.int64)
         self.bounding_radius = float(np.linalg.norm(self.vertices, axis=1).max())
+        if self.bounding_radius > MAX_TOOL_SIZE_M:
+            raise ToolConfigError(f'{name}: the tool mesh reaches {self.bounding_radius:.3g} m '
+                                  f'from its reference point, more than {MAX_TOOL_SIZE_M:g} m '
+                                  '(given in another unit?)')
         self.min_thickness = _thickness(mesh)
         self._lower, self._upper = self.vertices.min(axis=0), self.vertices.max(axis=0)
         self._topology = surface_topology(self.faces, len(self.vertices))

@@ -58,6 +58,9 @@ def test_good_scene_parses(tmp_path):
                                      'stiffness': 100}]), r'interfaces\[0\]\.organs'),
     (lambda d: d['organs'].append(d['organs'][0]), r'names must be unique'),
     (lambda d: d.update(organs=[]), r'at least one organ'),
+    (lambda d: d['organs'][0]['material'].update(E='5e3'), r"got '5e3' \(YAML reads 5e3 as text"),
+    (lambda d: d.update({None: 3}), r'the scene: the name None is not a text'),   # a traceback
+    (lambda d: d.update(volumes={1: {}, 'ct': {}}), r'volumes: the name 1 is not a text'),
 ])
 def test_bad_field_is_named(tmp_path, change, field):
     with pytest.raises(SceneError, match=field):
@@ -69,8 +72,9 @@ def test_missing_mesh_file_and_bad_yaml(tmp_path):
     with pytest.raises(SceneError, match=r'organs\[0\]\.source\.mesh: no such file'):
         load(write(tmp_path, data))
     bad = tmp_path / 'bad.yaml'
-    bad.write_text('organs: [\n')
-    with pytest.raises(SceneError, match='not valid YAML'):
+    bad.write_text('name: x\norgans: [\n')
+    with pytest.raises(SceneError, match='not valid YAML at line 3, column 1: ') as error:
         load(bad)
+    assert '\n' not in str(error.value)
     with pytest.raises(SceneError, match='cannot read'):
         load(tmp_path / 'absent.yaml')

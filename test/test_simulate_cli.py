@@ -112,8 +112,12 @@ def test_millimetre_trajectory_and_explicit_integrator(scene, tmp_path):
     assert simulate(scene, metres, tmp_path / 'a.csv') == 0
     assert simulate(scene, millimetres, tmp_path / 'b.csv', '--trajectory-units', 'mm') == 0
     assert np.allclose(read_result(tmp_path / 'a.csv')[1], read_result(tmp_path / 'b.csv')[1])
-    assert simulate(scene, metres, tmp_path / 'c.csv', '--integrator', 'explicit') == 0
-    assert read_result(tmp_path / 'c.csv')[1].shape == (451, 8)
+    # the explicit scheme within its step limit (at 1 ms it diverges on this slab)
+    assert simulate(scene, metres, tmp_path / 'c.csv', '--integrator', 'explicit', '--dt',
+                    '0.0002') == 0
+    explicit, implicit = read_result(tmp_path / 'c.csv')[1], read_result(tmp_path / 'a.csv')[1]
+    assert explicit.shape == (2251, 8)
+    assert explicit[1250, 6] == pytest.approx(implicit[250, 6], rel=0.3)   # pressed, t = 0.25 s
 
 
 def test_simulate_refuses_a_bad_trajectory_with_exit_status_2(scene, tmp_path, capsys):
@@ -122,3 +126,17 @@ def test_simulate_refuses_a_bad_trajectory_with_exit_status_2(scene, tmp_path, c
     error = capsys.readouterr().err
     assert 'line 4' in error and 'Traceback' not in error
     assert not (tmp_path / 'result.csv').exists()
+
+
+def test_simulate_refuses_a_run_too_long_and_stops_one_that_diverges(scene, tmp_path, capsys):
+    # nanosecond times read as seconds: ten million seconds
+    long = write(tmp_path / 'long.csv', 't,x,y,z\n0,0,0,0.03\n10000000,0,0,0.03\n')
+    assert simulate(scene, long, tmp_path / 'long_result.csv') == 2
+    assert 'more than 3600000 (are its times in seconds?)' in capsys.readouterr().err
+    # the explicit scheme beyond its step limit: it reported a peak force of 0 N and exit 0
+    press = write(tmp_path / 'press.csv', PRESS)
+    assert simulate(scene, press, tmp_path / 'diverged.csv', '--integrator', 'explicit',
+                    '--dt', '0.004') == 2
+    error = capsys.readouterr().err
+    assert 'diverged at t = ' in error and 'Traceback' not in error
+    assert not (tmp_path / 'diverged.csv').exists()

@@ -272,13 +272,14 @@ def test_bad_tool_poses_change_nothing(graph):
     bad = []
     for pose in ({'position': (math.nan, 0.0, 0.02)}, {'position': (0.0, math.inf, 0.0)},
                  {'position': PRESSED, 'quaternion': (0.0, 0.0, 0.0, 0.0)},
-                 {'position': ABOVE, 'frame': 'world'}):
+                 {'position': ABOVE, 'frame': 'world'},
+                 {'position': (1e300, 1e300, 1e300)}):      # finite: it was answered with NaN
         bad.append(probe.send_pose(**pose))      # one at a time: the queue is one deep
         spin_until(executor, lambda: simulator.refused_poses > refused + len(bad) - 1,
                    REPLY_TIMEOUT)
     probe.pose_pub.publish(b'\x00\x01\x00\x00 not a pose')      # bytes of no message at all
-    spin_until(executor, lambda: simulator.refused_poses > refused + 4, REPLY_TIMEOUT)
-    assert simulator.refused_poses == refused + 5
+    spin_until(executor, lambda: simulator.refused_poses > refused + 5, REPLY_TIMEOUT)
+    assert simulator.refused_poses == refused + 6
     assert simulator.tool_pose is tool           # the tool stays where it was
     spin_until(executor, lambda: False, 0.1)     # the physics goes on at the last valid pose
     assert not set(bad) & set(probe.feedback)    # no answer to a refused pose

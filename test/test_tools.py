@@ -225,6 +225,8 @@ def test_tool_from_config(tmp_path):
         ({'shape': 'sphere', 'radius': True}, r'tool\.radius must be a positive'),
         ({'shape': 'capsule', 'radius': 0.002}, r'tool\.length is missing'),
         ({'shape': 'capsule', 'radius': 0.002, 'length': math.inf}, r'tool\.length must be'),
+        ({'shape': 'sphere', 'radius': 100.0}, r'tool\.radius must be .* at most 0\.5'),
+        ({'shape': 'mesh', 'path': 'probe.stl'}, r'reaches 6\.16 m .* another unit'),   # in mm
         ({'shape': 'sphere', 'radius': 0.002, 'length': 0.01}, r'tool\.length is not a field'),
         ({'shape': 'mesh', 'path': 'probe.stl', 'units': 'inch'}, r'tool\.units must be one of'),
         ({'shape': 'mesh', 'path': 'absent.stl'}, r'tool: .*absent\.stl: cannot read'),
