@@ -199,6 +199,9 @@ def load(path: str | os.PathLike) -> TissueModel:
     try:
         with np.load(path, allow_pickle=False) as data:
             meta = json.loads(str(data['metadata']))
+            if not isinstance(meta, dict):
+                raise ModelFormatError(f'{path}: not a haptic_anatomy model file (its metadata '
+                                       f'is a JSON {type(meta).__name__}, not an object)')
             version = meta.get('format_version')
             if version != FORMAT_VERSION:
                 raise ModelFormatError(
