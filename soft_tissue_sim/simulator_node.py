@@ -255,6 +255,10 @@ class Simulator(Node):
             f'{model.scene_name or self.scene_path.name}: {model.n_particles} particles, '
             f'{len(model.organs)} organs, model {self.model_hash[:12]}; {integrator} dt {dt} s at '
             f'{self.physics_rate:g} Hz; tool {shape} r {radius} m; frame {self.frame_id!r}')
+        if abs(dt * self.physics_rate - 1.0) > 1e-9:
+            self.get_logger().warning(
+                f'dt x physics_rate = {dt * self.physics_rate:g}: the tissue moves '
+                f'{dt * self.physics_rate:g} times as fast as real time (if the physics keeps up)')
 
     # --- tool poses (executor thread) ------------------------------------------------------------
 
