@@ -362,14 +362,15 @@ def test_diagnostics_report_rate_hash_scene_and_contact_time_per_organ(graph):
     assert simulator.get_parameter('scene_path').value == str(simulator.scene_path)
     # the rate reached depends on the machine's load (bench/latency.py measures it): reported,
     # positive, and never faster than real time
-    assert float(last['physics_rate_hz']) > 0.0
-    assert 0.0 < float(last['real_time_factor']) <= 1.05
-    assert float(last['contact_time_s/left']) > 0.05            # simulated seconds
-    assert float(last['contact_time_s/right']) == 0.0
-    assert int(last['failed_steps']) == 0 and last['paused'] == 'False'
+    assert float(last['physics_rate_hz']) > 0.0, last
+    assert 0.0 < float(last['real_time_factor']) <= 1.05, last
+    assert float(last['contact_time_s/left']) > 0.05, last      # simulated seconds
+    assert float(last['contact_time_s/right']) == 0.0, last
+    assert int(last['failed_steps']) == 0 and last['paused'] == 'False', last
     # left alone, the pressed block settles and falls asleep (the steps then cost nothing)
-    assert last['tissue_resting'] == 'False'
-    assert spin_until(executor, lambda: probe.diagnostics[-1]['tissue_resting'] == 'True', 20.0)
+    assert last['tissue_resting'] == 'False', last
+    assert spin_until(executor, lambda: probe.diagnostics[-1]['tissue_resting'] == 'True',
+                      20.0), probe.diagnostics[-1]
 
 
 def test_rest_topology_reaches_a_late_subscriber(graph):
