@@ -77,7 +77,9 @@ def declare(node: Node, name: str, default: Any, description: str, *,
             unit: str = '') -> Any:
     """Declare a read-only parameter with its description (and range for numbers); return its value.
 
-    default : bool, int, float, str, or a list of floats (use :func:`declare_vector` for those)
+    default : bool, int, float, str, or a list (use :func:`declare_vector` for one of floats);
+        an empty list given as an override (``-p topics:=[]``, which has no element type and
+        reaches rclpy as no value) is returned as an empty list
     low, high : inclusive range of an int or float parameter; rclpy refuses an override outside it
     step : for an int range, the allowed values are low + k * step (0: any)
     unit : appended to the description, e.g. 'm', 'N/s'
@@ -92,7 +94,8 @@ def declare(node: Node, name: str, default: Any, description: str, *,
     elif isinstance(default, float):
         descriptor.floating_point_range = [
             FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)]
-    return node.declare_parameter(name, default, descriptor).value
+    value = node.declare_parameter(name, default, descriptor).value
+    return list(value or []) if isinstance(default, list) else value
 
 
 def declare_vector(node: Node, name: str, default: Sequence[float], description: str, *,

@@ -5,7 +5,8 @@
 recording, truncated, corrupt summary). :func:`iter_messages` then gives its messages in log-time
 order, chunk by chunk, skipping (and reporting) a chunk that does not decode. :func:`scan` walks a
 file that may be truncated or damaged record by record, for ``haptic-anatomy recover``: each
-readable chunk, each lost one, and where the readable part ends.
+readable record and chunk, each unreadable one (it resumes at the next record it finds), and where
+the readable part ends.
 
 Chunk contents are parsed with :mod:`struct` (grading reads millions of messages); the other
 records are decoded by the ``mcap`` library's record classes.
@@ -27,18 +28,18 @@ from typing import Any, Callable, Iterable, Iterator, NamedTuple
 
 import lz4.frame
 import numpy as np
-import yaml
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, Footer, Header,
-                          McapRecord, MessageIndex, Metadata, MetadataIndex, Schema, Statistics)
+from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer,
+                          Header, McapRecord, MessageIndex, Metadata, MetadataIndex, Schema,
+                          Statistics)
 
 from soft_tissue_sim.errors import InputError
 
 from .recording import (MAGIC, PARAMETERS_METADATA, PROFILE, SESSION_FORMAT, SESSION_METADATA,
-                        WORKSTATION_TOPICS)
+                        WORKSTATION_TOPICS, parse_qos_profiles, record_bytes)
 
 _RECORD_HEADER = struct.Struct('<BQ')
 _MESSAGE_FIELDS = struct.Struct('<HIQQ')
@@ -50,11 +51,20 @@ _DECODERS = {
     Opcode.CHUNK_INDEX: ChunkIndex.read, Opcode.ATTACHMENT: Attachment.read,
     Opcode.ATTACHMENT_INDEX: AttachmentIndex.read, Opcode.STATISTICS: Statistics.read,
     Opcode.METADATA: Metadata.read, Opcode.METADATA_INDEX: MetadataIndex.read,
+    Opcode.DATA_END: DataEnd.read,
 }
-#: A chunk record starts this many bytes before its compression string (opcode, length, times,
-#: uncompressed size, crc).
-_CHUNK_TO_COMPRESSION = 1 + 8 + 8 + 8 + 8 + 4
-_COMPRESSION_MARKS = (b'\x04\x00\x00\x00zstd', b'\x03\x00\x00\x00lz4')
+#: Records a data section holds (besides private ones, opcodes 0x80 and up; a footer ends one that
+#: has no DataEnd record).
+_DATA_SECTION_OPCODES = frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK,
+                                   Opcode.MESSAGE_INDEX, Opcode.ATTACHMENT, Opcode.METADATA,
+                                   Opcode.DATA_END, Opcode.FOOTER})
+#: Those :func:`scan` resumes at after damage: all but messages (a record inside an uncompressed
+#: chunk is a message) and the footer.
+_RESUME_OPCODES = np.array(sorted(_DATA_SECTION_OPCODES - {Opcode.MESSAGE, Opcode.FOOTER}),
+                           np.uint8)
+_KNOWN_OPCODE_ARRAY = np.array(sorted(_KNOWN_OPCODES), np.uint8)
+#: Bytes that :func:`_next_record_start` sifts at once.
+_RESUME_WINDOW = 1 << 20
 
 
 class RecordingFileError(InputError):
@@ -117,7 +127,42 @@ def _decode(opcode: int, body: bytes) -> McapRecord:
     try:
         return _DECODERS[opcode](ReadDataStream(io.BytesIO(body)))
     except (McapError, struct.error, UnicodeDecodeError, ValueError) as exc:
-        raise _Damaged(f'{Opcode(opcode).name.lower()} record does not decode ({exc})') from None
+        reason = str(exc) or 'a field runs past its end'  # mcap's EndOfFile has no text
+        raise _Damaged(f'{_name(opcode)} record does not decode ({reason})') from None
+
+
+def _name(opcode: int) -> str:
+    """'message index' for Opcode.MESSAGE_INDEX."""
+    return Opcode(opcode).name.lower().replace('_', ' ')
+
+
+def _decode_exact(opcode: int, body: bytes) -> McapRecord:
+    """The record of a body that has no CRC of its own to check it (a data-section record); also
+    _Damaged if it does not encode back to the same bytes (a length field inside it that runs past
+    it, bytes left over) or, for an attachment, if its CRC (when set) does not match."""
+    record = _decode(opcode, body)
+    again = record_bytes(record)[9:]
+    if opcode == Opcode.ATTACHMENT:
+        crc, = struct.unpack_from('<I', body, len(body) - 4)
+        if crc and crc != zlib.crc32(body[:-4]):
+            raise _Damaged('attachment CRC mismatch')
+        again, body = again[:-4], body[:-4]  # mcap writes the CRC; a writer may leave it 0
+    if again != body:
+        raise _Damaged(f'{_name(opcode)} record does not match its own fields (a length in it is '
+                       'damaged)')
+    return record
+
+
+def _record_at(buf, offset: int, length: int, opcode: int) -> McapRecord:
+    """The record of type ``opcode`` that an index of the summary places at ``offset``,
+    ``length`` bytes long (the index's length: a damaged length field of the record does not
+    matter); _Damaged if there is none or it does not decode exactly (:func:`_decode_exact`)."""
+    if length < 9 or offset < 0 or offset + length > len(buf):
+        raise _Damaged(f'the index places it at bytes {offset}..{offset + length}, outside the '
+                       'file')
+    if buf[offset] != opcode:
+        raise _Damaged(f'no {_name(opcode)} record at byte {offset}')
+    return _decode_exact(opcode, buf[offset + 9:offset + length])
 
 
 #: Larger uncompressed chunks than this are taken as a damaged header (the writer's are 4 MiB).
@@ -181,7 +226,8 @@ class Summary:
     """What the summary section of a complete recording says.
 
     schemas, channels : by id; statistics : message counts and time range (ns);
-    chunk_indexes, attachment_indexes : where chunks and attachments are;
+    chunk_indexes, attachment_indexes, metadata_indexes : where chunks, attachments and metadata
+    records are, in file order;
     metadata : name -> key/value strings of each metadata record (the last one of a name);
     problems : readable-but-damaged parts (a metadata record that does not decode)
     """
@@ -193,6 +239,7 @@ class Summary:
     statistics: Statistics | None
     chunk_indexes: list[ChunkIndex]
     attachment_indexes: list[AttachmentIndex]
+    metadata_indexes: list[MetadataIndex]
     metadata: dict[str, dict[str, str]]
     problems: list[str] = field(default_factory=list)
 
@@ -246,8 +293,7 @@ def read_summary(path: str | os.PathLike) -> Summary:
         if footer.summary_crc and footer.summary_crc != zlib.crc32(
                 buf[footer.summary_start:footer_at + 1 + 8 + 16]):
             raise RecordingFileError(f'{path}: damaged summary (CRC mismatch){recover_hint}')
-        summary = Summary(path, header.profile, header.library, {}, {}, None, [], [], {})
-        metadata_indexes = []
+        summary = Summary(path, header.profile, header.library, {}, {}, None, [], [], [], {})
         position = footer.summary_start
         try:
             while position < footer_at:
@@ -265,30 +311,34 @@ def read_summary(path: str | os.PathLike) -> Summary:
                     elif isinstance(record, AttachmentIndex):
                         summary.attachment_indexes.append(record)
                     elif isinstance(record, MetadataIndex):
-                        metadata_indexes.append(record)
+                        summary.metadata_indexes.append(record)
                 position = stop
         except _Damaged as exc:
             raise RecordingFileError(f'{path}: damaged summary: {exc}{recover_hint}') from None
-        for index in metadata_indexes:
+        for index in summary.metadata_indexes:
             try:
-                opcode, start, stop = _frame(buf, index.offset, size)
-                if opcode != Opcode.METADATA:
-                    raise _Damaged(f'no metadata record at byte {index.offset}')
-                record = _decode(opcode, buf[start:stop])
+                record = _record_at(buf, index.offset, index.length, Opcode.METADATA)
                 summary.metadata[record.name] = record.metadata
             except _Damaged as exc:
                 summary.problems.append(f'metadata {index.name!r}: {exc}')
     return summary
 
 
-def read_attachment(summary: Summary, index: AttachmentIndex) -> Attachment:
-    """An attachment of a complete recording; RecordingFileError if it does not decode."""
+def read_metadata(summary: Summary, index: MetadataIndex) -> Metadata:
+    """A metadata record of a complete recording; RecordingFileError if it does not decode."""
     with _mapped(summary.path) as buf:
         try:
-            opcode, start, stop = _frame(buf, index.offset, len(buf))
-            if opcode != Opcode.ATTACHMENT:
-                raise _Damaged(f'no attachment record at byte {index.offset}')
-            return _decode(opcode, buf[start:stop])
+            return _record_at(buf, index.offset, index.length, Opcode.METADATA)
+        except _Damaged as exc:
+            raise RecordingFileError(f'{summary.path}: metadata {index.name!r}: {exc}') from None
+
+
+def read_attachment(summary: Summary, index: AttachmentIndex) -> Attachment:
+    """An attachment of a complete recording; RecordingFileError if it does not decode or its
+    CRC does not match."""
+    with _mapped(summary.path) as buf:
+        try:
+            return _record_at(buf, index.offset, index.length, Opcode.ATTACHMENT)
         except _Damaged as exc:
             raise RecordingFileError(f'{summary.path}: attachment {index.name!r}: {exc}') from None
 
@@ -351,16 +401,10 @@ def topic_channels(summary: Summary, names: Iterable[str],
 
 def offered_qos(summary: Summary, channel: Channel) -> list[dict]:
     """The publishers' QoS profiles recorded with a channel (rosbag2 ``offered_qos_profiles``)."""
-    text = channel.metadata.get('offered_qos_profiles', '')
     try:
-        profiles = yaml.safe_load(text) if text else []
-    except yaml.YAMLError as exc:
-        raise RecordingFileError(f'{summary.path}: topic {channel.topic}: offered_qos_profiles is '
-                                 f'not YAML ({exc})') from None
-    if not isinstance(profiles, list) or not all(isinstance(p, dict) for p in profiles):
-        raise RecordingFileError(f'{summary.path}: topic {channel.topic}: offered_qos_profiles is '
-                                 'not a list of QoS profiles')
-    return profiles
+        return parse_qos_profiles(channel.metadata.get('offered_qos_profiles', ''))
+    except ValueError as exc:
+        raise RecordingFileError(f'{summary.path}: topic {channel.topic}: {exc}') from None
 
 
 def select_channels(summary: Summary, topics: Iterable[str] | None = None) -> dict[int, Channel]:
@@ -419,10 +463,8 @@ def iter_messages(summary: Summary, channel_ids: Iterable[int] | None = None,
                 index = chunks[next_chunk]
                 next_chunk += 1
                 try:
-                    opcode, start, stop = _frame(buf, index.chunk_start_offset, len(buf))
-                    if opcode != Opcode.CHUNK:
-                        raise _Damaged('no chunk record there')
-                    _, messages = _chunk_content(_decode(opcode, buf[start:stop]))
+                    _, messages = _chunk_content(_record_at(buf, index.chunk_start_offset,
+                                                            index.chunk_length, Opcode.CHUNK))
                 except _Damaged as exc:
                     _unreadable(summary, index, exc, on_problem)
                     continue
@@ -504,10 +546,8 @@ def read_channels(summary: Summary, channel_ids: Iterable[int],
     with _mapped(summary.path) as buf:
         for index in chunks:
             try:
-                opcode, start, stop = _frame(buf, index.chunk_start_offset, len(buf))
-                if opcode != Opcode.CHUNK:
-                    raise _Damaged('no chunk record there')
-                content = _decompressed(_decode(opcode, buf[start:stop]))
+                content = _decompressed(_record_at(buf, index.chunk_start_offset,
+                                                   index.chunk_length, Opcode.CHUNK))
             except _Damaged as exc:
                 _unreadable(summary, index, exc, on_problem)
                 continue
@@ -551,12 +591,15 @@ class ChunkContent:
 
 
 @dataclass
-class LostChunk:
-    """A chunk (or a stretch of bytes) that does not decode; ``messages``: how many its message
-    indexes list (0 if they are gone too)."""
+class Unreadable:
+    """A record (or a stretch of bytes) that does not decode: ``record`` is the kind it claims to
+    be ('chunk', 'message index', 'schema', ...; '' if its type byte is not one of a data
+    section); ``messages``: how many the message indexes that follow it list (a lost chunk's;
+    0 if they are gone too)."""
     offset: int
     length: int
     reason: str
+    record: str
     messages: int = 0
 
 
@@ -570,33 +613,65 @@ class ScanEnd:
     discarded: int
 
 
-def _next_chunk_start(buf, after: int, size: int) -> int | None:
-    """Offset of the next plausible chunk record after ``after`` (by its compression string)."""
-    candidates = []
-    for mark in _COMPRESSION_MARKS:
-        found = buf.find(mark, after + _CHUNK_TO_COMPRESSION + 1)
-        while found != -1:
-            start = found - _CHUNK_TO_COMPRESSION
-            if buf[start] == Opcode.CHUNK:
-                try:
-                    _frame(buf, start, size)
-                    candidates.append(start)
-                    break
-                except _Damaged:
-                    pass
-            found = buf.find(mark, found + 1)
-    return min(candidates) if candidates else None
+def _lengths(data: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """The length fields (n,) uint64 of the record headers at offsets ``at`` (n,) of ``data``."""
+    return data[at[:, None] + np.arange(1, 9)].view('<u8').ravel()
 
 
-def scan(path: str | os.PathLike) -> Iterator[McapRecord | Message | ChunkContent | LostChunk
+def _next_record_start(buf, after: int, size: int) -> int | None:
+    """Offset of the first record after ``after`` that :func:`scan` can resume at: one of
+    _RESUME_OPCODES whose body decodes exactly (:func:`_decode_exact`), followed by the header of
+    a record of a known type, by a header cut off at the end of the file, or by the end itself.
+    None if there is none. Numpy sifts the candidates a window at a time."""
+    data = np.frombuffer(buf, np.uint8)
+    last = size - 9  # the last offset a record header fits at
+    for first in range(after + 1, last + 1, _RESUME_WINDOW):
+        window = data[first:min(first + _RESUME_WINDOW, last + 1)]
+        at = first + np.flatnonzero(np.isin(window, _RESUME_OPCODES))
+        lengths = _lengths(data, at)
+        fits = lengths <= (last - at).astype(np.uint64)
+        at = at[fits]
+        ends = at + 9 + lengths[fits].astype(np.int64)
+        whole = ends <= last  # another header fits after it
+        follows = ~whole
+        after_ends = ends[whole]
+        follows[whole] = (np.isin(data[after_ends], _KNOWN_OPCODE_ARRAY)
+                          & (_lengths(data, after_ends) <= (last - after_ends).astype(np.uint64)))
+        for start, stop in zip(at[follows].tolist(), ends[follows].tolist()):
+            try:
+                _decode_exact(buf[start], buf[start + 9:stop])
+            except _Damaged:
+                continue
+            return start
+    return None
+
+
+def _scanned(buf, opcode: int, start: int, stop: int) -> McapRecord | Message | None:
+    """What :func:`scan` makes of a record: a Message, an exactly decoded record, or None for a
+    private one; _Damaged if it does not decode or does not belong in a data section."""
+    if opcode >= 0x80:
+        return None
+    if opcode not in _DATA_SECTION_OPCODES:
+        raise _Damaged(f'a record of type 0x{opcode:02x} does not belong in a data section')
+    if opcode != Opcode.MESSAGE:
+        return _decode_exact(opcode, buf[start:stop])
+    if stop - start < _MESSAGE_FIELDS.size:
+        raise _Damaged('message record is too short')
+    channel_id, sequence, log_time, publish_time = _MESSAGE_FIELDS.unpack_from(buf, start)
+    return Message(channel_id, log_time, publish_time, sequence,
+                   buf[start + _MESSAGE_FIELDS.size:stop])
+
+
+def scan(path: str | os.PathLike) -> Iterator[McapRecord | Message | ChunkContent | Unreadable
                                               | ScanEnd]:
     """Walk a recording record by record, as far as it is readable, without its summary.
 
     Yields the Header first, then in file order Schema, Channel, Metadata and Attachment records,
-    a ChunkContent per readable chunk, a Message per message outside chunks, a LostChunk per
-    chunk or stretch that is not readable, and a ScanEnd last. After damage it resumes at
-    the next chunk it can find, so a corrupt chunk costs only itself. RecordingFileError if the
-    file is not a ROS 2 MCAP file at all.
+    a ChunkContent per readable chunk, a Message per message outside chunks, an Unreadable per
+    record or stretch of bytes that does not decode, and a ScanEnd last. Records have no CRC (but
+    for chunks and attachments): each must encode back to its own bytes. After damage the scan
+    resumes at the next record (of any kind but a message) it can find, so that a damaged record
+    costs only itself. RecordingFileError if the file is not a ROS 2 MCAP file at all.
     """
     path = Path(path)
     with _mapped(path) as buf:
@@ -604,28 +679,26 @@ def scan(path: str | os.PathLike) -> Iterator[McapRecord | Message | ChunkConten
         header = _refuse_foreign(path, buf, size)
         yield header
         _, _, position = _frame(buf, len(MAGIC), size)
-        lost: LostChunk | None = None
+        lost: Unreadable | None = None
         while True:
             try:
                 opcode, start, stop = _frame(buf, position, size)
-                if opcode not in _KNOWN_OPCODES and opcode < 0x80:
-                    raise _Damaged(f'unknown record type 0x{opcode:02x} at byte {position}')
+                item = _scanned(buf, opcode, start, stop)
             except _Damaged as exc:
-                resume = _next_chunk_start(buf, position, size)
                 if lost is not None:
                     yield lost
-                    lost = None
+                resume = _next_record_start(buf, position, size)
                 if resume is None:
                     yield ScanEnd(position, False, str(exc), size - position)
                     return
-                yield LostChunk(position, resume - position, str(exc))
+                claimed = buf[position]
+                lost = Unreadable(position, resume - position, str(exc),
+                                  _name(claimed) if claimed in _DATA_SECTION_OPCODES else '')
                 position = resume
                 continue
-            if opcode == Opcode.MESSAGE_INDEX and lost is not None:
-                try:
-                    lost.messages += len(_decode(opcode, buf[start:stop]).records)
-                except _Damaged:
-                    pass
+            if opcode == Opcode.MESSAGE_INDEX:
+                if lost is not None:
+                    lost.messages += len(item.records)
                 position = stop
                 continue
             if lost is not None:
@@ -634,18 +707,13 @@ def scan(path: str | os.PathLike) -> Iterator[McapRecord | Message | ChunkConten
             if opcode in (Opcode.DATA_END, Opcode.FOOTER):
                 yield ScanEnd(position, True, 'end of the data section', 0)
                 return
-            try:
-                if opcode == Opcode.CHUNK:
-                    records, messages = _chunk_content(_decode(opcode, buf[start:stop]))
+            if opcode == Opcode.CHUNK:
+                try:
+                    records, messages = _chunk_content(item)
+                except _Damaged as exc:
+                    lost = Unreadable(position, stop - position, str(exc), 'chunk')
+                else:
                     yield ChunkContent(position, records, messages)
-                elif opcode == Opcode.MESSAGE:
-                    channel_id, sequence, log_time, publish_time = _MESSAGE_FIELDS.unpack_from(
-                        buf, start)
-                    yield Message(channel_id, log_time, publish_time, sequence,
-                                  buf[start + _MESSAGE_FIELDS.size:stop])
-                elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA,
-                                Opcode.ATTACHMENT):
-                    yield _decode(opcode, buf[start:stop])
-            except (_Damaged, struct.error) as exc:
-                lost = LostChunk(position, stop - position, str(exc))
+            elif item is not None:
+                yield item
             position = stop

@@ -6,7 +6,14 @@ and ``rosbags`` read it. Each topic of ``topics`` is subscribed as soon as a pub
 would request (reliable if every publisher offers it, transient local likewise). Messages are taken
 raw, never re-serialised: log time = the middleware's receive time, publish time = the source
 time, sequence = the publisher's sequence number. ``rate_limits`` thin a topic (the particles) by
-dropping messages.
+dropping messages (a limit of a topic that is not recorded is ignored, with a warning).
+
+Reader history depth: ``history_depth`` (500) for a volatile topic, enough for what arrives between
+two polls at haptic rates without holding much more than that (500 clouds of 5000 points are
+already about 60 MB). A transient-local topic gets at least the depth of :data:`.nodes.RECORD_QOS`
+(1000), the largest history a workstation publisher keeps for late joiners: that backlog arrives at
+once when the recorder matches (e.g. a second of physics steps at 1 kHz), and the publishers' own
+depths cannot be read from the graph (Fast DDS reports a remote publisher's as 0).
 
 How messages are taken: the EventsExecutor of these rclpy wheels cannot deliver the message info
 (a subscription callback taking it fails with "SystemError: null argument to internal routine"),
@@ -26,8 +33,8 @@ bridge: what re-simulation needs) follow, one metadata record ``parameters:<node
 JSON value), fetched through the node's parameter services as soon as they appear.
 SIGINT/SIGTERM close the file properly; after SIGKILL or power loss everything up to the last chunk
 (``chunk_period``, 1 s) is on disk and ``haptic-anatomy recover`` completes it. A failed write (disk
-full, file-size limit) stops the recording with an error in the log, leaves a valid file and ends
-the node with exit status 1.
+full, file-size limit), from the file's first bytes on, stops the recording with an error in the
+log, leaves a valid file (where the summary still fits) and ends the node with exit status 1.
 
 ``session_recorder --ros-args --params-file config/recorder.yaml [-p scene_path:=...]``
 """
@@ -54,7 +61,7 @@ from rcl_interfaces.srv import GetParameters, ListParameters
 from soft_tissue_sim import __version__
 
 from .convert import NS_PER_S
-from .nodes import ParameterError, declare, run_node
+from .nodes import RECORD_QOS, ParameterError, declare, run_node
 from .qos import profile_dict
 from .recording import (COMPRESSIONS, PARAMETERS_METADATA, SESSION_FORMAT, SESSION_METADATA,
                         WORKSTATION_NODES, WORKSTATION_TOPICS, DefinitionError, RecordingStopped,
@@ -129,7 +136,8 @@ class SessionRecorder(Node):
                               low=-7, high=22)
         fsync = p('fsync', True, 'fsync every chunk (survives power loss, not only a crash)')
         history_depth = p('history_depth', 500, 'reader history of each subscription: holds '
-                          'what arrives between two polls', low=1, high=100000)
+                          'what arrives between two polls (of a transient-local topic: at least '
+                          f'{RECORD_QOS.depth}, its backlog)', low=1, high=100000)
         poll_period = p('poll_period', 0.05, 'how often the subscriptions are drained',
                         low=0.001, high=1.0, unit='s')
         discovery_period = p('discovery_period', 0.5, 'how often missing topics are looked for',
@@ -140,34 +148,37 @@ class SessionRecorder(Node):
         self._topics = [self._resolve(t, 'topics') for t in topics]
         limits = {self._resolve(t, 'rate_limits'): hz
                   for t, hz in _parse_rate_limits(self, rate_limits).items()}
-        unknown = sorted(set(limits) - set(self._topics))
-        if unknown:
-            raise ParameterError(f'{name}: rate_limits name topics that are not recorded: '
-                                 f'{", ".join(unknown)}')
-        self._period_ns = {t: int(NS_PER_S / hz) for t, hz in limits.items()}
+        unrecorded = sorted(set(limits) - set(self._topics))
+        if unrecorded:
+            self.get_logger().warning(f'rate_limits of topics that are not recorded are ignored: '
+                                      f'{", ".join(unrecorded)}')
+        self._period_ns = {t: int(NS_PER_S / hz) for t, hz in limits.items()
+                           if t in self._topics}
         self._history_depth = history_depth
         self.session_id = session_id or (time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())
                                          + '-' + uuid.uuid4().hex[:6])
         scene = self._read_scene(scene_path)
         path = Path(output) if output else Path(output_dir) / f'session_{self.session_id}.mcap'
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self.writer = SessionWriter(path, chunk_period_s=chunk_period,
-                                        chunk_max_bytes=chunk_max_bytes, compression=compression,
-                                        compression_level=compression_level, fsync=fsync)
-        except OSError as exc:
-            raise ParameterError(f'{name}: cannot create the session file {path}: '
-                                 f'{exc.strerror or exc}') from None
         self.path = path
         self._taps: list[_Tap] = []
+        try:
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                self.writer = SessionWriter(path, chunk_period_s=chunk_period,
+                                            chunk_max_bytes=chunk_max_bytes,
+                                            compression=compression,
+                                            compression_level=compression_level, fsync=fsync)
+            except OSError as exc:
+                raise ParameterError(f'{name}: cannot create the session file {path}: '
+                                     f'{exc.strerror or exc}') from None
+            self._write_session_header(scene, model_hash)
+        except RecordingStopped as exc:  # the disk is full from the start: as when it fills later
+            self._stop(exc)
+            return
         self._failed_topics: set[str] = set()
         self._io = rclpy.create_node(f'{name}_io', namespace=self.get_namespace(),
                                      context=self.context, use_global_arguments=False,
                                      start_parameter_services=False)
-        try:
-            self._write_session_header(scene, model_hash)
-        except RecordingStopped as exc:
-            raise ParameterError(f'{name}: {exc}') from None
         self._snapshots = [self._snapshot(n) for n in parameter_nodes]
         self._discover()
         self._poll_timer = self.create_timer(poll_period, self._poll)
@@ -179,7 +190,7 @@ class SessionRecorder(Node):
 
     def _param(self, name: str, default: Any, description: str, **kwargs: Any) -> Any:
         value = declare(self, name, default, description, **kwargs)
-        self._values[name] = list(value) if isinstance(value, (list, tuple)) else value
+        self._values[name] = value
         return value
 
     def _resolve(self, name: str, parameter: str, kind: str = 'topic') -> str:
@@ -265,9 +276,9 @@ class SessionRecorder(Node):
             reliable = all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
             latched = all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
                           for i in infos)
-            # hold as much as a reliable publisher keeps: its history (a latched one's arrives at
-            # once on matching) or what it sends while this process stalls
-            depth = max([self._history_depth] + [i.qos_profile.depth for i in infos if reliable])
+            # a latched publisher's backlog arrives at once on matching (module docstring)
+            depth = (max(self._history_depth, RECORD_QOS.depth) if latched
+                     else self._history_depth)
             qos = QoSProfile(
                 history=HistoryPolicy.KEEP_LAST, depth=depth,
                 reliability=ReliabilityPolicy.RELIABLE if reliable

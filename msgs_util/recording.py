@@ -35,6 +35,7 @@ import errno
 import functools
 import hashlib
 import importlib
+import json
 import os
 import platform
 import re
@@ -193,6 +194,58 @@ def message_definition(type_name: str) -> str:
     return append(type_name, _MAX_DEPTH)
 
 
+#: A line of a .msg text that is not a comment: a field (type, array bound, name, default) or a
+#: constant (type, NAME=value).
+_MSG_LINE = re.compile(r'[a-zA-Z][a-zA-Z0-9_]*(?:/[a-zA-Z][a-zA-Z0-9_]*){0,2}(?:<=[0-9]+)?'
+                       r'(?:\[(?:<=)?[0-9]*\])?\s+[a-zA-Z][a-zA-Z0-9_]*(?:\s*=.*|\s+.*)?')
+
+
+def check_definition(type_name: str, text: str) -> None:
+    """Raise DefinitionError if ``text`` is not a schema of ``type_name`` as
+    :func:`message_definition` lays them out: a line that is neither a field, a constant nor a
+    comment, a section that does not start with ``MSG: pkg/Type``, or a type used without a
+    section (what one damaged byte of a recorded schema leaves)."""
+    sections = text.split(f'\n{DEFINITION_SEPARATOR}\n')
+    bodies = {type_name: sections[0]}
+    for section in sections[1:]:
+        head, _, body = section.partition('\n')
+        if not head.startswith('MSG: '):
+            raise DefinitionError(f'definition of {type_name}: a section starts with '
+                                  f"{head[:40]!r}, not 'MSG: pkg/Type'")
+        bodies[head.removeprefix('MSG: ')] = body
+    for name, body in bodies.items():
+        for number, line in enumerate(body.splitlines(), 1):
+            line = line.strip()
+            if line and not line.startswith('#') and not _MSG_LINE.fullmatch(line):
+                raise DefinitionError(f'definition of {type_name}: line {number} of {name} is '
+                                      f'neither a field nor a constant: {line[:60]!r}')
+        missing = [d for d in _dependencies(body, _split_type_name(name)[0]) if d not in bodies]
+        if missing:
+            raise DefinitionError(f'definition of {type_name}: {name} uses {", ".join(missing)}, '
+                                  'which it does not define')
+
+
+@functools.lru_cache(maxsize=None)
+def _installed_type_hashes() -> dict[str, str]:
+    """RIHS01 hash -> 'pkg/msg/Type' of each installed message type (from its ``.json`` type
+    description, whose first hash is its own)."""
+    found: dict[str, str] = {}
+    for share in share_directories():
+        for path in sorted(share.glob('*/msg/*.json')):
+            try:
+                entry = json.loads(path.read_text())['type_hashes'][0]
+                found.setdefault(entry['hash_string'], entry['type_name'])
+            except (OSError, ValueError, KeyError, IndexError, TypeError):
+                continue  # not a type description
+    return found
+
+
+def installed_type(type_hash: str) -> str | None:
+    """The installed message type ('pkg/msg/Type') of a ``topic_type_hash`` (RIHS01_...);
+    None if there is none."""
+    return _installed_type_hashes().get(type_hash)
+
+
 def message_class(type_name: str) -> type:
     """The generated Python class of 'pkg/msg/Type'; raises DefinitionError if not installed."""
     package, namespace, name = _split_type_name(type_name)
@@ -231,6 +284,35 @@ def qos_profiles_yaml(profiles: Sequence[Mapping[str, Any]]) -> str:
     return '\n'.join(items)
 
 
+#: What every profile of an ``offered_qos_profiles`` text holds (as :func:`qos_profiles_yaml`
+#: writes it; the durations as mappings of sec and nsec).
+_QOS_KEYS = ('history', 'depth', 'reliability', 'durability', 'deadline', 'lifespan', 'liveliness',
+             'liveliness_lease_duration', 'avoid_ros_namespace_conventions')
+_QOS_DURATIONS = ('deadline', 'lifespan', 'liveliness_lease_duration')
+
+
+def parse_qos_profiles(text: str) -> list[dict]:
+    """The profiles of an ``offered_qos_profiles`` text ('' holds none); ValueError if it is not a
+    YAML list of QoS profiles (mappings of :data:`_QOS_KEYS`, durations of sec and nsec)."""
+    try:
+        profiles = yaml.safe_load(text) if text else []
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, 'problem_mark', None)
+        where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark else ''
+        raise ValueError(f'offered_qos_profiles is not YAML ({getattr(exc, "problem", exc)}'
+                         f'{where})') from None
+    if not isinstance(profiles, list) or not all(isinstance(p, dict) for p in profiles):
+        raise ValueError('offered_qos_profiles is not a list of QoS profiles')
+    for k, profile in enumerate(profiles):
+        missing = [key for key in _QOS_KEYS if key not in profile]
+        missing += [f'{key}.{part}' for key in _QOS_DURATIONS if key in profile
+                    for part in ('sec', 'nsec')
+                    if not isinstance(profile[key], dict) or part not in profile[key]]
+        if missing:
+            raise ValueError(f'offered_qos_profiles: profile {k + 1} has no {", ".join(missing)}')
+    return profiles
+
+
 # --- the writer ----------------------------------------------------------------------------------
 
 class RecordingStopped(Exception):
@@ -252,7 +334,8 @@ class RecordingStopped(Exception):
         self.messages_kept, self.messages_lost = messages_kept, messages_lost
 
 
-def _record(record: McapRecord) -> bytes:
+def record_bytes(record: McapRecord) -> bytes:
+    """The bytes of an MCAP record: opcode, length, body."""
     builder = RecordBuilder()
     record.write(builder)
     return builder.end()
@@ -268,7 +351,7 @@ class _WrittenChunk:
 class _Topic:
     topic: str
     type_name: str
-    qos: str
+    qos: list[dict]     # offered_qos_profiles, parsed
     type_hash: str
 
 
@@ -287,7 +370,8 @@ class SessionWriter:
         bounds what a crash can lose
     chunk_max_bytes : a chunk is also closed once its content is this large
     compression : 'zstd', 'lz4' or 'none'; compression_level : zstd level (1 fast ... 19 small)
-    fsync : fsync after every chunk, so that it survives a power loss as well as a crash
+    fsync : fsync after every chunk (and the folder once, for the new file's entry), so that it
+        survives a power loss as well as a crash
     clock : monotonic seconds, for chunk ages
 
     Raises OSError (from opening the file). add_* methods and :meth:`flush_chunk` raise
@@ -322,10 +406,12 @@ class SessionWriter:
         self.closed = False
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         self._end = 0
-        self._append(MAGIC + _record(Header(profile=PROFILE, library=library)))
+        self._append(MAGIC + record_bytes(Header(profile=PROFILE, library=library)))
         self._add_metadata_record(ROSBAG2_METADATA,
                                   {'serialized_metadata': self._rosbag2_metadata()})
         self._sync()
+        if fsync:
+            self._sync_folder()
 
     # -- what goes in ----------------------------------------------------------------------------
 
@@ -339,21 +425,25 @@ class SessionWriter:
         if name in self._schema_ids:
             return self._schema_ids[name]
         schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
-        self._append(_record(schema))
+        self._append(record_bytes(schema))
         self._schemas[schema.id] = schema
         self._schema_ids[name] = schema.id
         return schema.id
 
     def add_channel(self, topic: str, schema_id: int, metadata: Mapping[str, str],
                     message_encoding: str = MESSAGE_ENCODING) -> int:
-        """Channel record (written at once); returns its id."""
+        """Channel record (written at once); returns its id. ValueError (nothing written) if its
+        ``offered_qos_profiles`` is not a YAML list of QoS profiles (:func:`parse_qos_profiles`)."""
+        try:
+            qos = parse_qos_profiles(metadata.get('offered_qos_profiles', ''))
+        except ValueError as exc:
+            raise ValueError(f'topic {topic}: {exc}') from None
         channel = Channel(id=len(self._channels) + 1, topic=topic, schema_id=schema_id,
                           message_encoding=message_encoding, metadata=dict(metadata))
-        self._append(_record(channel))
+        self._append(record_bytes(channel))
         self._channels[channel.id] = channel
         schema = self._schemas.get(schema_id)
-        self._topics[channel.id] = _Topic(topic, schema.name if schema else '',
-                                          channel.metadata.get('offered_qos_profiles', ''),
+        self._topics[channel.id] = _Topic(topic, schema.name if schema else '', qos,
                                           channel.metadata.get('topic_type_hash', ''))
         return channel.id
 
@@ -393,8 +483,8 @@ class SessionWriter:
                        create_time: int = 0) -> None:
         """Attachment record (a file kept with the session), written at once. Times: int ns."""
         offset = self._end
-        record = _record(Attachment(create_time=create_time, log_time=log_time, name=name,
-                                    media_type=media_type, data=data))
+        record = record_bytes(Attachment(create_time=create_time, log_time=log_time, name=name,
+                                         media_type=media_type, data=data))
         self._append(record)
         self._attachment_indexes.append(AttachmentIndex(
             offset=offset, length=len(record), log_time=log_time, create_time=create_time,
@@ -424,9 +514,10 @@ class SessionWriter:
         else:
             data = content
         times = [t for entries in self._index.values() for t, _ in entries]
-        chunk = _record(Chunk(message_start_time=min(times), message_end_time=max(times),
-                              uncompressed_size=len(content), uncompressed_crc=zlib.crc32(content),
-                              compression=self._compression, data=data))
+        chunk = record_bytes(Chunk(message_start_time=min(times), message_end_time=max(times),
+                                   uncompressed_size=len(content),
+                                   uncompressed_crc=zlib.crc32(content),
+                                   compression=self._compression, data=data))
         start = self._end
         indexes = RecordBuilder()
         offsets = {}
@@ -494,7 +585,7 @@ class SessionWriter:
 
     def _add_metadata_record(self, name: str, data: dict[str, str]) -> None:
         offset = self._end
-        record = _record(Metadata(name=name, metadata=data))
+        record = record_bytes(Metadata(name=name, metadata=data))
         self._append(record)
         self._metadata_indexes.append(MetadataIndex(offset=offset, length=len(record), name=name))
 
@@ -522,6 +613,20 @@ class SessionWriter:
                 os.fsync(self._fd)
             except OSError as exc:
                 self._stop(exc)
+
+    def _sync_folder(self) -> None:
+        """fsync the folder of the new file: without it a power loss may leave no file at all."""
+        try:
+            fd = os.open(self.path.parent, os.O_RDONLY | os.O_DIRECTORY)
+        except OSError:
+            return  # a folder one may write in but not read (mode -wx): it cannot be synced
+        try:
+            os.fsync(fd)
+        except OSError as exc:
+            if exc.errno != errno.EINVAL:  # EINVAL: a file system that does not sync folders
+                self._stop(exc)
+        finally:
+            os.close(fd)
 
     def _stop(self, cause: OSError) -> None:
         """After a failed write: close with a summary, dropping the newest chunks until it fits."""
@@ -562,7 +667,7 @@ class SessionWriter:
         name = self.path.name
         topics = [{'topic_metadata': {'name': t.topic, 'type': t.type_name,
                                       'serialization_format': self._channels[cid].message_encoding,
-                                      'offered_qos_profiles': yaml.safe_load(t.qos) or [],
+                                      'offered_qos_profiles': t.qos,
                                       'type_description_hash': t.type_hash},
                    'message_count': self._stats.messages.get(cid, 0)}
                   for cid, t in self._topics.items()]
@@ -579,7 +684,7 @@ class SessionWriter:
 
     def _summary(self) -> bytes:
         """DataEnd, summary section, summary offsets, footer and closing magic."""
-        data_end = _record(DataEnd(data_section_crc=0))
+        data_end = record_bytes(DataEnd(data_section_crc=0))
         summary_start = self._end + len(data_end)
         stats = self._stats
         count = sum(stats.messages.values())
@@ -616,6 +721,6 @@ class SessionWriter:
         body = summary.end()
         crc = zlib.crc32(struct.pack('<BQQQ', Opcode.FOOTER, 20, summary_start,
                                      summary_offset_start), zlib.crc32(body))
-        footer = _record(Footer(summary_start=summary_start,
-                                summary_offset_start=summary_offset_start, summary_crc=crc))
+        footer = record_bytes(Footer(summary_start=summary_start,
+                                     summary_offset_start=summary_offset_start, summary_crc=crc))
         return data_end + body + footer + MAGIC

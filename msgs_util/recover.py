@@ -4,8 +4,18 @@
 every chunk that decodes, skips (and reports) every one that does not, stops where the file is cut
 off, and writes what it kept to OUT (default ``FILE-stem.recovered.mcap``) as a complete recording:
 the same schemas, channels, metadata, attachments and chunk boundaries, with indexes, statistics
-and summary. FILE itself is never modified. A complete file may be recovered too (its corrupt
-chunks are then dropped).
+and summary. FILE itself is never modified.
+
+Where the schemas, channels, metadata and attachments come from: a complete file whose summary is
+intact (its CRC matches) has the only trustworthy copies of the schemas and channels there (their
+records in the data section have no CRC), and its indexes locate the metadata records and the
+attachments (each checked by its CRC); only the messages come from the scan then, so a complete file
+loses just its corrupt chunks. A file without a usable summary (a killed recorder: the usual case)
+has them from the scan, which resumes at the next record after a damaged one; there, each of these
+is reported and mended: a schema whose text is no longer a message definition
+(:func:`.recording.check_definition`) is replaced by the definition installed here, a channel whose
+schema is lost gets the installed definition of the type its ``topic_type_hash`` names, and a
+channel whose ``offered_qos_profiles`` is not a YAML list of QoS profiles is written without it.
 """
 from __future__ import annotations
 
@@ -18,13 +28,15 @@ from pathlib import Path
 from mcap.records import Attachment, Channel, Metadata, Schema
 
 from . import reading
-from .reading import ChunkContent, LostChunk, Message, RecordingFileError, ScanEnd
-from .recording import ROSBAG2_METADATA, RecordingStopped, SessionWriter
+from .reading import ChunkContent, Message, RecordingFileError, ScanEnd, Summary, Unreadable
+from .recording import (ROSBAG2_METADATA, SCHEMA_ENCODING, DefinitionError, RecordingStopped,
+                        SessionWriter, check_definition, installed_type, message_definition)
 
 
 @dataclass
 class RecoveryReport:
-    """What :func:`recover` kept and lost. Counts of messages and chunks; bytes."""
+    """What :func:`recover` kept and lost. Counts of messages and chunks; bytes. ``from_summary``:
+    schemas, channels, metadata and attachments were taken through the source's summary."""
     source: Path
     output: Path
     messages: int = 0
@@ -33,6 +45,7 @@ class RecoveryReport:
     lost_messages: int = 0
     unreadable_bytes: int = 0
     source_complete: bool = False
+    from_summary: bool = False
     problems: list[str] = field(default_factory=list)
 
 
@@ -42,7 +55,8 @@ def default_output(source: Path) -> Path:
 
 
 class _Rewriter:
-    """Maps the schema and channel ids of the source onto those of the new file."""
+    """Writes what is kept into the new file, mapping the schema and channel ids of the source onto
+    those of the new file."""
 
     def __init__(self, writer: SessionWriter, report: RecoveryReport):
         self.writer, self.report = writer, report
@@ -56,22 +70,94 @@ class _Rewriter:
             self.report.problems.append(f'{count} messages of channel {channel_id} are lost: '
                                         'its channel record is lost')
 
+    def summary(self, summary: Summary) -> None:
+        """The schemas, channels, metadata and attachments of an intact summary."""
+        self.report.from_summary = True
+        for schema_id in sorted(summary.schemas):
+            self.schema(summary.schemas[schema_id])
+        for channel_id in sorted(summary.channels):
+            self.channel(summary.channels[channel_id])
+        for index in summary.metadata_indexes:
+            if index.name != ROSBAG2_METADATA:
+                self.copied(reading.read_metadata, summary, index)
+        for index in summary.attachment_indexes:
+            self.copied(reading.read_attachment, summary, index)
+
+    def copied(self, read, summary: Summary, index) -> None:
+        """The metadata record or attachment of ``index``, read by ``read``, into the new file."""
+        try:
+            self.record(read(summary, index))
+        except RecordingFileError as exc:
+            self.report.problems.append(f'{exc}; not copied')
+
     def record(self, record) -> None:
-        if isinstance(record, Schema) and record.id not in self.schemas:
-            self.schemas[record.id] = self.writer.add_schema(record.name, record.encoding,
-                                                             record.data)
-        elif isinstance(record, Channel) and record.id not in self.channels:
-            if record.schema_id and record.schema_id not in self.schemas:
-                self.report.problems.append(f'channel {record.topic}: its schema is lost; '
-                                            'written without one')
-            self.channels[record.id] = self.writer.add_channel(
-                record.topic, self.schemas.get(record.schema_id, 0), record.metadata,
-                record.message_encoding)
+        """A record of the data section, or a metadata record or attachment of the summary."""
+        if isinstance(record, Schema):
+            if record.id not in self.schemas:  # rosbag2 repeats them in every chunk
+                self.schema(self.checked(record))
+        elif isinstance(record, Channel):
+            self.channel(record)
         elif isinstance(record, Metadata) and record.name != ROSBAG2_METADATA:
             self.writer.add_metadata(record.name, record.metadata)  # rosbag2's is rewritten
         elif isinstance(record, Attachment):
             self.writer.add_attachment(record.name, record.media_type, record.data,
                                        log_time=record.log_time, create_time=record.create_time)
+
+    def checked(self, schema: Schema) -> Schema:
+        """A schema of the data section whose text is a message definition, or else the
+        definition installed here (reported; as it is if there is none)."""
+        if schema.encoding != SCHEMA_ENCODING:
+            return schema
+        try:
+            check_definition(schema.name, schema.data.decode())
+            return schema
+        except UnicodeDecodeError:
+            problem = f'definition of {schema.name} is not UTF-8 text'
+        except DefinitionError as exc:
+            problem = str(exc)
+        try:
+            data = message_definition(schema.name).encode()
+        except DefinitionError:
+            self.report.problems.append(f'{problem}; copied as it is (the type is not installed '
+                                        'here)')
+            return schema
+        self.report.problems.append(f'{problem}; replaced by the definition installed here')
+        return Schema(id=schema.id, name=schema.name, encoding=schema.encoding, data=data)
+
+    def schema(self, schema: Schema) -> None:
+        self.schemas[schema.id] = self.writer.add_schema(schema.name, schema.encoding, schema.data)
+
+    def channel(self, channel: Channel) -> None:
+        if channel.id in self.channels:
+            return
+        schema_id = self.schemas.get(channel.schema_id, 0)
+        if channel.schema_id and not schema_id:
+            schema_id = self.installed_schema(channel)
+        try:
+            self.channels[channel.id] = self.writer.add_channel(
+                channel.topic, schema_id, channel.metadata, channel.message_encoding)
+        except ValueError as exc:  # its offered_qos_profiles
+            self.report.problems.append(f'{exc}; written without it')
+            metadata = {k: v for k, v in channel.metadata.items() if k != 'offered_qos_profiles'}
+            self.channels[channel.id] = self.writer.add_channel(
+                channel.topic, schema_id, metadata, channel.message_encoding)
+
+    def installed_schema(self, channel: Channel) -> int:
+        """For a channel whose schema is lost: the installed definition of its type, found by its
+        ``topic_type_hash``, as its schema (reported); 0 (written without one) if there is none."""
+        type_name = installed_type(channel.metadata.get('topic_type_hash', ''))
+        try:
+            data = message_definition(type_name).encode() if type_name else None
+        except DefinitionError:
+            data = None
+        if data is None:
+            self.report.problems.append(f'channel {channel.topic}: its schema is lost; written '
+                                        'without one')
+            return 0
+        self.report.problems.append(f'channel {channel.topic}: its schema is lost; the definition '
+                                    f'of {type_name} installed here (the type of its '
+                                    'topic_type_hash) is written instead')
+        return self.writer.add_schema(type_name, SCHEMA_ENCODING, data)
 
     def message(self, message: Message) -> None:
         channel = self.channels.get(message.channel_id)
@@ -83,12 +169,31 @@ class _Rewriter:
         self.report.messages += 1
 
     def chunk(self, chunk: ChunkContent) -> None:
-        for record in chunk.records:
-            self.record(record)
+        if not self.report.from_summary:  # records inside chunks (as rosbag2 writes them)
+            for record in chunk.records:
+                self.record(record)
         for message in chunk.messages:
             self.message(message)
         self.writer.flush_chunk()  # keep the chunk boundaries of the source
         self.report.chunks += 1
+
+    def unreadable(self, item: Unreadable) -> None:
+        report = self.report
+        report.unreadable_bytes += item.length
+        what = (f'{item.record} record at byte {item.offset} ({item.length} bytes) is'
+                if item.record else f'{item.length} bytes at byte {item.offset} are')
+        if item.record == 'chunk' or item.messages:  # message indexes follow a lost chunk
+            report.lost_chunks += 1
+            report.lost_messages += item.messages
+            outcome = f'{item.messages or "its"} messages are lost'
+        elif item.record == 'message index':
+            outcome = 'no message is lost with it (they are read from their chunk)'
+        elif item.record in ('schema', 'channel', 'metadata', 'attachment'):
+            outcome = ('taken through the summary instead' if report.from_summary
+                       else f'that {item.record} is lost')
+        else:
+            outcome = 'what it held is lost'
+        report.problems.append(f'{what} unreadable ({item.reason}); {outcome}')
 
 
 def recover(source: str | os.PathLike, output: str | os.PathLike | None = None) -> RecoveryReport:
@@ -108,32 +213,40 @@ def recover(source: str | os.PathLike, output: str | os.PathLike | None = None) 
     items = reading.scan(source)
     next(items)  # the header: refuses a file that is not a ROS 2 MCAP file before writing
     try:
+        summary = reading.read_summary(source)
+    except RecordingFileError:  # cut off, or its summary is damaged
+        summary = None
+    try:
         # chunks end where the source's chunks end; messages outside chunks are chunked by size
         writer = SessionWriter(output, chunk_period_s=float('inf'), fsync=False)
     except OSError as exc:
         raise RecordingFileError(f'{output}: cannot create: {exc.strerror or exc}') from None
     try:
         rewriter = _Rewriter(writer, report)
+        if summary is not None:
+            rewriter.summary(summary)
         for item in items:
             if isinstance(item, ChunkContent):
                 rewriter.chunk(item)
             elif isinstance(item, Message):
                 rewriter.message(item)
-            elif isinstance(item, LostChunk):
-                report.lost_chunks += 1
-                report.lost_messages += item.messages
-                report.unreadable_bytes += item.length
-                report.problems.append(f'{item.length} bytes at byte {item.offset} are unreadable '
-                                       f'({item.reason}); {item.messages or "their"} messages '
-                                       'are lost')
+            elif isinstance(item, Unreadable):
+                rewriter.unreadable(item)
             elif isinstance(item, ScanEnd):
                 report.source_complete = item.complete
                 report.unreadable_bytes += item.discarded
-                if not item.complete:
+                if item.discarded:
                     report.problems.append(f'the file ends in an incomplete record at byte '
                                            f'{item.offset} ({item.reason}); its last '
                                            f'{item.discarded} bytes are dropped')
-            else:
+                elif not item.complete:
+                    report.problems.append(f'the file is cut off after its last complete record, '
+                                           f'at byte {item.offset}')
+                elif summary is None:
+                    report.problems.append('it has no readable summary: schemas, channels, '
+                                           'metadata and attachments are taken from the data '
+                                           'section')
+            elif summary is None:
                 rewriter.record(item)
         rewriter.report_orphans()
         if report.messages == 0 and (report.lost_chunks or not report.source_complete):
@@ -158,6 +271,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     report = recover(args.file, args.output)
     state = 'complete' if report.source_complete else 'cut off'
+    if report.from_summary:
+        state += ', read through its summary'
     print(f'{report.source} ({state}): kept {report.messages} messages in {report.chunks} chunks; '
           f'lost {report.lost_chunks} chunks ({report.lost_messages} indexed messages) and '
           f'{report.unreadable_bytes} unreadable bytes')

@@ -1,6 +1,7 @@
 """The session_recorder node over real DDS: what a test node publishes is in the file, read back by
-rosbags, mcap-ros2 and rclpy; SIGKILL loses at most the last chunk and `recover` completes the
-file; a file-size limit stops it with an error and a valid file; SIGTERM closes it."""
+rosbags, mcap-ros2 and rclpy; a recorder that joins late gets a transient-local backlog; SIGKILL
+loses at most the last chunk and `recover` completes the file; a file-size limit stops it with an
+error and a valid file, from its first bytes on; SIGTERM closes it."""
 from __future__ import annotations
 
 import json
@@ -13,6 +14,7 @@ import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import pytest
@@ -29,8 +31,9 @@ from sensor_msgs.msg import PointCloud2
 
 from msgs_util import reading, recover as recover_mod
 from msgs_util.convert import point_cloud, pose_stamped, wrench_stamped
+from msgs_util.nodes import RECORD_QOS
 from msgs_util.recording import (PARAMETERS_METADATA, SESSION_FORMAT, SESSION_METADATA,
-                                 share_directories)
+                                 WORKSTATION_TOPICS, share_directories)
 
 REPO = Path(__file__).resolve().parents[1]
 RELIABLE = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -66,10 +69,11 @@ def private_node():
 
 
 @contextmanager
-def recorder(output: Path, *params: str, preexec_fn=None):
-    """The session_recorder process writing ``output``; SIGINT (then SIGKILL) at the end."""
+def recorder(output: Path, *params: str, preexec_fn=None, ros_args: Sequence[str] = ()):
+    """The session_recorder process writing ``output``; SIGINT (then SIGKILL) at the end.
+    ``params``: 'name:=value' each; ``ros_args``: more ROS arguments (e.g. a params file)."""
     args = [sys.executable, '-m', 'msgs_util.recorder_node', '--ros-args',
-            '-p', f'output:={output}', '-p', 'discovery_period:=0.1']
+            '-p', f'output:={output}', '-p', 'discovery_period:=0.1', *ros_args]
     for param in params:
         args += ['-p', param]
     proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -229,6 +233,68 @@ def test_file_size_limit_stops_the_recording_with_an_error_and_a_valid_file(node
     assert kept >= 2 and f'valid with {kept} messages' in log
 
 
+@pytest.mark.parametrize('limit', [300, 1200])
+def test_file_size_limit_at_the_start_stops_with_a_one_line_error(tmp_path, limit):
+    # 300 bytes: not even the first records of the file; 1200: not the session metadata
+    output = tmp_path / 'full.mcap'
+
+    def limit_size():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    done = subprocess.run([sys.executable, '-m', 'msgs_util.recorder_node', '--ros-args',
+                           '-p', f'output:={output}', '-p', 'topics:=[particles]'], cwd=REPO,
+                          capture_output=True, text=True, timeout=30, preexec_fn=limit_size)
+    log = done.stdout + done.stderr
+    assert done.returncode == 1 and 'Traceback' not in log, log  # as a write failing later
+    errors = [line for line in log.splitlines() if 'ERROR' in line]
+    assert len(errors) == 1 and re.search(
+        r'recording to .*full\.mcap stopped: the file-size limit is reached', errors[0])
+    assert output.stat().st_size <= limit
+    assert reading.read_summary(output).statistics.message_count == 0  # closed: a valid file
+
+
+def test_a_late_recorder_gets_the_whole_backlog_of_a_transient_local_topic(node, tmp_path):
+    # RECORD_QOS promises it: 1000 messages (a second at 1 kHz) kept for a late joiner
+    steps = node.create_publisher(WrenchStamped, 'physics_step', RECORD_QOS)
+    for k in range(RECORD_QOS.depth):
+        steps.publish(wrench_stamped(np.array([0.0, 0.0, float(k)]), np.zeros(3), k, 'device'))
+    output = tmp_path / 'late.mcap'
+    try:
+        with recorder(output, 'topics:=[physics_step, particles]',
+                      'parameter_nodes:=[none]') as proc:
+            wait_matched([steps])
+            time.sleep(1.0)
+            log = stop(proc)
+    finally:
+        node.destroy_publisher(steps)
+    assert proc.returncode == 0, log
+    with AnyReader([output]) as reader:
+        forces = [reader.deserialize(raw, c.msgtype).wrench.force.z
+                  for c, _, raw in reader.messages()]
+    assert forces == [float(k) for k in range(RECORD_QOS.depth)]
+
+
+@pytest.mark.parametrize('params, topics, rate_limits', [
+    (['topics:=[measured_cp]'], ['measured_cp'], ['particles=10.0']),
+    (['topics:=[measured_cp]', 'rate_limits:=[]'], ['measured_cp'], []),
+    (['topics:=[]'], [], ['particles=10.0']),
+    ([], list(WORKSTATION_TOPICS), []),  # rate_limits: [] in a params file
+])
+def test_empty_lists_and_limits_of_unrecorded_topics_are_accepted(tmp_path, params, topics,
+                                                                  rate_limits):
+    output, params_file = tmp_path / 'subset.mcap', tmp_path / 'recorder.yaml'
+    params_file.write_text('/**:\n  ros__parameters:\n    rate_limits: []\n')
+    with recorder(output, *params,
+                  ros_args=[] if params else ['--params-file', str(params_file)]) as proc:
+        time.sleep(0.5)
+        log = stop(proc, signal.SIGTERM)
+    assert proc.returncode == 0 and 'Traceback' not in log, log
+    ignored = 'rate_limits of topics that are not recorded are ignored: /particles' in log
+    assert ignored == (bool(rate_limits) and 'particles' not in topics)
+    parameters = json.loads(reading.read_summary(output).metadata[SESSION_METADATA]['parameters'])
+    assert parameters['topics'] == topics and parameters['rate_limits'] == rate_limits
+
+
 def test_sigterm_closes_the_file(tmp_path):
     output = tmp_path / 'quiet.mcap'
     with recorder(output) as proc:
@@ -279,8 +345,8 @@ def test_sigkill_loses_at_most_the_last_chunk_and_recover_completes_the_file(pri
     with pytest.raises(reading.RecordingFileError, match='truncated'):
         reading.read_summary(output)
     ends = [item for item in reading.scan(output) if isinstance(item, reading.ScanEnd)]
-    lost_chunks = [item for item in reading.scan(output) if isinstance(item, reading.LostChunk)]
-    assert not lost_chunks and len(ends) == 1
+    unreadable = [item for item in reading.scan(output) if isinstance(item, reading.Unreadable)]
+    assert not unreadable and len(ends) == 1
     report = recover_mod.recover(output)
     assert report.lost_chunks == 0
     with AnyReader([report.output]) as reader:

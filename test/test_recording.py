@@ -4,7 +4,9 @@ in a child process)."""
 from __future__ import annotations
 
 import json
+import re
 import resource
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -27,8 +29,9 @@ from sensor_msgs.msg import PointCloud2
 from msgs_util import reading, recover as recover_mod
 from msgs_util.convert import point_cloud, pose_stamped, wrench_stamped
 from msgs_util.reading import RecordingFileError
-from msgs_util.recording import (DEFINITION_SEPARATOR, SESSION_METADATA, SessionWriter,
-                                 message_definition, qos_profiles_yaml, share_directories)
+from msgs_util.recording import (DEFINITION_SEPARATOR, SESSION_METADATA, DefinitionError,
+                                 SessionWriter, check_definition, message_definition,
+                                 qos_profiles_yaml, share_directories)
 from soft_tissue_sim.errors import InputError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -39,6 +42,7 @@ BEST_EFFORT = {'history': 'keep_last', 'depth': 1, 'reliability': 'best_effort',
                'liveliness': 'automatic', 'liveliness_lease_duration': INFINITE,
                'avoid_ros_namespace_conventions': False}
 RELIABLE = dict(BEST_EFFORT, reliability='reliable', depth=10)
+JAZZY = get_typestore(Stores.ROS2_JAZZY)
 TYPES = {'/measured_cp': 'geometry_msgs/msg/PoseStamped',
          '/servo_cf': 'geometry_msgs/msg/WrenchStamped',
          '/particles': 'sensor_msgs/msg/PointCloud2'}
@@ -79,7 +83,7 @@ def write_session(path: Path, messages, *, chunk_period_s: float = 0.1, scene: b
     clock = FakeClock()
     with SessionWriter(path, chunk_period_s=chunk_period_s, clock=clock, **kwargs) as writer:
         channels = {topic: writer.add_topic(topic, type_name, qos_profiles_yaml(
-            [BEST_EFFORT if topic != '/particles' else RELIABLE]), f'RIHS01_{topic[1:]}')
+            [BEST_EFFORT if topic != '/particles' else RELIABLE]), JAZZY.hash_rihs01(type_name))
             for topic, type_name in TYPES.items()}
         writer.add_metadata(SESSION_METADATA, {'session_id': 'test-1', 'model_hash': 'abc'})
         if scene:
@@ -141,6 +145,25 @@ def test_pose_stamped_definition_appends_header_time_pose_point_quaternion():
                        'MSG: geometry_msgs/Quaternion', 'MSG: std_msgs/Header',
                        'MSG: builtin_interfaces/Time']
     assert f'\n{DEFINITION_SEPARATOR}\nMSG: std_msgs/Header\n' in text
+
+
+def test_check_definition_passes_every_installed_type_and_finds_one_damaged_byte():
+    names = sorted(f'{f.parent.parent.name}/msg/{f.stem}'
+                   for share in share_directories() for f in share.glob('*/msg/*.msg'))
+    assert len(names) > 100
+    for name in names:
+        check_definition(name, message_definition(name))
+    text = message_definition('geometry_msgs/msg/PoseStamped')
+    separator = text.index(DEFINITION_SEPARATOR)
+    not_a_field = 'neither a field nor a constant'
+    for damaged, problem in [
+            (text[:separator + 10] + '5' + text[separator + 11:], not_a_field),
+            (text.replace('float64 x', 'float64 x\n~float64 w', 1), not_a_field),
+            (text.replace('\nPose pose', '\nPise pose', 1), 'uses geometry_msgs/Pise, which it'),
+            (text.replace('MSG: geometry_msgs/Point', 'MSG geometry_msgs/Point'), "not 'MSG: "),
+    ]:
+        with pytest.raises(DefinitionError, match=problem):
+            check_definition('geometry_msgs/msg/PoseStamped', damaged)
 
 
 def test_qos_yaml_is_byte_for_byte_rosbag2s_and_rosbags_reads_it():
@@ -210,7 +233,7 @@ def test_summary_has_statistics_indexes_metadata_and_the_scene(recorded):
     assert all(c.compression == 'zstd' and c.message_index_length > 0
                and c.message_index_offsets for c in summary.chunk_indexes)
     assert {ch.metadata['topic_type_hash'] for ch in summary.channels.values()} == {
-        'RIHS01_measured_cp', 'RIHS01_servo_cf', 'RIHS01_particles'}
+        JAZZY.hash_rihs01(t) for t in TYPES.values()}
     assert metadata[SESSION_METADATA] == {'session_id': 'test-1', 'model_hash': 'abc'}
     bag = yaml.safe_load(metadata['rosbag2']['serialized_metadata'])
     assert bag['version'] == 9 and bag['storage_identifier'] == 'mcap'
@@ -277,8 +300,10 @@ def test_corrupt_chunk_in_the_middle_costs_only_that_chunk(recorded, tmp_path):
         assert reader.message_count == len(survivors)
 
 
-def test_damaged_chunk_header_is_skipped_to_the_next_chunk(recorded, tmp_path):
-    path, messages = recorded
+@pytest.mark.parametrize('compression', ['zstd', 'none'])
+def test_damaged_chunk_header_is_skipped_to_the_next_chunk(tmp_path, compression):
+    path, messages = tmp_path / 'source.mcap', session_messages()
+    write_session(path, messages, compression=compression)
     chunks = sorted(reading.read_summary(path).chunk_indexes, key=lambda c: c.chunk_start_offset)
     data = bytearray(path.read_bytes())
     data[chunks[1].chunk_start_offset:chunks[1].chunk_start_offset + 9] = b'\xff' * 9
@@ -288,6 +313,147 @@ def test_damaged_chunk_header_is_skipped_to_the_next_chunk(recorded, tmp_path):
     in_second = sum(chunks[1].message_start_time <= m[1] <= chunks[1].message_end_time
                     for m in messages)
     assert report.lost_chunks == 1 and report.messages == len(messages) - in_second
+
+
+def _cut_before_summary(path: Path, out: Path) -> Path:
+    """``path`` as a killed recorder leaves it: cut off after its last chunk and message indexes."""
+    last = max(reading.read_summary(path).chunk_indexes, key=lambda c: c.chunk_start_offset)
+    out.write_bytes(path.read_bytes()[:last.chunk_start_offset + last.chunk_length
+                                      + last.message_index_length])
+    return out
+
+
+def _rosbags_messages(path: Path) -> list[tuple[str, int]]:
+    """(topic, log time) of every message of ``path``, each deserialised by rosbags."""
+    with AnyReader([path]) as reader:
+        return [(c.topic, t) for c, t, raw in reader.messages()
+                if reader.deserialize(raw, c.msgtype) is not None]
+
+
+def _data_section_schema(data: bytes, type_name: str) -> int:
+    """Offset of the first schema record of ``type_name`` (the data section's copy)."""
+    start = data.find(type_name.encode()) - (1 + 8 + 2 + 4)  # opcode, length, id, name length
+    assert data[start] == 0x03
+    return start
+
+
+@pytest.mark.parametrize('with_summary', [True, False])
+def test_damaged_record_before_the_first_chunk_costs_nothing(recorded, tmp_path, with_summary):
+    # one flipped bit in the length of a schema record (no CRC covers it) made the scan skip
+    # to the first chunk, past every channel, metadata record and attachment
+    path, messages = recorded
+    data = bytearray(path.read_bytes())
+    data[_data_section_schema(data, TYPES['/measured_cp']) + 5] ^= 0x10  # length + 2**36
+    bad = tmp_path / 'bad.mcap'
+    bad.write_bytes(bytes(data))
+    if not with_summary:
+        bad = _cut_before_summary(bad, tmp_path / 'killed.mcap')
+    report = recover_mod.recover(bad)
+    assert report.from_summary == with_summary
+    assert report.messages == len(messages) and report.lost_chunks == report.lost_messages == 0
+    assert sorted(_rosbags_messages(report.output)) == sorted((m[0], m[1]) for m in messages)
+    source, recovered = reading.read_summary(path), reading.read_summary(report.output)
+    assert {n: m for n, m in recovered.metadata.items() if n != 'rosbag2'} == {
+        n: m for n, m in source.metadata.items() if n != 'rosbag2'}
+    scene = reading.read_attachment(recovered, recovered.attachment_indexes[0])
+    assert scene.data == (REPO / 'config/scenes/default.yaml').read_bytes()
+    # the schema: the summary's copy, or else the installed definition of the channel's type
+    pose = next(s for s in recovered.schemas.values() if s.name == TYPES['/measured_cp'])
+    assert pose.data == message_definition(TYPES['/measured_cp']).encode()
+    assert any('schema record at byte' in p for p in report.problems)
+    assert with_summary or any('channel /measured_cp: its schema is lost; the definition of '
+                               'geometry_msgs/msg/PoseStamped installed here' in p
+                               for p in report.problems)
+
+
+@pytest.mark.parametrize('with_summary', [True, False])
+def test_corrupt_schema_text_is_not_copied(recorded, tmp_path, with_summary):
+    path, messages = recorded
+    data = bytearray(path.read_bytes())
+    schema = _data_section_schema(data, TYPES['/measured_cp'])
+    separator = data.find(b'\n' + DEFINITION_SEPARATOR.encode() + b'\n', schema)
+    data[separator + 10] ^= 0x08  # '=' -> '5': rosbags no longer parses the definition
+    bad = tmp_path / 'bad.mcap'
+    bad.write_bytes(bytes(data))
+    if not with_summary:
+        bad = _cut_before_summary(bad, tmp_path / 'killed.mcap')
+    report = recover_mod.recover(bad)
+    recovered = reading.read_summary(report.output)
+    pose = next(s for s in recovered.schemas.values() if s.name == TYPES['/measured_cp'])
+    assert pose.data == message_definition(TYPES['/measured_cp']).encode()
+    assert len(_rosbags_messages(report.output)) == len(messages)
+    replaced = [p for p in report.problems if 'replaced by the definition installed here' in p]
+    assert len(replaced) == (0 if with_summary else 1)
+    assert with_summary or 'neither a field nor a constant' in replaced[0]
+
+
+def test_corrupt_qos_of_a_channel_is_reported_and_dropped(recorded, tmp_path):
+    path, messages = recorded
+    data = bytearray(path.read_bytes())
+    channel = data.find(b'/servo_cf')  # its channel record in the data section
+    at = data.find(b'\n  reliability: ', channel)
+    data[at + 1] = ord('`')  # no longer YAML
+    bad = _cut_before_summary(path, tmp_path / 'killed.mcap')
+    bad.write_bytes(bytes(data[:len(bad.read_bytes())]))
+    report = recover_mod.recover(bad)
+    assert report.messages == len(messages)
+    assert any(p.startswith('topic /servo_cf: offered_qos_profiles is not YAML (')
+               and p.endswith('; written without it') for p in report.problems)
+    with AnyReader([report.output]) as reader:
+        qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+        assert reader.message_count == len(messages)
+    assert qos['/servo_cf'] == [] and len(qos['/measured_cp']) == 1
+    # the writer refuses such a channel before writing anything
+    with SessionWriter(tmp_path / 'direct.mcap', fsync=False) as writer:
+        with pytest.raises(ValueError, match='topic /x: offered_qos_profiles: profile 1 has no '
+                                             'depth'):
+            writer.add_channel('/x', 0, {'offered_qos_profiles': '- history: keep_last'})
+    assert reading.read_summary(tmp_path / 'direct.mcap').channels == {}
+
+
+@pytest.mark.parametrize('compression', ['zstd', 'lz4', 'none'])
+def test_damaged_message_index_loses_nothing_and_the_scan_resumes_after_it(tmp_path,
+                                                                           compression):
+    path = tmp_path / 'indexed.mcap'
+    data = bytes(serialize_message(WrenchStamped()))
+    with SessionWriter(path, compression=compression, fsync=False) as writer:
+        channel = writer.add_topic('/servo_cf', TYPES['/servo_cf'], qos_profiles_yaml([RELIABLE]))
+        for chunk in range(5):
+            for k in range(100):
+                writer.add_message(channel, T0 + chunk * 10**6 + k, T0, data, k)
+            writer.flush_chunk()
+    second = sorted(reading.read_summary(path).chunk_indexes,
+                    key=lambda c: c.chunk_start_offset)[1]
+    damaged = bytearray(path.read_bytes())
+    at = second.message_index_offsets[channel]
+    damaged[at + 1 + 3] ^= 0x10  # its record length runs past the end of the file
+    bad = tmp_path / 'bad_index.mcap'
+    bad.write_bytes(bytes(damaged))
+    report = recover_mod.recover(bad)
+    assert report.messages == 500 and report.chunks == 5
+    assert report.lost_chunks == report.lost_messages == 0
+    assert report.problems == [f'message index record at byte {at} (1615 bytes) is unreadable '
+                               f'(record at byte {at} ({2 ** 28 + 1606} bytes) runs past the '
+                               'end); no message is lost with it (they are read from their '
+                               'chunk)']
+    assert len(_rosbags_messages(report.output)) == 500
+
+
+def test_damaged_attachment_is_refused_by_its_crc(recorded, tmp_path):
+    path, _ = recorded
+    index = reading.read_summary(path).attachment_indexes[0]
+    data = bytearray(path.read_bytes())
+    data[index.offset + index.length // 2] ^= 0x01  # inside the scene text
+    bad = tmp_path / 'bad_scene.mcap'
+    bad.write_bytes(bytes(data))
+    summary = reading.read_summary(bad)
+    with pytest.raises(RecordingFileError, match="attachment 'default.yaml': attachment CRC "
+                                                 'mismatch'):
+        reading.read_attachment(summary, summary.attachment_indexes[0])
+    report = recover_mod.recover(bad)
+    assert any("attachment 'default.yaml': attachment CRC mismatch; not copied" in p
+               for p in report.problems)
+    assert reading.read_summary(report.output).attachment_indexes == []
 
 
 def test_messages_outside_chunks_are_recovered_into_chunks(tmp_path):
@@ -413,6 +579,30 @@ def test_full_disk_stops_with_a_clear_error_and_leaves_a_valid_file(tmp_path,
     with AnyReader([path]) as reader:
         assert reader.message_count == result['kept']
         assert sum(1 for _ in reader.messages()) == result['kept']
+
+
+@pytest.mark.skipif(shutil.which('strace') is None, reason='strace shows the fsync calls')
+@pytest.mark.parametrize('fsync', [True, False])
+def test_the_folder_of_a_new_file_is_fsynced_once(tmp_path, fsync):
+    # else a power loss may leave no file at all, whatever was fsynced into it
+    folder, trace = tmp_path / 'sessions', tmp_path / 'trace'
+    folder.mkdir()
+    subprocess.run(['strace', '-f', '-e', 'trace=openat,fsync', '-o', str(trace),
+                    sys.executable, '-c', 'import sys; from msgs_util.recording import '
+                    'SessionWriter; SessionWriter(sys.argv[1], fsync=sys.argv[2] == "on").close()',
+                    str(folder / 'session.mcap'), 'on' if fsync else 'off'],
+                   cwd=REPO, check=True, timeout=60, capture_output=True)
+    calls = trace.read_text().splitlines()
+    opened = [(k, re.search(r'= (\d+)$', line).group(1)) for k, line in enumerate(calls)
+              if f'"{folder}"' in line and 'O_DIRECTORY' in line]
+    synced = [(k, re.search(r'fsync\((\d+)', line).group(1)) for k, line in enumerate(calls)
+              if 'fsync(' in line]
+    if not fsync:
+        assert opened == synced == []
+        return
+    assert len(opened) == 1
+    (at, fd), = opened
+    assert any(k > at and synced_fd == fd for k, synced_fd in synced)
 
 
 def test_read_channels_gives_what_iter_messages_gives(recorded, tmp_path):
