@@ -66,13 +66,15 @@ def _surface_from_source(source: SourceSpec, resolution: float, name: str,
         return surface.decimate(mesh, resolution / 2.0)[0], notes
     from .volume import label_mask, mask_surface
     volume = volumes.get(source.volume)
+    path = volumes.specs[source.volume].path
+    where = f'{name} (volume {source.volume!r}' + (f': {path})' if path else ')')
     if source.label is not None:
-        mask = label_mask(volume, source.label, f'{name} (volume {source.volume!r})')
+        mask = label_mask(volume, source.label, where)
     else:
         from .segmentation import segment
         s = source.segment
-        mask = segment(volume, s.window_hu, s.seed, s.closing_radius, s.opening_radius, name=name)
-    return mask_surface(volume, mask, resolution, name)
+        mask = segment(volume, s.window_hu, s.seed, s.closing_radius, s.opening_radius, where)
+    return mask_surface(volume, mask, resolution, where)
 
 
 def _organ_tets(spec, volumes: _Volumes) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -81,7 +83,7 @@ def _organ_tets(spec, volumes: _Volumes) -> tuple[np.ndarray, np.ndarray, list[s
     if source.mesh is not None and source.mesh.suffix.lower() in tetmesh.TET_SUFFIXES:
         positions, tets = tetmesh.read(source.mesh)
         positions = positions * scene_mod.UNITS[source.units]
-        surface.check_size(np.ptp(positions, axis=0), str(source.mesh), source.units)
+        surface.check_mesh_size(np.ptp(positions, axis=0), str(source.mesh), source.units)
         unused = len(positions) - len(np.unique(tets))
         positions, tets = tetmesh.compact(positions, tets)
         notes = [f'tet mesh read as is: {len(positions)} nodes, {len(tets)} tets']

@@ -36,17 +36,26 @@ class SurfaceError(InputError):
     """A surface mesh that cannot be turned into a closed organ surface."""
 
 
-def check_size(extents: np.ndarray, name: str, units: str) -> None:
-    """Refuse a surface whose size, in metres, is implausible for an organ.
+def check_size(extents: np.ndarray, name: str, how: str, advice: str) -> None:
+    """Refuse a surface whose size, in metres, is implausible for an organ or a bone.
 
-    extents : (3,) float, m
+    extents : (3,) float, m, of its axis-aligned bounding box
+    name : the file or source; how : how its coordinates became metres, e.g.
+        ``"in the stated units ('mm')"``; advice : what to change
     """
     size = float(np.max(extents))
     low, high = ORGAN_SIZE_RANGE
     if not low <= size <= high:
-        raise SurfaceError(
-            f'{name}: the mesh is {size:.4g} m across in the stated units ({units!r}), not '
-            f'plausible for an organ ({low} to {high} m); state its units (m, cm or mm)')
+        raise SurfaceError(f'{name}: {size:.4g} m across {how}, not plausible for an organ '
+                           f'({low} to {high} m); {advice}')
+
+
+def check_mesh_size(extents: np.ndarray, name: str, units: str) -> None:
+    """:func:`check_size` of a mesh file read in the scene's ``units``.
+
+    extents : (3,) float, m
+    """
+    check_size(extents, name, f'in the stated units ({units!r})', 'state its units (m, cm or mm)')
 
 
 def _fill_loop(mesh: trimesh.Trimesh, loop: np.ndarray) -> None:
@@ -159,7 +168,7 @@ def load_surface(path: str | os.PathLike, units: str, scale: float
     if not np.all(np.isfinite(mesh.vertices)):
         raise SurfaceError(f'{path}: the mesh has non-finite vertex coordinates')
     mesh.apply_scale(scale)
-    check_size(mesh.extents, str(path), units)
+    check_mesh_size(mesh.extents, str(path), units)
     return repair(mesh, str(path))
 
 

@@ -26,6 +26,15 @@ _GMSH_LOCK = threading.Lock()
 
 _TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
 
+#: Most tetrahedra :func:`tetrahedralize` may make of one organ, as estimated before meshing by
+#: :func:`expected_tets`; gmsh makes 0.75-0.85 of the estimate (the default scene's organs, and
+#: its liver at 4 mm: 189k estimated, 144k tets, 27k particles, 5 s of gmsh). At the limit an
+#: organ has about 160k tets, 30k particles and 200k springs, whose single-thread physics step
+#: takes some 7 ms here (MEASURED.md: 4.8 ms at 20k particles), seven times the 1 ms budget that
+#: the default scene (5402 particles in all) meets: a finer organ cannot be simulated on this
+#: machine, and the limit keeps a mistaken resolution or voxel size from running gmsh unbounded.
+MAX_ORGAN_TETS = 200_000
+
 
 class TetMeshError(InputError):
     """A tetrahedral mesh that cannot be used (empty, degenerate, unreadable)."""
@@ -65,7 +74,16 @@ def boundary_triangles(tets: np.ndarray) -> np.ndarray:
 
 
 def check(positions: np.ndarray, tets: np.ndarray, name: str) -> None:
-    """Raise :class:`TetMeshError` naming ``name`` if the mesh is empty, non-finite or degenerate."""
+    """Raise :class:`TetMeshError` naming ``name`` unless the mesh is one solid.
+
+    Refused: no tets, non-finite coordinates, indices out of range, zero-volume tets, tets that
+    repeat another (the same four vertices: counted twice in the mass, and their faces make the
+    boundary non-manifold), and tets that form more than one part through shared faces. Parts
+    that touch only along an edge or at a vertex count as separate: one spring or particle would
+    hinge them, and their boundary is not a closed manifold surface.
+
+    positions : (n, 3) float; tets : (m, 4) int
+    """
     if len(tets) == 0:
         raise TetMeshError(f'{name}: the tetrahedral mesh is empty')
     if not np.all(np.isfinite(positions)):
@@ -80,6 +98,37 @@ def check(positions: np.ndarray, tets: np.ndarray, name: str) -> None:
     if degenerate.any():
         raise TetMeshError(f'{name}: {int(degenerate.sum())} of {len(tets)} tetrahedra have '
                            'zero volume')
+    _, first, inverse = np.unique(np.sort(tets, axis=1), axis=0, return_index=True,
+                                  return_inverse=True)
+    if len(first) < len(tets):
+        again = int(np.flatnonzero(first[inverse.ravel()] != np.arange(len(tets)))[0])
+        raise TetMeshError(f'{name}: {len(tets) - len(first)} tetrahedra repeat another one (the '
+                           f'same 4 vertices: tets {first[inverse.ravel()[again]]} and {again}); '
+                           'remove the duplicates')
+    parts = _face_parts(tets)
+    if parts.max() > 0:
+        sizes = sorted(np.bincount(parts).tolist(), reverse=True)
+        shown = ', '.join(map(str, sizes[:4])) + (', ...' if len(sizes) > 4 else '')
+        raise TetMeshError(f'{name}: the tetrahedra form {len(sizes)} separate parts ({shown} '
+                           'tets) joined by no shared face; give each organ its own file')
+
+
+def _face_parts(tets: np.ndarray) -> np.ndarray:
+    """Label of each tet's part, the parts being connected through shared faces.
+
+    tets : (m, 4) int
+    returns : (m,) int, 0 to (parts - 1)
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    faces = np.sort(tets[:, _TET_FACES].reshape(-1, 3), axis=1)
+    _, face = np.unique(faces, axis=0, return_inverse=True)
+    # the graph of tets and their faces: tet t is node t, face f is node m + f
+    m, nodes = len(tets), len(tets) + int(face.max()) + 1
+    graph = coo_matrix((np.ones(4 * m), (np.repeat(np.arange(m), 4), m + face.ravel())),
+                       shape=(nodes, nodes))
+    return connected_components(graph, directed=False)[1][:m]
 
 
 @contextlib.contextmanager
@@ -127,10 +176,14 @@ def read(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
             raise TetMeshError(f'{path}: no nodes in the file')
     elif suffix in ('.vtk', '.vtu'):
         import meshio
+        # The format's own reader: meshio.read prints its readers' errors to stdout and ends the
+        # process (sys.exit) on a file none of them takes.
+        reader = meshio.vtk.read if suffix == '.vtk' else meshio.vtu.read
         try:
-            mesh = meshio.read(path)
+            mesh = reader(str(path))
         except Exception as exc:  # meshio raises many types for broken files
-            raise TetMeshError(f'{path}: meshio cannot read it ({exc})') from exc
+            detail = f' ({exc})' if str(exc) else ''  # a truncated VTK file gives no message
+            raise TetMeshError(f'{path}: meshio cannot read it{detail}') from exc
         positions = np.asarray(mesh.points, dtype=np.float64)[:, :3]
         blocks = [c.data for c in mesh.cells if c.type == 'tetra']
         tets = np.concatenate(blocks).astype(np.int64) if blocks else np.zeros((0, 4), np.int64)
@@ -140,16 +193,39 @@ def read(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     return positions, tets
 
 
+def expected_tets(volume: float, edge_length: float) -> float:
+    """Tets needed to fill ``volume``: over the volume of a regular tet of ``edge_length``,
+    edge^3 / (6 sqrt 2).
+
+    volume : m^3; edge_length : m
+    """
+    return volume * 6.0 * math.sqrt(2.0) / edge_length ** 3
+
+
 def tetrahedralize(vertices: np.ndarray, faces: np.ndarray, edge_length: float,
                    name: str) -> tuple[np.ndarray, np.ndarray]:
     """Fill a closed, outward-wound triangle surface with tets of about ``edge_length``.
 
     gmsh re-meshes the surface to the target edge length and fills it with its Delaunay mesher
-    (one thread: deterministic).
+    (one thread: deterministic). Refused before meshing if :func:`expected_tets` of the enclosed
+    volume exceeds :data:`MAX_ORGAN_TETS`.
 
     vertices : (v, 3) float, m; faces : (f, 3) int; edge_length : m
     returns : positions (n, 3) float, m; tets (m, 4) int, positively oriented
     """
+    # the enclosed volume: the sum of the tets from the origin to each face
+    apex = len(vertices)
+    volume = abs(tet_volumes(np.vstack([vertices, np.zeros(3)]), np.column_stack(
+        [np.full(len(faces), apex), faces])).sum())
+    estimate = expected_tets(volume, edge_length)
+    if estimate > MAX_ORGAN_TETS:
+        finest = edge_length * (estimate / MAX_ORGAN_TETS) ** (1.0 / 3.0)  # m
+        raise TetMeshError(
+            f'{name}: about {estimate:,.0f} tetrahedra expected at a resolution of '
+            f'{edge_length * 1e3:g} mm ({volume * 1e6:.1f} mL over the volume of a regular '
+            f'tetrahedron of that edge), more than the {MAX_ORGAN_TETS:,} tetrahedra an organ '
+            f'may have on this machine; set its resolution to '
+            f'{math.ceil(finest * 1e4) / 10:.1f} mm or more')
     with _gmsh(f'{name}: gmsh could not tetrahedralise the surface') as gmsh:
         gmsh.option.setNumber('General.NumThreads', 1)
         gmsh.model.add(name)

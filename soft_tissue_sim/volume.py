@@ -20,7 +20,7 @@ import trimesh
 from scipy import ndimage
 
 from .errors import InputError
-from .surface import closed, decimate
+from .surface import check_size, closed, decimate
 
 #: File name endings :func:`load_volume` reads.
 VOLUME_SUFFIXES = ('.nii', '.nii.gz', '.nrrd', '.nhdr')
@@ -245,8 +245,11 @@ def mask_surface(volume: Volume, mask: np.ndarray, target_edge: float,
         list of plain sentences saying what was done (components dropped, cavities filled,
         faces before and after decimation)
 
-    Raises :class:`VolumeError` naming ``name`` if the mask is empty, not on the volume's grid,
-    or too small for ``target_edge`` (its equivalent-sphere diameter under 2 target edges).
+    Raises, naming ``name``, :class:`VolumeError` if the mask is empty, not on the volume's grid,
+    or too small for ``target_edge`` (its equivalent-sphere diameter under 2 target edges), and
+    :class:`~.surface.SurfaceError` if its size is not plausible for an organ
+    (:func:`~.surface.check_size`: wrong spatial units or voxel size in the file's header); both
+    before marching cubes.
     """
     from skimage.measure import marching_cubes
 
@@ -268,6 +271,13 @@ def mask_surface(volume: Volume, mask: np.ndarray, target_edge: float,
     cavities = int(filled.sum() - mask[box].sum())
     if cavities:
         notes.append(f'filled internal cavities of {cavities} voxels')
+    # The world extents of the surface marching cubes will give: the voxel centres on the mask's
+    # shell, plus the axis-aligned extent of one voxel (half a voxel beyond them each side).
+    shell = np.argwhere(filled & ~ndimage.binary_erosion(filled)) + offset + 1.0
+    extents = np.ptp(volume.index_to_world(shell), axis=0) + np.abs(volume.affine[:3, :3]).sum(1)
+    voxel_mm = ' x '.join(f'{s * 1e3:.4g}' for s in volume.spacing)
+    check_size(extents, name, f'with voxels of {voxel_mm} mm',
+               "check the spatial units and voxel size in the volume file's header")
     voxels = int(filled.sum())
     volume_m3 = voxels * volume.voxel_volume
     diameter = (6.0 * volume_m3 / np.pi) ** (1.0 / 3.0)

@@ -1,7 +1,10 @@
 """The model builder on real organ meshes (../shared/data) and on broken input."""
 import json
+import re
 from pathlib import Path
 
+import meshio
+import nrrd
 import numpy as np
 import pytest
 import trimesh
@@ -9,6 +12,7 @@ import yaml
 
 from soft_tissue_sim import cli
 from soft_tissue_sim.builder import model_for_scene
+from soft_tissue_sim.creation import box_tetmesh
 from soft_tissue_sim.surface import SurfaceError, load_surface
 
 MATERIAL = {'E': 5000, 'rho': 1060, 'zeta': 0.1}
@@ -160,3 +164,53 @@ def test_default_scene_builds_from_the_phantom_and_comes_back_from_cache(capsys)
     assert 0.15 <= np.ptp(liver[:, 0]) <= 0.20  # a liver 15-20 cm wide, in metres
     again = build_json(capsys, default)
     assert again['from_cache'] and again['hash'] == info['hash']
+
+
+def _build_error(capsys, path: Path) -> str:
+    """stderr of a build that must be refused (exit 2) without a traceback."""
+    assert cli.main(['build-model', str(path), '--no-cache']) == 2
+    captured = capsys.readouterr()
+    assert 'Traceback' not in captured.err and captured.out == ''
+    return captured.err
+
+
+def test_an_unreadable_tet_mesh_exits_2_naming_the_file(tmp_path, capsys):
+    empty = tmp_path / 'empty.vtk'
+    empty.write_bytes(b'')
+    err = _build_error(capsys, scene_file(tmp_path, [organ('liver', empty)]))
+    assert f'{empty}: meshio cannot read it' in err
+
+
+def test_a_tet_mesh_of_two_overlapping_copies_is_refused(tmp_path, capsys):
+    positions, tets = box_tetmesh(np.full(3, 40.0), 10.0)  # mm
+    path = tmp_path / 'twice.vtk'
+    meshio.write(path, meshio.Mesh(np.vstack([positions, positions + [5.0, 0, 0]]),
+                                   [('tetra', np.vstack([tets, tets + len(positions)]))]))
+    err = _build_error(capsys, scene_file(tmp_path, [organ('liver', path)]))
+    assert f'{path}: the tetrahedra form 2 separate parts' in err
+
+
+def test_a_resolution_too_fine_for_a_real_gallbladder_is_refused_before_meshing(
+        shared_data, tmp_path, capsys):
+    path = scene_file(tmp_path, [organ('gb', shared_data / 'lapgym/gallbladder_visual.stl',
+                                       resolution=0.0005)])
+    err = _build_error(capsys, path)
+    assert re.search(r'gb: about [\d,]+ tetrahedra expected at a resolution of 0.5 mm', err)
+    assert 'set its resolution to' in err
+
+
+def test_a_volume_in_metres_that_holds_millimetres_is_refused(tmp_path, capsys):
+    data = np.zeros((40, 40, 40), np.uint8)
+    data[10:30, 10:30, 10:30] = 3
+    volume = tmp_path / 'labels.nrrd'  # 1.5 mm voxels, but the header says metres
+    nrrd.write(str(volume), data, {'space': 'right-anterior-superior',
+                                   'space directions': np.diag([1.5, 1.5, 1.5]),
+                                   'space units': ['m', 'm', 'm']})
+    path = tmp_path / 'scene.yaml'
+    path.write_text(yaml.safe_dump({
+        'volumes': {'ct': {'path': str(volume)}},
+        'organs': [{'name': 'liver', 'source': {'volume': 'ct', 'label': 3},
+                    'material': MATERIAL, 'resolution': 0.008}]}))
+    err = _build_error(capsys, path)
+    assert f"liver (volume 'ct': {volume}): 30 m across with voxels of 1500 x 1500 x 1500 mm" \
+        in err and 'not plausible for an organ' in err

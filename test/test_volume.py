@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import gzip
 import math
+import re
 
 import nibabel as nib
 import nrrd
@@ -203,3 +204,34 @@ def test_mask_surface_keeps_the_largest_component_and_refuses_empty_or_tiny_mask
         mask_surface(volume, small, 0.008, 'organ')
     with pytest.raises(VolumeError, match='not on the volume grid'):
         mask_surface(volume, big[:-1], 0.006, 'organ')
+
+
+def _ellipsoid_labels(n: int = 60) -> np.ndarray:
+    """Label 3 on an ellipsoid of semi-axes 0.45, 0.33 and 0.28 of the (n, n, n) grid."""
+    ijk = (np.indices((n, n, n)) - (n - 1) / 2) / n
+    inside = (ijk[0] / 0.45) ** 2 + (ijk[1] / 0.33) ** 2 + (ijk[2] / 0.28) ** 2 <= 1
+    return inside.astype(np.uint8) * 3
+
+
+@pytest.mark.parametrize('kind, voxels', [
+    ('NIfTI saying metres, holding mm', '1500 x 1500 x 1500 mm'),
+    ('NRRD in metres, holding mm', '1500 x 1500 x 1500 mm'),
+    ('NIfTI of 100 mm voxels', '100 x 100 x 100 mm'),
+    ('NIfTI of 1e-6 mm voxels', '1e-06 x 1e-06 x 1e-06 mm'),
+])
+def test_a_mask_of_implausible_world_size_is_refused_before_meshing(tmp_path, kind, voxels):
+    data = _ellipsoid_labels()
+    if kind.startswith('NRRD'):
+        path = tmp_path / 'labels.nrrd'
+        nrrd.write(str(path), data, {'space': 'right-anterior-superior',
+                                     'space directions': np.diag([1.5, 1.5, 1.5]),
+                                     'space units': ['m', 'm', 'm']})
+    else:
+        size, units = {'NIfTI saying metres, holding mm': (1.5, 'meter'),
+                       'NIfTI of 100 mm voxels': (100.0, 'mm'),
+                       'NIfTI of 1e-6 mm voxels': (1e-6, 'mm')}[kind]
+        path = _save_nifti(tmp_path / 'labels.nii.gz', data, np.diag([size] * 3 + [1.0]), units)
+    volume = load_volume(path)
+    with pytest.raises(InputError, match=rf'^liver: [\d.e+-]+ m across with voxels of '
+                                         rf'{re.escape(voxels)}, not plausible for an organ'):
+        mask_surface(volume, label_mask(volume, 3, 'liver'), 0.008, 'liver')
