@@ -123,11 +123,14 @@ def run_for(executor, probe, seconds, position=(0.0, 0.0, 0.0), feedback=None) -
 
 
 def connect(executor, probe: Probe, subscribers: int = 1) -> None:
-    """Wait until the bridge answers poses and hears feedback."""
+    """Wait until the bridge answers poses and hears feedback, and the probe hears its tool
+    poses (feedback is stamped with the latest: before, it was refused)."""
     def ready():
         if probe.feedback_pub.get_subscription_count() < subscribers + 1:   # + the probe
             return False
-        return exchange(executor, probe, (0.0, 0.0, 0.0)) is not None
+        reply = exchange(executor, probe, (0.0, 0.0, 0.0))
+        return reply is not None and spin_until(executor, lambda: reply.stamp in probe.tool,
+                                                0.05)
     deadline = time.monotonic() + CONNECT_TIMEOUT
     while not ready():
         assert time.monotonic() < deadline, 'the bridge did not connect'
@@ -379,7 +382,15 @@ def test_watchdog_ramps_to_zero_when_device_poses_stop(graph, watchdog_rate):
         return len(probe.replies) > count and not probe.replies[-1].force.any()
     assert spin_until(executor, keep_feedback_until_zero, 2.0)
     assert probe.replies[-1].received <= last_pose + 0.05 + 0.02 + 1 / watchdog_rate + SLACK
-    assert len(probe.replies) - count >= 2              # a ramp, not one jump to zero
+    # a ramp, not one jump to zero: no output below the ramp from 1 N at peak_force /
+    # stale_ramp_time from when the poses went stale (measured from when the last pose was sent
+    # to when each output was received, which allows the bridge more than its due; a tick late
+    # on a loaded machine may reach zero at once)
+    rate = bridge.safety.limits.peak_force / 0.02
+    sent = max(probe.sent_at.values())     # the bridge heard the last pose after this
+    for reply in probe.replies[count:]:
+        elapsed = max(0.0, reply.received - (sent + 0.05))
+        assert np.linalg.norm(reply.force) >= 1.0 - rate * elapsed - 1e-9, (reply, elapsed)
 
 
 def test_clutch_holds_the_tool_and_releases_it_without_a_jump(graph):
