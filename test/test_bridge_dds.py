@@ -122,6 +122,16 @@ def run_for(executor, probe, seconds, position=(0.0, 0.0, 0.0), feedback=None) -
     return probe.replies[start:]
 
 
+def settle(executor, probe, feedback, seconds: float = 2.0) -> Reply:
+    """Lock-step exchanges with ``feedback`` until the device wrench is that force (at most
+    ``seconds``: on a loaded machine an exchange can outlast feedback_timeout); the last reply."""
+    end = time.monotonic() + seconds
+    while True:
+        reply = exchange(executor, probe, (0.0, 0.0, 0.0), feedback)
+        if (reply is not None and np.allclose(reply.force, feedback)) or time.monotonic() > end:
+            return reply
+
+
 def connect(executor, probe: Probe, subscribers: int = 1) -> None:
     """Wait until the bridge answers poses and hears feedback, and the probe hears its tool
     poses (feedback is stamped with the latest: before, it was refused)."""
@@ -242,10 +252,12 @@ def test_force_clamp_and_rate_limit_hold(graph):
 
 
 def test_bad_poses_and_feedback_change_nothing(graph):
-    executor, bridge, probe = graph(**FAST)
-    steady = run_for(executor, probe, 0.1, feedback=(0.0, 0.5, 0.0))[-1]
+    # (feedback_timeout 0.5 s: on a loaded machine, five exchanges of refused poses outlasted the
+    # default 50 ms, and the force went stale)
+    executor, bridge, probe = graph(**FAST, feedback_timeout=0.5)
+    steady = settle(executor, probe, (0.0, 0.5, 0.0))
     np.testing.assert_allclose(steady.force, [0.0, 0.5, 0.0])
-    refused, accepted = [], []
+    refused, accepted, settled = [], [], bridge.refused_feedback
     for pose in ({'position': (math.nan, 0.0, 0.0)},
                  {'position': (0.0, math.inf, 0.0)},
                  {'position': (0.0, 0.0, 0.0), 'quaternion': (0.0, 0.0, 0.0, 0.0)},
@@ -269,7 +281,7 @@ def test_bad_poses_and_feedback_change_nothing(graph):
     spin_until(executor, lambda: set(accepted) <= set(probe.tool), REPLY_TIMEOUT)
     assert set(accepted) <= set(probe.tool)
     assert not set(refused) & set(probe.tool)
-    assert bridge.refused_poses == 5 and bridge.refused_feedback == 3
+    assert bridge.refused_poses == 5 and bridge.refused_feedback - settled == 3
     # bytes that are no message at all, then messages whose stamp is not a time (it would not
     # encode again: this stopped the bridge): refused too, and the bridge goes on
     late = pose_stamped(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), 0, 'device')
@@ -281,7 +293,7 @@ def test_bad_poses_and_feedback_change_nothing(graph):
         probe.pose_pub.publish(bad[0])
         probe.feedback_pub.publish(bad[1])
         assert spin_until(executor, lambda: bridge.refused_poses == count
-                          and bridge.refused_feedback == count - 2, REPLY_TIMEOUT)
+                          and bridge.refused_feedback - settled == count - 2, REPLY_TIMEOUT)
     # after poses were stale for pose_timeout, an earlier stamp starts a new timeline (a driver
     # that restarted): accepted
     spin_until(executor, lambda: False, 0.1)
@@ -296,7 +308,7 @@ def test_feedback_that_answers_no_recent_tool_pose_is_refused(graph):
     # ago) or after the latest one (a stamp the bridge never sent) is refused and counted, and
     # the force ramps to zero as if no feedback came
     executor, bridge, probe = graph(**FAST)
-    steady = run_for(executor, probe, 0.1, feedback=(0.0, 0.0, 1.0))[-1]
+    steady = settle(executor, probe, (0.0, 0.0, 1.0))
     np.testing.assert_allclose(steady.force, [0.0, 0.0, 1.0])
     hour = 3600 * 10 ** 9
     for offset in (-hour, hour):
@@ -309,7 +321,7 @@ def test_feedback_that_answers_no_recent_tool_pose_is_refused(graph):
         assert max(magnitude) <= 1.0 + 1e-9 and magnitude[-1] == 0.0
         assert bridge.refused_feedback - refused >= len(replies) // 2
         # feedback that answers a tool pose is rendered again
-        back = run_for(executor, probe, 0.1, feedback=(0.0, 0.0, 1.0))[-1]
+        back = settle(executor, probe, (0.0, 0.0, 1.0))
         np.testing.assert_allclose(back.force, [0.0, 0.0, 1.0])
 
 
