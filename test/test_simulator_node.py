@@ -226,8 +226,11 @@ def test_each_physics_step_is_published_with_the_stamp_of_its_pose(graph):
     for position in (ABOVE, PRESSED):
         start = len(probe.steps)
         forces = move(executor, probe, ABOVE, position, 0.4)
+        deadline = time.monotonic() + 5.0     # a loaded machine: held there for more steps
+        while len(probe.steps) - start < 200 and time.monotonic() < deadline:
+            forces += move(executor, probe, position, position, 0.1)
         steps = probe.steps[start:]
-        assert len(steps) > 50                                # the physics ran meanwhile
+        assert len(steps) >= 200                              # the physics ran meanwhile
         assert {stamp for _, stamp in steps} <= probe.sent    # each step names a pose sent
         if position is ABOVE:
             assert all(not f.any() for f, _ in steps)         # exactly zero out of contact
