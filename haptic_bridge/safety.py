@@ -11,10 +11,11 @@ Rules, in the order they apply to the target (the latest accepted feedback wrenc
    clamped by rule 4, in its direction), and a wrench whose stamp is not one the filter could
    have caused: each device pose is noted with the stamp of the tool pose it gave (which the
    simulator copies onto the feedback that answers it), and the stamp must lie between the
-   oldest and the newest stamp noted in the last ``feedback_timeout``. A replayed recording
-   (stamps from the past), feedback answering no recent pose, or a stamp never sent is refused.
-   A noted stamp earlier than the previous one (a new timeline: a restarted driver) forgets the
-   earlier stamps, so that feedback of the old timeline is refused too.
+   oldest and the newest stamp noted in the last ``feedback_timeout`` (a stamp in between that
+   no pose had is accepted). So a replayed recording (stamps from the past) and feedback
+   answering no recent pose are refused. A noted stamp earlier than the previous one (a new
+   timeline: a restarted driver) forgets the earlier stamps, so that feedback of the old
+   timeline is refused too.
 2. Staleness: if no feedback was accepted for longer than ``feedback_timeout``, or no device pose
    for longer than ``pose_timeout``, the target is zero and the output ramps down at least at
    ``peak_force / stale_ramp_time`` (and ``peak_torque / stale_ramp_time``), counted from the

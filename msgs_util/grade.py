@@ -531,7 +531,9 @@ def episodes(flags: np.ndarray, t: np.ndarray, w: np.ndarray,
         cuts = a + np.flatnonzero(np.diff(t[a:b + 1]) > MAX_CONTACT_GAP_S)
         for c, d in zip([a, *(cuts + 1).tolist()], [*cuts.tolist(), b]):
             start, end = float(t[c]), float(t[d] + w[d])
-            if merged and start - merged[-1][1] < debounce:
+            # a piece after a cut starts a contact of its own (the step before the gap lasts
+            # MAX_CONTACT_GAP_S, so the gap left may be shorter than the debounce)
+            if merged and c == a and start - merged[-1][1] < debounce:
                 merged[-1] = (merged[-1][0], end)
             else:
                 merged.append((start, end))

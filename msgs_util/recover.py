@@ -63,6 +63,7 @@ class _Rewriter:
         self.schemas: dict[int, int] = {}
         self.channels: dict[int, int] = {}
         self.orphans: Counter[int] = Counter()  # messages of channels whose record is lost
+        self.scan_metadata = self.scan_attachments = True    # else the summary's are taken
 
     def report_orphans(self) -> None:
         for channel_id, count in sorted(self.orphans.items()):
@@ -71,8 +72,12 @@ class _Rewriter:
                                         'its channel record is lost')
 
     def summary(self, summary: Summary) -> None:
-        """The schemas, channels, metadata and attachments of an intact summary."""
+        """The schemas, channels, metadata and attachments of an intact summary (those it lacks
+        come from the scan: a writer may leave schemas and channels out of the summary, or
+        write no metadata or attachment index)."""
         self.report.from_summary = True
+        self.scan_metadata = not summary.metadata_indexes
+        self.scan_attachments = not summary.attachment_indexes
         for schema_id in sorted(summary.schemas):
             self.schema(summary.schemas[schema_id])
         for channel_id in sorted(summary.channels):
@@ -86,20 +91,29 @@ class _Rewriter:
     def copied(self, read, summary: Summary, index) -> None:
         """The metadata record or attachment of ``index``, read by ``read``, into the new file."""
         try:
-            self.record(read(summary, index))
+            self.copy(read(summary, index))
         except RecordingFileError as exc:
             self.report.problems.append(f'{exc}; not copied')
 
     def record(self, record) -> None:
-        """A record of the data section, or a metadata record or attachment of the summary."""
+        """A record of the data section (schemas and channels the new file has, and metadata
+        and attachments where the summary indexes them, are not taken again)."""
         if isinstance(record, Schema):
             if record.id not in self.schemas:  # rosbag2 repeats them in every chunk
                 self.schema(self.checked(record))
         elif isinstance(record, Channel):
             self.channel(record)
-        elif isinstance(record, Metadata) and record.name != ROSBAG2_METADATA:
-            self.writer.add_metadata(record.name, record.metadata)  # rosbag2's is rewritten
-        elif isinstance(record, Attachment):
+        elif ((isinstance(record, Metadata) and self.scan_metadata)
+              or (isinstance(record, Attachment) and self.scan_attachments)):
+            self.copy(record)
+
+    def copy(self, record: Metadata | Attachment) -> None:
+        """A metadata record or an attachment into the new file (rosbag2's metadata is written
+        anew by the writer)."""
+        if isinstance(record, Metadata):
+            if record.name != ROSBAG2_METADATA:
+                self.writer.add_metadata(record.name, record.metadata)
+        else:
             self.writer.add_attachment(record.name, record.media_type, record.data,
                                        log_time=record.log_time, create_time=record.create_time)
 
@@ -169,9 +183,8 @@ class _Rewriter:
         self.report.messages += 1
 
     def chunk(self, chunk: ChunkContent) -> None:
-        if not self.report.from_summary:  # records inside chunks (as rosbag2 writes them)
-            for record in chunk.records:
-                self.record(record)
+        for record in chunk.records:  # records inside chunks (as rosbag2 writes them)
+            self.record(record)
         for message in chunk.messages:
             self.message(message)
         self.writer.flush_chunk()  # keep the chunk boundaries of the source
@@ -246,7 +259,7 @@ def recover(source: str | os.PathLike, output: str | os.PathLike | None = None) 
                     report.problems.append('it has no readable summary: schemas, channels, '
                                            'metadata and attachments are taken from the data '
                                            'section')
-            elif summary is None:
+            else:
                 rewriter.record(item)
         rewriter.report_orphans()
         if report.messages == 0 and (report.lost_chunks or not report.source_complete):

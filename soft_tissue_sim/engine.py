@@ -37,14 +37,17 @@ One :meth:`Engine.step` with the tool pose of this step (scene frame):
 7. Output (step 10): positions, and the feedback force on the tool, F = sum of the internal forces
    (structural, damping, flexural, repulsive) on the held contact particles at the state of step
    4 (claims 1, 2), in the scene frame, with its torque about the tool's reference point; F is
-   exactly zero when nothing is held. F is also zero (**choice**, for the user's safety) where
-   it points into the tissue: against the sum of the held particles' outward surface normals at
-   rest. Contact is between the tool and the particles, not the surface triangles between them,
-   so a tool pressed in deeper than the spacing of the surface particles resolves slips in
-   between them (a 5 mm sphere on the default scene's 8 mm liver, about 6 mm deep: it holds a
-   single particle, which slides round it and over its top), and the tissue closing over it
-   pushes it further in (0.08 N there). Rendered, that force would pull the hand into the organ;
-   zero, the organ feels as if it gave way. The tissue itself is simulated as before.
+   exactly zero when nothing is held. The force rendered to the user's hand
+   (:class:`LinearContactModel`) is zero (**choice**, for the user's safety) where F points into
+   the tissue: against the sum of the held particles' outward surface normals at rest. Contact
+   is between the tool and the particles, not the surface triangles between them, so a tool
+   pressed in deeper than the spacing of the surface particles resolves slips in between them
+   (a 5 mm sphere on the default scene's 8 mm liver, about 6 mm deep: it holds a single
+   particle, which slides round it and over its top), and the tissue closing over it pushes it
+   further in (0.08 N there). Rendered, that force would pull the hand into the organ; zero, the
+   organ feels as if it gave way. The tissue is simulated as before, and F (of
+   :class:`StepResult`: what the tissue does, which a recording keeps and grading reads) stays
+   the sum of the held particles' forces.
 
 F is the force the tissue exerts on the tool, which the device applies to the user's hand:
 pressing down into an organ gives an upward F.
@@ -692,7 +695,8 @@ class Engine:
         from the tissue, one with it on a surface particle, one moved sideways by its bounding
         radius from there (it meets particles on the way and releases others), each with its
         contact model's rendering (out of contact the model's force and torque are read-only
-        zeros, a kernel signature of their own)."""
+        zeros, a kernel signature of their own; a contact model's and the reset one's are
+        writable, another)."""
         x = self.model.rest_positions
         far = Pose(x.max(axis=0) + 10.0 * (self.tool.bounding_radius
                                            + float(np.ptp(x, axis=0).max())))
@@ -706,7 +710,9 @@ class Engine:
                 self.step(pose)
                 self.contact_model().wrench_at(pose.position)
         self.tool.project(far, x[:1])
+        _passive(self._jacobian)      # as in contact, whatever the warm-up's contact gave
         self.reset()
+        self.contact_model().wrench_at(far.position)   # a model of writable arrays
 
     def reset(self) -> None:
         """Back to the rest state: x = X, v = 0, time 0, no contact, no tool pose yet."""
@@ -760,6 +766,7 @@ class Engine:
         for b, island in awake:   # exactly at rest before the update: a fixed point
             p = island.particles
             resting[b] = not touched[b] and _at_rest(v[p], f_int[p], weight[p], held[p])
+        force = torque = self._zero
         if len(held_contacts):
             net = self.network
             _feedback(x, f_int, held_contacts, normals, pose.position, self._slot, net.first,
@@ -767,9 +774,10 @@ class Engine:
                       net.rest_direction, net.one_sided, net.adjacency_start,
                       net.adjacency_spring, self._slide_resistance, self._force, self._torque,
                       self._jacobian)
-        if len(held_contacts) and not _pulls_in(self._force, held_contacts, self._outward):
-            self._model = LinearContactModel(pose.position.copy(), self._force.copy(),
-                                             self._torque.copy(), _passive(self._jacobian))
+            force, torque = self._force.copy(), self._torque.copy()
+        if len(held_contacts) and not _pulls_in(force, held_contacts, self._outward):
+            self._model = LinearContactModel(pose.position.copy(), force, torque,
+                                             _passive(self._jacobian))
         else:   # nothing held, or the tool slipped in between the surface particles (module doc)
             self._model = LinearContactModel(pose.position.copy(), self._zero, self._zero,
                                              np.zeros((3, 3)))
@@ -791,8 +799,7 @@ class Engine:
             resting[b] = (resting[b] and not pushed[b]) or quiet[b] >= self._sleep_steps
         resting[pushed] = False           # an island pushed while it rested wakes up
         quiet[pushed] = 0
-        return StepResult(self.time, self._model.force, self._model.torque, held_contacts,
-                          released, iterations)
+        return StepResult(self.time, force, torque, held_contacts, released, iterations)
 
     def _slide(self, pose: Pose, held: np.ndarray, normals: np.ndarray,
                forces: np.ndarray) -> np.ndarray:

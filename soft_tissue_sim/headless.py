@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         row = rows[k]
         row[0] = t
         row[1:4] = pose.position
-        row[4:7] = result.force
+        row[4:7] = engine.contact_model().force      # as rendered to the hand (engine doc)
         row[7] = len(result.contacts)
     wall = time.perf_counter() - start
     try:

@@ -318,7 +318,7 @@ def test_feedback_that_answers_no_recent_tool_pose_is_refused(graph):
             probe.send_feedback((0.0, 0.0, 3.0), stamp=probe.tool_stamp + offset)
             replies.append(exchange(executor, probe, (0.0, 0.0, 0.0)))
         magnitude = [_norm(r.force) for r in replies if r is not None]
-        assert max(magnitude) <= 1.0 + 1e-9 and magnitude[-1] == 0.0
+        assert magnitude and max(magnitude) <= 1.0 + 1e-9 and magnitude[-1] == 0.0
         assert bridge.refused_feedback - refused >= len(replies) // 2
         # feedback that answers a tool pose is rendered again
         back = settle(executor, probe, (0.0, 0.0, 1.0))

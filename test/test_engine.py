@@ -89,14 +89,18 @@ def test_a_tool_that_slips_in_between_the_particles_never_pulls_the_hand_in():
                         Material(5e3, 1000.0, 0.3, 0.1), fixed_below=-0.0119, gravity=(0, 0, 0))
     top = model.rest_positions[:, 2].max()
     engine = Engine(model, SphereTool(0.003))
-    held_without_force = 0
+    pulled = 0
     for k in range(700):
         result = engine.step(Pose([0.0, 0.0, top + 0.003 - 0.012 * min(1.0, k / 1000)]))
-        assert result.force[2] >= 0.0
-        if len(result.contacts) and not result.force.any():
-            held_without_force += 1
-            assert not result.torque.any() and not engine.contact_model().jacobian.any()
-    assert held_without_force > 20     # the rule was needed
+        rendered = engine.contact_model()
+        assert rendered.force[2] >= 0.0
+        if result.force[2] < 0.0:       # the tissue pulls the tool in: nothing is rendered
+            pulled += 1
+            assert len(result.contacts) and not rendered.force.any()
+            assert not rendered.torque.any() and not rendered.jacobian.any()
+        else:                           # else the rendering is the step's force
+            assert np.array_equal(rendered.force, result.force)
+    assert pulled > 20                  # the rule was needed
     assert engine.contact_model().force_at([0.0, 0.0, top - 0.004]).tolist() == [0.0, 0.0, 0.0]
 
 

@@ -291,6 +291,10 @@ def test_times_are_receive_times_whatever_the_stamps_say(tmp_path, rubric_file):
             assert report['force']['mean_n'] == pytest.approx(4 / 3, rel=1e-4)
             assert report['contact']['contacts'] == 1
         else:   # the pause (longer than a step may last) splits the contact
+            for gap in (0.12, 0.14):     # which leaves less than the debounce between them
+                t = np.concatenate([np.arange(500), 500 + gap * 1e3 + np.arange(500)]) * 1e-3
+                w = grade.step_durations(t, 1e-3)
+                assert len(grade.episodes(np.ones(1000, bool), t, w, 0.05)) == 2
             assert report['duration_s'] == pytest.approx(1.7)
             # the step before the pause lasts 0.1 s (the longest a step may), not 1 ms
             assert liver['contact_time_s'] == pytest.approx(1.5 - 0.001 + 0.1)

@@ -17,7 +17,7 @@ import pytest
 import yaml
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from mcap.reader import make_reader
-from mcap.writer import Writer
+from mcap.writer import IndexType, Writer
 from mcap_ros2.decoder import DecoderFactory
 from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.highlevel import AnyReader
@@ -476,6 +476,30 @@ def test_messages_outside_chunks_are_recovered_into_chunks(tmp_path):
     got = list(reading.iter_messages(reading.read_summary(report.output)))
     assert [(m.log_time, m.publish_time, m.data) for m in got] == [
         (log_time, publish_time, data) for _, log_time, publish_time, _, data in messages]
+
+
+def test_a_summary_without_schemas_channels_or_metadata_loses_none_of_them(tmp_path):
+    # a writer may leave the schemas and channels out of the summary and write no metadata
+    # index: they are taken from the data section (they were lost, and every message with them)
+    path = tmp_path / 'sparse_summary.mcap'
+    messages = [m for m in session_messages(20) if m[0] == '/measured_cp']
+    with open(path, 'wb') as f:
+        writer = Writer(f, repeat_channels=False, repeat_schemas=False,
+                        index_types=IndexType.ALL & ~IndexType.METADATA)
+        writer.start(profile='ros2')
+        writer.add_metadata(SESSION_METADATA, {'session_id': 'sparse', 'session_format': '1'})
+        schema = writer.register_schema('geometry_msgs/msg/PoseStamped', 'ros2msg',
+                                        message_definition(TYPES['/measured_cp']).encode())
+        channel = writer.register_channel('/measured_cp', 'cdr', schema,
+                                          {'offered_qos_profiles': qos_profiles_yaml([RELIABLE])})
+        for _, log_time, publish_time, _, data in messages:
+            writer.add_message(channel, log_time, data, publish_time)
+        writer.finish()
+    report = recover_mod.recover(path)
+    assert report.from_summary and report.messages == len(messages), report.problems
+    summary = reading.read_summary(report.output)
+    assert reading.session_metadata(summary)['session_id'] == 'sparse'
+    assert len(list(reading.iter_messages(summary))) == len(messages)
 
 
 @pytest.mark.parametrize('content, problem', [
