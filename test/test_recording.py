@@ -456,12 +456,15 @@ def test_damaged_attachment_is_refused_by_its_crc(recorded, tmp_path):
     assert reading.read_summary(report.output).attachment_indexes == []
 
 
-def test_messages_outside_chunks_are_recovered_into_chunks(tmp_path):
-    path = tmp_path / 'unchunked.mcap'
+def write_poses(path: Path, metadata: dict[str, str] | None = None, **options) -> list:
+    """The measured_cp messages of a short session, written by mcap's own Writer with
+    ``options``; metadata: a session metadata record first. Returns the messages."""
     messages = [m for m in session_messages(20) if m[0] == '/measured_cp']
-    with open(path, 'wb') as f:  # as rosbag2's 'fastwrite' preset writes: no chunks
-        writer = Writer(f, use_chunking=False)
+    with open(path, 'wb') as f:
+        writer = Writer(f, **options)
         writer.start(profile='ros2')
+        if metadata is not None:
+            writer.add_metadata(SESSION_METADATA, metadata)
         schema = writer.register_schema('geometry_msgs/msg/PoseStamped', 'ros2msg',
                                         message_definition(TYPES['/measured_cp']).encode())
         channel = writer.register_channel('/measured_cp', 'cdr', schema,
@@ -469,6 +472,13 @@ def test_messages_outside_chunks_are_recovered_into_chunks(tmp_path):
         for _, log_time, publish_time, _, data in messages:
             writer.add_message(channel, log_time, data, publish_time)
         writer.finish()
+    return messages
+
+
+def test_messages_outside_chunks_are_recovered_into_chunks(tmp_path):
+    path = tmp_path / 'unchunked.mcap'
+    # as rosbag2's 'fastwrite' preset writes: no chunks
+    messages = write_poses(path, use_chunking=False)
     with pytest.raises(RecordingFileError, match='not in indexed chunks.*recover'):
         list(reading.iter_messages(reading.read_summary(path)))
     report = recover_mod.recover(path)
@@ -482,19 +492,9 @@ def test_a_summary_without_schemas_channels_or_metadata_loses_none_of_them(tmp_p
     # a writer may leave the schemas and channels out of the summary and write no metadata
     # index: they are taken from the data section (they were lost, and every message with them)
     path = tmp_path / 'sparse_summary.mcap'
-    messages = [m for m in session_messages(20) if m[0] == '/measured_cp']
-    with open(path, 'wb') as f:
-        writer = Writer(f, repeat_channels=False, repeat_schemas=False,
-                        index_types=IndexType.ALL & ~IndexType.METADATA)
-        writer.start(profile='ros2')
-        writer.add_metadata(SESSION_METADATA, {'session_id': 'sparse', 'session_format': '1'})
-        schema = writer.register_schema('geometry_msgs/msg/PoseStamped', 'ros2msg',
-                                        message_definition(TYPES['/measured_cp']).encode())
-        channel = writer.register_channel('/measured_cp', 'cdr', schema,
-                                          {'offered_qos_profiles': qos_profiles_yaml([RELIABLE])})
-        for _, log_time, publish_time, _, data in messages:
-            writer.add_message(channel, log_time, data, publish_time)
-        writer.finish()
+    messages = write_poses(path, {'session_id': 'sparse', 'session_format': '1'},
+                           repeat_channels=False, repeat_schemas=False,
+                           index_types=IndexType.ALL & ~IndexType.METADATA)
     report = recover_mod.recover(path)
     assert report.from_summary and report.messages == len(messages), report.problems
     summary = reading.read_summary(report.output)
