@@ -140,8 +140,10 @@ class SessionRecorder(Node):
                           f'{RECORD_QOS.depth}, its backlog)', low=1, high=100000)
         poll_period = p('poll_period', 0.05, 'how often the subscriptions are drained',
                         low=0.001, high=1.0, unit='s')
-        discovery_period = p('discovery_period', 0.5, 'how often missing topics are looked for',
-                             low=0.05, high=60.0, unit='s')
+        discovery_period = p('discovery_period', 0.05, 'how often missing topics are looked '
+                             'for (a topic that appears later loses up to this much and the '
+                             'time its subscription takes to match)', low=0.01, high=60.0,
+                             unit='s')
         if compression not in COMPRESSIONS:
             raise ParameterError(f'{name}: parameter compression must be one of '
                                  f'{", ".join(COMPRESSIONS)}, not {compression!r}')
