@@ -226,6 +226,8 @@ def _decode_stamped(datas: Sequence[bytes], k: int) -> StampedArrays:
             strlen = part[:, 12:16].copy().view(order + 'u4').ravel().astype(np.int64)
             good = (strlen >= 1) & (4 + (12 + strlen + 7) // 8 * 8 + 8 * k == length)
             good[good] = part[good, 16 + strlen[good] - 1] == 0  # the string's NUL
+            # a stamp that is no time, as StampedCodec.decode refuses it
+            good &= part[:, 8:12].copy().view(order + 'u4').ravel() < NS_PER_S
             part, strlen, rows_at = part[good], strlen[good], members[sel[good]]
             if not len(part):
                 continue

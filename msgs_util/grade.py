@@ -520,23 +520,32 @@ def runs(flags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
 
 
+def contact_runs(flags: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(first, last) indices (both inclusive) of the runs of True in ``flags`` (n,) bool, also
+    split where no step came for more than MAX_CONTACT_GAP_S (a pause or a gap in the
+    recording). t : (n,) sorted step times, s."""
+    after_gap = np.concatenate([[True], np.diff(t) > MAX_CONTACT_GAP_S])
+    before = np.concatenate([[False], flags[:-1]])
+    after = np.concatenate([flags[1:], [False]])
+    return (np.flatnonzero(flags & (~before | after_gap)),
+            np.flatnonzero(flags & (~after | np.append(after_gap[1:], True))))
+
+
 def episodes(flags: np.ndarray, t: np.ndarray, w: np.ndarray,
              debounce: float) -> list[tuple[float, float]]:
-    """Contacts: (start, end) s of the runs of ``flags``, split where no step was recorded for
-    more than MAX_CONTACT_GAP_S (a pause or a gap in the recording), runs less than
-    ``debounce`` s apart merged. t : (n,) step times, s; w : (n,) step durations, s."""
-    first, last = runs(flags)
+    """Contacts: (start, end) s of the :func:`contact_runs` of ``flags``, runs less than
+    ``debounce`` s apart merged, but for one that starts after a gap (the step before the gap
+    lasts MAX_CONTACT_GAP_S, so what is left of the gap may be shorter than the debounce).
+    t : (n,) step times, s; w : (n,) step durations, s."""
+    first, last = contact_runs(flags, t)
     merged: list[tuple[float, float]] = []
     for a, b in zip(first.tolist(), last.tolist()):
-        cuts = a + np.flatnonzero(np.diff(t[a:b + 1]) > MAX_CONTACT_GAP_S)
-        for c, d in zip([a, *(cuts + 1).tolist()], [*cuts.tolist(), b]):
-            start, end = float(t[c]), float(t[d] + w[d])
-            # a piece after a cut starts a contact of its own (the step before the gap lasts
-            # MAX_CONTACT_GAP_S, so the gap left may be shorter than the debounce)
-            if merged and c == a and start - merged[-1][1] < debounce:
-                merged[-1] = (merged[-1][0], end)
-            else:
-                merged.append((start, end))
+        start, end = float(t[a]), float(t[b] + w[b])
+        if (merged and start - merged[-1][1] < debounce
+                and t[a] - t[a - 1] <= MAX_CONTACT_GAP_S):
+            merged[-1] = (merged[-1][0], end)
+        else:
+            merged.append((start, end))
     return merged
 
 

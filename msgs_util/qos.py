@@ -33,14 +33,12 @@ def _policy(kind: type[enum.Enum], value: Any, topic: str, key: str) -> enum.Enu
 
 
 def publisher_qos(topic: str, profiles: list[dict]) -> QoSProfile:
-    """QoS profile to replay ``topic`` with, from its recorded offered_qos_profiles."""
-    try:
-        agree = bool(profiles) and all(
-            {k: p[k] for k in _MATCHING} == {k: profiles[0][k] for k in _MATCHING}
-            for p in profiles)
-    except (KeyError, TypeError):
-        raise InputError(f'topic {topic}: recorded QoS profiles lack {", ".join(_MATCHING)}'
-                         ) from None
+    """QoS profile to replay ``topic`` with, from its recorded offered_qos_profiles, as
+    :func:`.reading.offered_qos` gives them (every key present:
+    :func:`.recording.parse_qos_profiles`)."""
+    agree = bool(profiles) and all(
+        {k: p[k] for k in _MATCHING} == {k: profiles[0][k] for k in _MATCHING}
+        for p in profiles)
     if not agree:
         return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10)
     p = profiles[0]

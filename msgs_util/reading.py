@@ -156,13 +156,15 @@ def _decode_exact(opcode: int, body: bytes) -> McapRecord:
 def _record_at(buf, offset: int, length: int, opcode: int) -> McapRecord:
     """The record of type ``opcode`` that an index of the summary places at ``offset``,
     ``length`` bytes long (the index's length: a damaged length field of the record does not
-    matter); _Damaged if there is none or it does not decode exactly (:func:`_decode_exact`)."""
+    matter); _Damaged if there is none or it does not decode exactly (:func:`_decode_exact`;
+    a chunk is only decoded: :func:`_decompressed` checks its size and CRC)."""
     if length < 9 or offset < 0 or offset + length > len(buf):
         raise _Damaged(f'the index places it at bytes {offset}..{offset + length}, outside the '
                        'file')
     if buf[offset] != opcode:
         raise _Damaged(f'no {_name(opcode)} record at byte {offset}')
-    return _decode_exact(opcode, buf[offset + 9:offset + length])
+    body = buf[offset + 9:offset + length]
+    return _decode(opcode, body) if opcode == Opcode.CHUNK else _decode_exact(opcode, body)
 
 
 #: Larger uncompressed chunks than this are taken as a damaged header (the writer's are 4 MiB).
@@ -324,23 +326,24 @@ def read_summary(path: str | os.PathLike) -> Summary:
     return summary
 
 
-def read_metadata(summary: Summary, index: MetadataIndex) -> Metadata:
-    """A metadata record of a complete recording; RecordingFileError if it does not decode."""
+def _read_indexed(summary: Summary, index: MetadataIndex | AttachmentIndex, opcode: int):
     with _mapped(summary.path) as buf:
         try:
-            return _record_at(buf, index.offset, index.length, Opcode.METADATA)
+            return _record_at(buf, index.offset, index.length, opcode)
         except _Damaged as exc:
-            raise RecordingFileError(f'{summary.path}: metadata {index.name!r}: {exc}') from None
+            raise RecordingFileError(f'{summary.path}: {_name(opcode)} {index.name!r}: '
+                                     f'{exc}') from None
+
+
+def read_metadata(summary: Summary, index: MetadataIndex) -> Metadata:
+    """A metadata record of a complete recording; RecordingFileError if it does not decode."""
+    return _read_indexed(summary, index, Opcode.METADATA)
 
 
 def read_attachment(summary: Summary, index: AttachmentIndex) -> Attachment:
     """An attachment of a complete recording; RecordingFileError if it does not decode or its
     CRC does not match."""
-    with _mapped(summary.path) as buf:
-        try:
-            return _record_at(buf, index.offset, index.length, Opcode.ATTACHMENT)
-        except _Damaged as exc:
-            raise RecordingFileError(f'{summary.path}: attachment {index.name!r}: {exc}') from None
+    return _read_indexed(summary, index, Opcode.ATTACHMENT)
 
 
 def session_metadata(summary: Summary) -> dict[str, str]:
@@ -646,13 +649,24 @@ def _next_record_start(buf, after: int, size: int) -> int | None:
     return None
 
 
-def _scanned(buf, opcode: int, start: int, stop: int) -> McapRecord | Message | None:
-    """What :func:`scan` makes of a record: a Message, an exactly decoded record, or None for a
-    private one; _Damaged if it does not decode or does not belong in a data section."""
+def _scanned(buf, opcode: int, start: int, stop: int) -> McapRecord | Message | int | None:
+    """What :func:`scan` makes of a record: a Message; for a message index, the number of its
+    entries (checked by arithmetic, as :func:`_indexed` does: decoding each entry cost most of a
+    scan); a chunk decoded (:func:`_chunk_content` checks its size and CRC); any other record
+    decoded exactly; None for a private one. _Damaged if it does not decode or does not belong in
+    a data section."""
     if opcode >= 0x80:
         return None
     if opcode not in _DATA_SECTION_OPCODES:
         raise _Damaged(f'a record of type 0x{opcode:02x} does not belong in a data section')
+    if opcode == Opcode.MESSAGE_INDEX:
+        length = struct.unpack_from('<HI', buf, start)[1] if stop - start >= 6 else -1
+        if length < 0 or length % 16 or start + 6 + length != stop:
+            raise _Damaged('message index record does not match its own fields (a length in it '
+                           'is damaged)')
+        return length // 16
+    if opcode == Opcode.CHUNK:
+        return _decode(opcode, buf[start:stop])
     if opcode != Opcode.MESSAGE:
         return _decode_exact(opcode, buf[start:stop])
     if stop - start < _MESSAGE_FIELDS.size:
@@ -698,7 +712,7 @@ def scan(path: str | os.PathLike) -> Iterator[McapRecord | Message | ChunkConten
                 continue
             if opcode == Opcode.MESSAGE_INDEX:
                 if lost is not None:
-                    lost.messages += len(item.records)
+                    lost.messages += item
                 position = stop
                 continue
             if lost is not None:

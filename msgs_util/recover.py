@@ -54,6 +54,14 @@ def default_output(source: Path) -> Path:
     return source.with_name(f'{source.stem}.recovered.mcap')
 
 
+def _installed_definition(type_name: str) -> bytes | None:
+    """The definition of ``type_name`` installed here, as a schema's data; None if there is none."""
+    try:
+        return message_definition(type_name).encode()
+    except DefinitionError:
+        return None
+
+
 class _Rewriter:
     """Writes what is kept into the new file, mapping the schema and channel ids of the source onto
     those of the new file."""
@@ -83,8 +91,7 @@ class _Rewriter:
         for channel_id in sorted(summary.channels):
             self.channel(summary.channels[channel_id])
         for index in summary.metadata_indexes:
-            if index.name != ROSBAG2_METADATA:
-                self.copied(reading.read_metadata, summary, index)
+            self.copied(reading.read_metadata, summary, index)
         for index in summary.attachment_indexes:
             self.copied(reading.read_attachment, summary, index)
 
@@ -129,9 +136,8 @@ class _Rewriter:
             problem = f'definition of {schema.name} is not UTF-8 text'
         except DefinitionError as exc:
             problem = str(exc)
-        try:
-            data = message_definition(schema.name).encode()
-        except DefinitionError:
+        data = _installed_definition(schema.name)
+        if data is None:
             self.report.problems.append(f'{problem}; copied as it is (the type is not installed '
                                         'here)')
             return schema
@@ -160,10 +166,7 @@ class _Rewriter:
         """For a channel whose schema is lost: the installed definition of its type, found by its
         ``topic_type_hash``, as its schema (reported); 0 (written without one) if there is none."""
         type_name = installed_type(channel.metadata.get('topic_type_hash', ''))
-        try:
-            data = message_definition(type_name).encode() if type_name else None
-        except DefinitionError:
-            data = None
+        data = _installed_definition(type_name) if type_name else None
         if data is None:
             self.report.problems.append(f'channel {channel.topic}: its schema is lost; written '
                                         'without one')

@@ -113,7 +113,7 @@ from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS, ImplicitEuler, Symplec
 from .jit import JIT
 from .model import TissueModel
 from .proximity import vertex_normals
-from .tools import Pose, Tool
+from .tools import MAX_DISTANCE_M, Pose, Tool
 
 
 #: Sweeps per step of the frictionless sliding of the held contact particles on the tool, and the
@@ -138,7 +138,7 @@ SLEEP_TIME = 0.5
 #: m; particles beyond this from the scene origin (or NaN) mean that the run has diverged (the
 #: explicit scheme beyond its step limit): the tissue-tissue push-out is skipped, and
 #: :attr:`Engine.diverged` tells the caller, which resets.
-DIVERGED = 1e3
+DIVERGED = MAX_DISTANCE_M
 
 
 class EngineConfigError(InputError):
@@ -723,6 +723,7 @@ class Engine:
         for island in self.islands:
             island.integrator.reset()
         self._was_held[:] = False
+        self._diverged = False
         self._resting[:] = False
         self._quiet[:] = 0
         self._pose: Pose | None = None
@@ -787,7 +788,8 @@ class Engine:
             island.integrator.advance(island.field, x[p], v[p], f_int[p], weight[p], held[p])
             iterations += island.integrator.iterations
         pushed[:] = False
-        if self.tissue is not None and not _diverged(x, DIVERGED):
+        self._diverged = bool(_diverged(x, DIVERGED))
+        if self.tissue is not None and not self._diverged:
             if self.tissue.resolve(x, v, skip=held_contacts):
                 _mark(self._island_of, self.tissue.moved, pushed)
         for b, island in awake:
@@ -796,8 +798,8 @@ class Engine:
             quiet[b] = quiet[b] + 1 if still else 0
             if quiet[b] >= self._sleep_steps:
                 v[p] = 0.0                                   # asleep
-            resting[b] = (resting[b] and not pushed[b]) or quiet[b] >= self._sleep_steps
-        resting[pushed] = False           # an island pushed while it rested wakes up
+                resting[b] = True
+        resting[pushed] = False           # an island pushed wakes up (one at rest or asleep too)
         quiet[pushed] = 0
         return StepResult(self.time, force, torque, held_contacts, released, iterations)
 
@@ -821,7 +823,7 @@ class Engine:
         """Whether the last step left a particle non-finite or farther than DIVERGED from the
         scene origin (the explicit scheme beyond its step limit): the state means nothing any
         more; reset."""
-        return bool(_diverged(self.positions, DIVERGED))
+        return self._diverged
 
     @property
     def resting(self) -> bool:

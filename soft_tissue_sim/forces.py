@@ -135,8 +135,9 @@ class SpringNetwork:
     vectors are stored by component, (3, S), so that the arithmetic pass reads contiguous rows.
     ``row_start`` groups the springs by their first particle: those of particle p are
     ``row_start[p]:row_start[p + 1]`` (a row), so that a pass over the rows in order visits
-    every spring once, the springs of each row consecutively (:func:`gather_springs`). The CSR arrays list, for each particle p, every
-    spring it belongs to: ``adjacency_spring[adjacency_start[p]:adjacency_middle[p]]`` those
+    every spring once, the springs of each row consecutively (:func:`gather_springs`). The CSR
+    arrays list, for each particle p, every spring it belongs to:
+    ``adjacency_spring[adjacency_start[p]:adjacency_middle[p]]`` those
     whose first particle it is (the spring force F acts on it), then up to
     ``adjacency_start[p + 1]`` those whose second particle it is (-F acts on it), each part in
     increasing spring order.

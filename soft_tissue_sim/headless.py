@@ -23,9 +23,10 @@ import yaml
 from .engine import Engine
 from .errors import InputError
 from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS
+from .tools import DEFAULT_TOOL_RADIUS
 from .trajectory import UNITS, read_trajectory
 
-DEFAULT_TOOL = {'shape': 'sphere', 'radius': 0.008}
+DEFAULT_TOOL = {'shape': 'sphere', 'radius': DEFAULT_TOOL_RADIUS}
 #: the most physics steps one run takes (an hour at 1 kHz; the result is held in memory)
 MAX_STEPS = 3_600_000
 COLUMNS = ('t', 'x', 'y', 'z', 'fx', 'fy', 'fz', 'contacts')

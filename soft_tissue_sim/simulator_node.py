@@ -16,7 +16,7 @@ Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`; frame = the
 
 - in  ``tool_pose`` (geometry_msgs/PoseStamped, scene frame, m; best effort, depth 1): the tool's
   reference point, the displacement constraint. A pose in another frame, with NaN/Inf, a zero
-  quaternion or a position more than ``MAX_TOOL_DISTANCE_M`` (1 km) from the origin, is ignored
+  quaternion or a position more than 1 km from the origin (:class:`~.tools.Pose`), is ignored
   (throttled warning, counted); an empty frame id is taken as the scene frame.
 - out ``feedback_wrench`` (geometry_msgs/WrenchStamped, scene frame, N and N m; best effort): the
   force of the tissue on the tool (= on the user's hand: pressing down into an organ gives an upward
@@ -65,8 +65,8 @@ the current tool pose, and a tool inside the tissue then pushes it out again), `
 under way ends, then the physics stops; each tool pose is still answered, by the last step's
 linear contact model: the frozen tissue pushes as it did where the tool was, with no jump at the
 pause, and the force vanishes when the tool withdraws, so that a released stylus is not pushed
-while the physics is paused; the bridge's limits still apply), ``~/resume`` (the tool's motion while paused is swept in the next
-step, as any motion between two steps).
+while the physics is paused; the bridge's limits still apply), ``~/resume`` (the tool's motion
+while paused is swept in the next step, as any motion between two steps).
 
 Never crashes on bad input: refused poses change nothing; a step that raises or goes non-finite
 resets the tissue to rest (logged, counted, diagnostics ERROR) and the loop goes on.
@@ -101,7 +101,7 @@ from .builder import model_for_scene
 from .engine import Engine
 from .errors import InputError
 from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS
-from .tools import Pose, Tool, tool_from_config
+from .tools import DEFAULT_TOOL_RADIUS, Pose, Tool, tool_from_config
 
 PACKAGE = 'haptic_anatomy'
 TOOL_SHAPES = ('sphere', 'capsule', 'mesh')
@@ -109,9 +109,6 @@ TOOL_SHAPES = ('sphere', 'capsule', 'mesh')
 TOOL_PARAMETERS = ('tool_shape', 'tool_radius', 'tool_length', 'tool_mesh', 'tool_mesh_units')
 #: s between two warnings of the same kind
 WARN_PERIOD_S = 1.0
-#: m: a tool pose farther than this from the scene's origin is refused (no scene is that large,
-#: and at 1e155 m the contact model's arithmetic overflows)
-MAX_TOOL_DISTANCE_M = 1000.0
 #: Colour of hard tissue (bone) in ``hard_tissue``.
 BONE_COLOR = (0.9, 0.88, 0.8)
 #: A wall-clock gap between two steps longer than this (a stall) counts no more contact time.
@@ -181,7 +178,7 @@ class Simulator(Node):
                                     'to the pose answers and the other haptic-rate processes',
                                     low=0, high=19)
         shape = declare(self, 'tool_shape', 'sphere', 'tool shape: sphere, capsule or mesh')
-        radius = declare(self, 'tool_radius', 0.008, 'sphere or capsule radius',
+        radius = declare(self, 'tool_radius', DEFAULT_TOOL_RADIUS, 'sphere or capsule radius',
                          low=1e-4, high=0.1, unit='m')
         length = declare(self, 'tool_length', 0.02, 'capsule length (shaft, +z of the tool)',
                          low=0.0, high=0.5, unit='m')
@@ -279,15 +276,9 @@ class Simulator(Node):
             return
         try:
             pose = Pose(position, quaternion)
-        except InputError:
+        except InputError as exc:
             self.refused_poses += 1
-            log.warning('tool pose with NaN/Inf or a zero quaternion: ignored',
-                        throttle_duration_sec=WARN_PERIOD_S)
-            return
-        if np.abs(pose.position).max() > MAX_TOOL_DISTANCE_M:
-            self.refused_poses += 1
-            log.warning(f'tool pose {pose.position} m, more than {MAX_TOOL_DISTANCE_M:g} m from '
-                        'the scene origin: ignored', throttle_duration_sec=WARN_PERIOD_S)
+            log.warning(f'{exc}: ignored', throttle_duration_sec=WARN_PERIOD_S)
             return
         if not frame:
             log.warning(f'tool pose with an empty frame id: taken as {self.frame_id!r}',

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+import trimesh
 
 from .errors import InputError
 from .springs import tet_volumes
@@ -213,10 +214,7 @@ def tetrahedralize(vertices: np.ndarray, faces: np.ndarray, edge_length: float,
     vertices : (v, 3) float, m; faces : (f, 3) int; edge_length : m
     returns : positions (n, 3) float, m; tets (m, 4) int, positively oriented
     """
-    # the enclosed volume: the sum of the tets from the origin to each face
-    apex = len(vertices)
-    volume = abs(tet_volumes(np.vstack([vertices, np.zeros(3)]), np.column_stack(
-        [np.full(len(faces), apex), faces])).sum())
+    volume = abs(trimesh.Trimesh(vertices, faces, process=False).volume)
     estimate = expected_tets(volume, edge_length)
     if estimate > MAX_ORGAN_TETS:
         finest = edge_length * (estimate / MAX_ORGAN_TETS) ** (1.0 / 3.0)  # m

@@ -71,6 +71,13 @@ MAX_SUBSTEPS = 1024
 #: m, the largest size of a tool (radius or length of a sphere or capsule, bounding radius of a
 #: mesh): a hand-held instrument; a larger one is a mistake (a mesh in millimetres read as metres)
 MAX_TOOL_SIZE_M = 0.5
+#: m, the default tool, a sphere of this radius: the spacing of the default scene's surface
+#: particles (contact is with the particles: a smaller tool slips in between them when pressed
+#: about its radius deep, :mod:`.engine`)
+DEFAULT_TOOL_RADIUS = 0.008
+#: m: no tool pose and no particle lies farther than this from the scene's origin (a larger
+#: coordinate is a mistake or a diverged run; at 1e155 m the contact model's arithmetic overflows)
+MAX_DISTANCE_M = 1e3
 
 
 class ToolConfigError(InputError):
@@ -128,7 +135,8 @@ class Pose:
 
     position : (3,) float, m
     orientation : (4,) float, unit quaternion x, y, z, w (ROS order); normalised on construction
-    Non-finite values or a zero quaternion raise :class:`ToolConfigError`.
+    Non-finite values, a position farther than MAX_DISTANCE_M from the origin or a zero
+    quaternion raise :class:`ToolConfigError`.
     """
 
     position: np.ndarray
@@ -137,9 +145,10 @@ class Pose:
     def __post_init__(self) -> None:
         position = np.array(self.position, dtype=np.float64).reshape(3)
         orientation = transforms.normalized_quaternion(self.orientation)
-        if orientation is None or not np.all(np.isfinite(position)):
-            raise ToolConfigError(f'tool pose is not finite or has a zero quaternion: '
-                                  f'position {position}, orientation {self.orientation}')
+        if orientation is None or not np.all(np.abs(position) <= MAX_DISTANCE_M):
+            raise ToolConfigError(f'tool pose is not finite, beyond {MAX_DISTANCE_M:g} m or has '
+                                  f'a zero quaternion: position {position}, orientation '
+                                  f'{self.orientation}')
         object.__setattr__(self, 'position', position)
         object.__setattr__(self, 'orientation', orientation)
 
@@ -224,7 +233,7 @@ def _positive(value: object, name: str) -> float:
     ok = isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
     if ok:
         value = float(value)
-        ok = math.isfinite(value) and 0.0 < value <= MAX_TOOL_SIZE_M
+        ok = 0.0 < value <= MAX_TOOL_SIZE_M
     if not ok:
         raise ToolConfigError(f'{name} must be a positive number of metres, at most '
                               f'{MAX_TOOL_SIZE_M:g}, got {value!r}')
