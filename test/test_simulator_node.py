@@ -326,8 +326,9 @@ def test_particles_and_surfaces_have_the_model_sizes_and_organ_ids(graph):
     executor, simulator, probe, model = graph
     probe.clouds.clear()
     probe.surfaces.clear()
-    spin_until(executor, lambda: False, 0.5)
-    assert len(probe.clouds) >= 15 and len(probe.surfaces) >= 5    # about 60 Hz and 20 Hz
+    # about 60 Hz and 20 Hz: 0.5 s on an idle machine (a loaded one gave 11 clouds in 0.5 s)
+    spin_until(executor, lambda: len(probe.clouds) >= 15 and len(probe.surfaces) >= 5, 5.0)
+    assert len(probe.clouds) >= 15 and len(probe.surfaces) >= 5
     positions, organs, held = point_cloud_arrays(probe.clouds[-1])
     assert not held.any()                                          # the tool is above
     assert probe.clouds[-1].header.frame_id == 'scene'
