@@ -17,6 +17,7 @@ wrench.
 from __future__ import annotations
 
 import argparse
+import difflib
 import math
 import signal
 import sys
@@ -30,6 +31,7 @@ import rclpy.utilities
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
@@ -113,6 +115,17 @@ def declare_vector(node: Node, name: str, default: Sequence[float], description:
     return values
 
 
+def undeclared_overrides(node: Node) -> dict[str, str]:
+    """The parameters given to ``node`` (``-p``, ``--params-file``) that it does not declare,
+    which rclpy ignores without a word: name -> the closest declared name ('' if none is
+    close), e.g. {'tool_radus': 'tool_radius'}."""
+    with node.handle:
+        given = node.handle.get_parameters(Parameter)
+    declared = node.list_parameters([], 0).names
+    return {name: next(iter(difflib.get_close_matches(name, declared, n=1)), '')
+            for name in sorted(given) if not node.has_parameter(name)}
+
+
 def spin_until(executor: EventsExecutor, done: Callable[[], bool], timeout_s: float) -> bool:
     """Spin ``executor`` with ``spin_once()`` until ``done()`` is true or ``timeout_s`` passes.
 
@@ -137,7 +150,9 @@ def run_node(make_node: Callable[[], Node], argv: Sequence[str] | None = None, *
 
     Returns the exit status: the node's ``exit_status`` attribute (0 if it has none) after a
     signal or external shutdown, 2 if the node refused its parameters (the message is printed,
-    no traceback).
+    no traceback). A parameter given that the node does not declare (a typo) is logged as a
+    warning naming the closest declared one: it may come from a parameters file shared with
+    other nodes (``/**``), so it does not stop the node.
     """
     args = list(sys.argv if argv is None else argv)
     parser = argparse.ArgumentParser(prog=args[0].rsplit('/', 1)[-1] if args else None,
@@ -154,6 +169,11 @@ def run_node(make_node: Callable[[], Node], argv: Sequence[str] | None = None, *
     node = None
     try:
         node = make_node()
+        unknown = undeclared_overrides(node) if rclpy.ok() else {}
+        for name, close in unknown.items():
+            node.get_logger().warning(
+                f'parameter {name!r} is not a parameter of this node: ignored'
+                + (f' (did you mean {close!r}?)' if close else ''))
         executor = EventsExecutor()
         executor.add_node(node)
         while rclpy.ok() and not signalled.is_set():
