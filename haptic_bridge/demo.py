@@ -72,7 +72,7 @@ from msgs_util import grade
 from msgs_util.convert import pose_stamped_arrays, wrench_stamped_arrays
 from msgs_util.nodes import EVENT_QOS
 from soft_tissue_sim.builder import model_for_scene
-from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.errors import InputError, yaml_problem
 from soft_tissue_sim.model import TissueModel
 from soft_tissue_sim.simulator_node import default_scene, share_path
 
@@ -250,8 +250,12 @@ def node_parameters(files: list[Path]) -> dict[str, dict]:
     for path in files:
         try:
             data = yaml.safe_load(Path(path).read_text()) or {}
-        except (OSError, yaml.YAMLError) as exc:
-            raise InputError(f'{path}: not a readable ROS parameter file ({exc})') from exc
+        except OSError as exc:
+            raise InputError(f'{path}: cannot read the ROS parameter file '
+                             f'({exc.strerror or exc})') from exc
+        except yaml.YAMLError as exc:
+            raise InputError(f'{path}: not a valid ROS parameter file '
+                             f'({yaml_problem(exc)})') from exc
         if not isinstance(data, dict):
             raise InputError(f'{path}: a ROS parameter file maps node names to sections')
         for node, section in data.items():

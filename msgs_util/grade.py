@@ -86,7 +86,7 @@ from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
 from soft_tissue_sim import __version__
-from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.errors import InputError, yaml_problem
 from soft_tissue_sim.simulator_node import MAX_CONTACT_GAP_S, share_path
 
 from .convert import (NS_PER_S, point_cloud_arrays, pose_stamped_arrays, stamp_ns,
@@ -201,10 +201,7 @@ def load_rubric(path: str | os.PathLike) -> Rubric:
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        mark = getattr(exc, 'problem_mark', None)
-        where = f' (line {mark.line + 1})' if mark is not None else ''
-        raise RubricError(f'{path}: not valid YAML{where}: '
-                          f'{getattr(exc, "problem", None) or exc}') from None
+        raise RubricError(f'{path}: not valid YAML {yaml_problem(exc)}') from None
     if not isinstance(data, dict):
         raise RubricError(f'{path}: a rubric is a mapping of fields, got '
                           f'{"an empty file" if data is None else type(data).__name__}')

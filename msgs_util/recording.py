@@ -59,7 +59,7 @@ from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkInde
                           Schema, Statistics, SummaryOffset)
 
 from soft_tissue_sim import __version__
-from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.errors import InputError, yaml_problem
 
 MAGIC = b'\x89MCAP0\r\n'
 PROFILE = 'ros2'
@@ -297,10 +297,7 @@ def parse_qos_profiles(text: str) -> list[dict]:
     try:
         profiles = yaml.safe_load(text) if text else []
     except yaml.YAMLError as exc:
-        mark = getattr(exc, 'problem_mark', None)
-        where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark else ''
-        raise ValueError(f'offered_qos_profiles is not YAML ({getattr(exc, "problem", exc)}'
-                         f'{where})') from None
+        raise ValueError(f'offered_qos_profiles is not YAML ({yaml_problem(exc)})') from None
     if not isinstance(profiles, list) or not all(isinstance(p, dict) for p in profiles):
         raise ValueError('offered_qos_profiles is not a list of QoS profiles')
     for k, profile in enumerate(profiles):

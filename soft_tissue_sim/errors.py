@@ -3,7 +3,16 @@
 Every refusal of bad input raises a subclass of :class:`InputError` whose message names the file
 and the problem; the command-line tool prints it and exits with status 2, never a traceback.
 """
+import yaml
 
 
 class InputError(ValueError):
     """Input that the workstation refuses, with a message fit for the user."""
+
+
+def yaml_problem(exc: yaml.YAMLError) -> str:
+    """A YAML parse error in one line for a message: 'at line L, column C: what' (1-based; no
+    place when the parser gives none)."""
+    mark = getattr(exc, 'problem_mark', None)
+    at = f'at line {mark.line + 1}, column {mark.column + 1}: ' if mark is not None else ''
+    return at + (getattr(exc, 'problem', None) or ' '.join(str(exc).split()))

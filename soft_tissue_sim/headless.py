@@ -21,7 +21,7 @@ import numpy as np
 import yaml
 
 from .engine import Engine
-from .errors import InputError
+from .errors import InputError, yaml_problem
 from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS
 from .tools import DEFAULT_TOOL_RADIUS
 from .trajectory import UNITS, read_trajectory
@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         tool_config = yaml.safe_load(args.tool)
     except yaml.YAMLError as exc:
-        raise InputError(f'--tool: not a JSON/YAML mapping ({exc})') from exc
+        raise InputError(f'--tool: not a JSON/YAML mapping ({yaml_problem(exc)})') from exc
     tool = tool_from_config(tool_config, where='--tool')
     model = model_for_scene(args.scene)
     engine = Engine(model, tool, args.integrator, args.dt)

@@ -39,7 +39,7 @@ from typing import Any
 
 import yaml
 
-from .errors import InputError
+from .errors import InputError, yaml_problem
 from .model import InterfaceInfo, Material
 from .phantom import VOXEL_SIZE_RANGE
 
@@ -400,8 +400,5 @@ def load(path: str | Path) -> Scene:
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        mark = getattr(exc, 'problem_mark', None)
-        at = f' at line {mark.line + 1}, column {mark.column + 1}' if mark else ''
-        problem = getattr(exc, 'problem', None) or str(exc).replace('\n', ' ')
-        raise SceneError(f'{path}: not valid YAML{at}: {problem}') from exc
+        raise SceneError(f'{path}: not valid YAML {yaml_problem(exc)}') from exc
     return parse(data, path)

@@ -476,7 +476,7 @@ def test_bad_files_exit_2_with_a_one_line_message(known, tmp_path, capsys, make,
 
 @pytest.mark.parametrize('content, problem', [
     (None, 'no such rubric file'),
-    ('organs: [liver\n', 'not valid YAML (line 2)'),
+    ('organs: [liver\n', 'not valid YAML at line 2, column 1: '),
     ('- 1\n', 'a rubric is a mapping'),
     ('max_peak_force: 3\n', 'unknown field max_peak_force'),
     ('max_peak_force_n: -1\n', 'max_peak_force_n: must be a number > 0, got -1'),
