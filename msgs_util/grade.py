@@ -25,12 +25,12 @@ nothing: they follow the device's clock, which repeats a stamp while the device 
   ``contact_debounce_s`` count as one (the tool bounced).
 - **Organs in contact.** A ``/particles`` frame holds an organ in contact if any of its particles
   has ``contact`` = 1. Particle frames come at 10 Hz, steps at 1 kHz, so each step in contact is
-  attributed to the organs of the frame nearest to it in time *within its own run of contact*
-  (a frame of another run, or of no contact, says nothing about this one): the organ set is
-  resolved to a frame period (0.1 s), contact time to a step (1 ms). A run in which no frame
-  shows contact (a touch shorter than a frame period) is attributed to the organ of the rest
-  particle nearest to the tool reference point at each step. Steps held on two organs count for
-  both.
+  attributed to the organs of the frame nearest to it in time *within its own contact* (a run
+  split at gaps, as above: a frame of another contact, or of no contact, says nothing about
+  it): the organ set is resolved to a frame period (0.1 s), contact time to a step (1 ms). A
+  contact in which no frame shows contact (a touch shorter than a frame period) is attributed
+  to the organ of the rest particle nearest to the tool reference point at each step. Steps
+  held on two organs count for both.
 - **Forces.** Peak, mean and RMS of |F| over all steps and over the steps in contact (mean and
   RMS weighted by step duration). **Time above safe force** of an organ: duration of its steps
   in contact with |F| above its rubric ``safe_force_n``.
@@ -561,7 +561,7 @@ def attribute_steps(t: np.ndarray, in_contact: np.ndarray, frame_t: np.ndarray,
     shown = np.flatnonzero(frame_organs.any(axis=1))
     if not len(steps) or not len(shown):
         return out, steps
-    first, last = runs(in_contact)
+    first, last = contact_runs(in_contact, t)
     run_of = np.full(n, -1)
     for r, (a, b) in enumerate(zip(first.tolist(), last.tolist())):
         run_of[a:b + 1] = r

@@ -251,6 +251,16 @@ def test_steps_are_attributed_to_the_nearest_frame_of_their_own_run():
     assert not organs[~in_contact].any()
 
 
+def test_a_frame_does_not_attribute_steps_across_a_gap_in_the_steps():
+    # one run of contact flags, but no step came for 1 s in its middle (a pause, or steps the
+    # recording lost): the liver frame before the gap says nothing of the steps after it
+    t = np.concatenate([np.arange(50), 150 + np.arange(50)]) * 0.01
+    organs, unresolved = grade.attribute_steps(t, np.ones(100, bool), np.array([0.1]),
+                                               np.array([[True, False]]))
+    assert organs[:50, 0].all() and not organs[50:].any()
+    assert unresolved.tolist() == list(range(50, 100))
+
+
 def test_a_step_held_on_two_organs_counts_for_both_and_debounce_joins_runs():
     t = np.arange(10) * 0.01
     in_contact = np.array([0, 1, 1, 0, 1, 1, 0, 0, 0, 1], bool)
@@ -297,7 +307,17 @@ def test_times_are_receive_times_whatever_the_stamps_say(tmp_path, rubric_file):
                 assert len(grade.episodes(np.ones(1000, bool), t, w, 0.05)) == 2
             assert report['duration_s'] == pytest.approx(1.7)
             # the step before the pause lasts 0.1 s (the longest a step may), not 1 ms
-            assert liver['contact_time_s'] == pytest.approx(1.5 - 0.001 + 0.1)
+            total = sum(o['contact_time_s'] for o in report['organs'].values())
+            assert total == pytest.approx(1.5 - 0.001 + 0.1)
+            # no frame of the contact before the pause shows contact: its steps go to the organ
+            # of the rest particle nearest to the tool; the liver frames after it decide the rest
+            tool = tool_positions(750)
+            nearest = REST_ORGANS[np.argmin(np.linalg.norm(tool[:, None] - REST, axis=2), axis=1)]
+            w = np.full(750, 0.001)
+            w[-1] = 0.1
+            assert 0 < w[nearest != 0].sum() < 0.1
+            assert liver['contact_time_s'] == pytest.approx(w[nearest == 0].sum() + 0.75,
+                                                            abs=1e-3)
             assert report['contact']['contacts'] == 2
 
 
