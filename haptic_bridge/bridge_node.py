@@ -62,7 +62,7 @@ from msgs_util.nodes import (EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS, dec
                              declare_vector, run_node)
 from soft_tissue_sim.errors import InputError
 
-from .mapping import DeviceMapping, check_device_pose
+from .mapping import DeviceMapping, StampOrder, check_device_pose
 from .safety import SafetyFilter, SafetyLimits
 
 #: s between two warnings of the same kind
@@ -160,7 +160,7 @@ class HapticBridge(Node):
         self.clutch = False
         self.poses = self.refused_poses = self.clamped_poses = self.jumps = 0
         self.refused_feedback = 0
-        self._last_stamp: int | None = None      # ns, stamp of the last accepted device pose
+        self._stamp_order = StampOrder(round(self.safety.limits.pose_timeout * 1e9))
         self._ramping = False                    # watchdog is sending the ramp to zero
 
         self._tool_pub = self.create_publisher(PoseStamped, 'tool_pose', RECORD_QOS)
@@ -233,15 +233,14 @@ class HapticBridge(Node):
         unit, problem = check_device_pose(position, quaternion, frame, self.device_frame)
         if unit is None:
             log.warning(f'device pose {problem}: refused', throttle_duration_sec=WARN_PERIOD_S)
-        elif (stamp and self._last_stamp and stamp < self._last_stamp
-              and self.safety.pose_age(now) <= self.safety.limits.pose_timeout):
-            log.warning(f'device pose stamp went back {(self._last_stamp - stamp) / 1e6:.3f} ms: '
-                        f'refused', throttle_duration_sec=WARN_PERIOD_S)
+        elif not self._stamp_order.accept(stamp, round(now * 1e9)):
+            log.warning(f'device pose stamp went back '
+                        f'{(self._stamp_order.last_stamp - stamp) / 1e6:.3f} ms: refused',
+                        throttle_duration_sec=WARN_PERIOD_S)
         else:
             if not frame:
                 log.warning(f'device pose with an empty frame id: taken as '
                             f'{self.device_frame!r}', throttle_duration_sec=WARN_PERIOD_S)
-            self._last_stamp = stamp or self._last_stamp
             return unit
         self.refused_poses += 1
         return None

@@ -65,6 +65,30 @@ def check_device_pose(position: np.ndarray, quaternion: np.ndarray, frame: str,
 
 
 @dataclass
+class StampOrder:
+    """The order of the device pose stamps that the bridge (and re-simulation) takes.
+
+    A stamp earlier than the last accepted one is refused while poses are fresh (the last pose
+    was accepted at most ``timeout_ns`` before, in receive time); once they have been stale for
+    that long, it starts a new timeline (a restarted driver). Stamp 0 (unstamped) is always
+    taken and keeps the last stamp.
+    """
+
+    timeout_ns: int
+    last_stamp: int = 0                 # ns, stamp of the last accepted pose (0: none)
+    last_accepted: int = 0              # ns, receive time of the last accepted pose
+
+    def accept(self, stamp: int, received: int) -> bool:
+        """Whether a valid device pose stamped ``stamp`` (int ns), received at ``received``
+        (int ns, any monotonic clock), is taken; a pose taken becomes the last accepted."""
+        if (stamp and self.last_stamp and stamp < self.last_stamp
+                and received - self.last_accepted <= self.timeout_ns):
+            return False
+        self.last_stamp, self.last_accepted = stamp or self.last_stamp, received
+        return True
+
+
+@dataclass
 class MappedPose:
     """One tool pose in the scene frame and what the mapping did to get it.
 

@@ -5,9 +5,9 @@ computed during a session from what the recording holds, with no ROS graph and a
 machine allows, and compares it with what was recorded:
 
 1. the device poses (``measured_cp``) and buttons (``joy``), in receive order, go through the
-   bridge's checks (:func:`haptic_bridge.mapping.check_device_pose`, and a stamp earlier than the
-   last accepted one is refused until poses have been stale for ``pose_timeout``, measured in
-   receive time) and its mapping (:class:`~haptic_bridge.mapping.DeviceMapping` with the clutch),
+   bridge's checks (:func:`haptic_bridge.mapping.check_device_pose`, and the order of the stamps,
+   :class:`~haptic_bridge.mapping.StampOrder`, in receive time) and its mapping
+   (:class:`~haptic_bridge.mapping.DeviceMapping` with the clutch),
    built from the bridge parameters the session recorded: this gives the tool pose of each device
    stamp, compared with the recorded ``tool_pose``;
 2. the engine is built from the simulator parameters and the scene the session recorded (the file
@@ -49,7 +49,8 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Joy
 from std_msgs.msg import String
 
-from haptic_bridge.mapping import MAPPING_PARAMETERS, DeviceMapping, check_device_pose
+from haptic_bridge.mapping import (MAPPING_PARAMETERS, DeviceMapping, StampOrder,
+                                    check_device_pose)
 from soft_tissue_sim.builder import model_for_scene
 from soft_tissue_sim.engine import Engine
 from soft_tissue_sim.errors import InputError
@@ -159,9 +160,8 @@ def _read(summary: reading.Summary, mapping: DeviceMapping, bridge: dict[str, An
     device_poses = StampedCodec(PoseStamped, device_frame)
     tool_poses = StampedCodec(PoseStamped, bridge['scene_frame'])
     wrenches = StampedCodec(WrenchStamped, bridge['scene_frame'])
-    pose_timeout_ns = bridge['pose_timeout'] * NS_PER_S
+    stamp_order = StampOrder(round(bridge['pose_timeout'] * NS_PER_S))
     clutch = False
-    last_stamp, last_accepted = 0, -math.inf        # ns: stamp and receive time of the last pose
     undecodable: Counter[str] = Counter()
     recorded = _Recorded({}, {}, [], [math.inf, -math.inf], [])
     for message in reading.iter_messages(summary, topic_of, on_problem):
@@ -171,11 +171,9 @@ def _read(summary: reading.Summary, mapping: DeviceMapping, bridge: dict[str, An
                 result.device_poses += 1
                 pose, stamp, frame = device_poses.decode(message.data)
                 unit, _ = check_device_pose(pose[:3], pose[3:], frame, device_frame)
-                if unit is None or (stamp and last_stamp and stamp < last_stamp
-                                    and message.log_time - last_accepted <= pose_timeout_ns):
+                if unit is None or not stamp_order.accept(stamp, message.log_time):
                     result.refused_device_poses += 1
                     continue
-                last_stamp, last_accepted = stamp or last_stamp, message.log_time
                 tool = mapping.update(pose[:3], unit, clutch)
                 recorded.mapped_poses[stamp] = np.concatenate([tool.position, tool.quaternion])
             elif topic == 'joy':

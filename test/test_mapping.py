@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from haptic_bridge.mapping import DeviceMapping, MappingError
+from haptic_bridge.mapping import DeviceMapping, MappingError, StampOrder
 from soft_tissue_sim.transforms import quaternion_from_rpy, quaternion_matrix
 
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
@@ -106,3 +106,15 @@ def test_clutch_holds_the_tool_and_release_does_not_jump():
 def test_bad_mappings_are_refused(kwargs):
     with pytest.raises(MappingError):
         DeviceMapping(**kwargs)
+
+
+def test_a_stamp_that_goes_back_is_refused_while_poses_are_fresh_then_starts_a_timeline():
+    ms = 1_000_000
+    order = StampOrder(timeout_ns=50 * ms)
+    assert order.accept(1000 * ms, 0)
+    assert not order.accept(999 * ms, 10 * ms)            # back by 1 ms, poses fresh
+    assert order.accept(0, 20 * ms)                       # unstamped: taken, keeps the stamp
+    assert order.last_stamp == 1000 * ms
+    assert not order.accept(5 * ms, 70 * ms)              # 50 ms after the last one taken
+    assert order.accept(5 * ms, 71 * ms)                  # stale for longer: a new timeline
+    assert order.last_stamp == 5 * ms and not order.accept(4 * ms, 72 * ms)
