@@ -86,7 +86,7 @@ from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
 from soft_tissue_sim import __version__
-from soft_tissue_sim.errors import InputError, yaml_problem
+from soft_tissue_sim.errors import InputError, number_text_hint, yaml_problem
 from soft_tissue_sim.simulator_node import MAX_CONTACT_GAP_S, share_path
 
 from .convert import (NS_PER_S, point_cloud_arrays, pose_stamped_arrays, stamp_ns,
@@ -178,7 +178,7 @@ def _number(path: Path, where: str, value: Any, *, low: float = -math.inf,
         bounds = ([f'{">" if above else ">="} {low:g}'] if low > -math.inf else []) + (
             [f'<= {high:g}'] if high < math.inf else [])
         raise RubricError(f'{path}: {where}: must be a number {" and ".join(bounds)}, got '
-                          f'{value!r}')
+                          f'{value!r}{number_text_hint(value)}')
     return float(value)
 
 

@@ -10,6 +10,19 @@ class InputError(ValueError):
     """Input that the workstation refuses, with a message fit for the user."""
 
 
+def number_text_hint(value: object) -> str:
+    """For a value that should have been a number: ' (YAML reads 5e3 as text: ...)' if it is a
+    text that reads as a number (PyYAML follows YAML 1.1, whose floats need a point: 5e3 is a
+    string, 5.0e3 a float), else ''."""
+    if isinstance(value, str):
+        try:
+            float(value)
+        except ValueError:
+            return ''
+        return f' (YAML reads {value} as text: write it with a point, e.g. 5.0e3)'
+    return ''
+
+
 def yaml_problem(exc: yaml.YAMLError) -> str:
     """A YAML parse error in one line for a message: 'at line L, column C: what' (1-based; no
     place when the parser gives none)."""

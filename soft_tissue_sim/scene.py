@@ -39,7 +39,7 @@ from typing import Any
 
 import yaml
 
-from .errors import InputError, yaml_problem
+from .errors import InputError, number_text_hint, yaml_problem
 from .model import InterfaceInfo, Material
 from .phantom import VOXEL_SIZE_RANGE
 
@@ -191,14 +191,7 @@ class _Fields:
                high: float = math.inf, positive: bool = False) -> float:
         value = self.get(key, default)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            hint = ''
-            if isinstance(value, str):
-                try:
-                    float(value)
-                    hint = f' (YAML reads {value} as text: write it with a point, e.g. 5.0e3)'
-                except ValueError:
-                    pass
-            raise self.error(key, f'must be a number, got {value!r}{hint}')
+            raise self.error(key, f'must be a number, got {value!r}{number_text_hint(value)}')
         value = float(value)
         if not math.isfinite(value) or not low <= value <= high or (positive and value <= 0):
             bound = 'a positive number' if positive else f'in [{low}, {high}]'
