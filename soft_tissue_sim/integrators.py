@@ -26,12 +26,17 @@ Held particles are filtered out of the solve (their rows and columns are zero; t
 of the particles the tool moves on their free neighbours goes to the right-hand side). CG starts
 from v' = v, is preconditioned with the diagonal of the matrix at this state (per coordinate),
 and stops when the preconditioned residual falls below ``tolerance`` times that of the
-right-hand side, or the mass-weighted velocity correction below ``velocity_tolerance``, or after
+right-hand side seen from the centre of mass of the free particles (M (v - v_cm) + dt f_el:
+the momentum of a body's own fall or drift would loosen the test, and beyond about 1 m/s stop the
+solve before its first iteration; so a free block falls at g and a drifting one relaxes as at
+rest), or the mass-weighted velocity correction below ``velocity_tolerance``, or after
 ``max_iterations``. Backward Euler is unconditionally stable and only dissipates: the stability
 matrix of test/test_integrators.py runs it at dt = 1 ms for E from 1 kPa to 1 MPa and zeta from
-0 to 1 with a moving tool (the stiffest cells reach the iteration cap and stay stable), and its
-energy decreases monotonically in free motion. Implicit Euler damps high frequencies
-numerically: free vibrations die out faster than zeta alone would make them.
+0 to 1 with a moving tool (the stiffest cells reach the iteration cap and stay stable), and with
+the solve converged its energy decreases monotonically in free motion (at the default tolerance
+a critically damped block gained up to 5e-10 of its energy in 50 of 300 steps). Implicit Euler
+damps high frequencies numerically: free vibrations die out faster than zeta alone would make
+them.
 
 A step makes three kinds of pass over the springs, all single-threaded in a fixed order (no
 multiply-add fusion, no reassociation: see :mod:`.forces`):
@@ -307,7 +312,8 @@ def _implicit_step(x, v, f, g, masses, held, free, first, second, c, l0, d0, one
     """One linearised backward-Euler step for the new velocity w = v(t + dt) of the free
     particles, (M + dt C + dt^2 K) w = M v + dt (f + g) (f the internal force without damping,
     g the external force), by CG preconditioned with the diagonal, from w = v, until
-    r . P^-1 r <= max(tolerance^2 rhs . P^-1 rhs, floor); returns the number of CG iterations.
+    r . P^-1 r <= max(tolerance^2 b . P^-1 b, floor), b = rhs - M v_cm (v_cm: the mean velocity
+    of the free particles, by mass); returns the number of CG iterations.
 
     x, v, f, g, w, rhs, res, z, p, ap, product, diagonal : (n, 3) float; masses : (n,) kg;
     held : (n,) bool; free : (n,) float buffer, set to 1.0 for a free particle, 0.0 for a held
@@ -317,12 +323,21 @@ def _implicit_step(x, v, f, g, masses, held, free, first, second, c, l0, d0, one
     vector update is one pass over the particles with its dot product (summed particle by
     particle in a fixed order: bit-identical from run to run)."""
     n = len(x)
+    mass = 0.0
+    mx = 0.0
+    my = 0.0
+    mz = 0.0
     for i in range(n):
         keep = 0.0 if held[i] else 1.0
         free[i] = keep
         for a in range(3):
             rhs[i, a] = (masses[i] * v[i, a] + dt * (f[i, a] + g[i, a])) * keep
             w[i, a] = v[i, a] * keep
+        mass += masses[i] * keep
+        mx += masses[i] * w[i, 0]
+        my += masses[i] * w[i, 1]
+        mz += masses[i] * w[i, 2]
+    mean = (mx / mass, my / mass, mz / mass) if mass > 0.0 else (0.0, 0.0, 0.0)
     _held_terms(x, v, held, free, first, second, c, l0, d0, one_sided, start, spring, u, coef,
                 dt, rhs, product)
     scale = 0.0
@@ -335,7 +350,8 @@ def _implicit_step(x, v, f, g, masses, held, free, first, second, c, l0, d0, one
             res[i, a] = rhs[i, a] - product[i, a] * free[i]
             z[i, a] = res[i, a] * inverse
             p[i, a] = z[i, a]
-            s += rhs[i, a] * rhs[i, a] * inverse
+            moving = rhs[i, a] - masses[i] * mean[a] * free[i]
+            s += moving * moving * inverse
             t += res[i, a] * z[i, a]
         scale += s
         rz += t

@@ -48,6 +48,29 @@ def test_undamped_explicit_motion_conserves_energy_to_first_order_in_dt():
     assert 1.6 < errors[0] / errors[1] < 2.4                  # semi-implicit Euler: O(dt)
 
 
+def test_a_free_body_falls_at_g_and_a_moving_one_relaxes_as_at_rest_at_the_default_tolerance():
+    # the solve's tolerance is relative to the motion seen from the centre of mass: the momentum
+    # of the body's own fall or drift must not loosen it (beyond about 1 m/s it stopped the solve
+    # before its first iteration, and the block fell at half of g)
+    falling = block_model(EXTENTS, EDGE, Material(1e4, 1000.0, 0.1, 0.05), gravity=(0, 0, -9.8))
+    engine = Engine(falling, SphereTool(0.005), 'implicit', dt=1e-3, sleep_speed=0.0)
+    for _ in range(300):
+        engine.step(FAR)
+    assert np.average(engine.velocities[:, 2], weights=falling.masses) == \
+        pytest.approx(-9.8 * 0.3, rel=1e-4)
+    relaxed = []
+    for speed in (0.0, 0.5, 2.0):
+        model = free_block(0.1, 0.05)
+        engine = Engine(model, SphereTool(0.005), 'implicit', dt=1e-3, sleep_speed=0.0)
+        engine.positions[:] = model.rest_positions * 1.03
+        engine.velocities[:] = [speed, 0.0, 0.0]
+        for _ in range(100):
+            engine.step(FAR)
+        relaxed.append(forces.elastic_energy(engine.network, engine.positions))
+    assert relaxed[0] < 1e-4 * forces.elastic_energy(engine.network, model.rest_positions * 1.03)
+    assert relaxed[1:] == pytest.approx([relaxed[0]] * 2, rel=1e-3)
+
+
 @pytest.mark.parametrize('integrator, dt', [('explicit', 1e-4), ('implicit', 1e-3)])
 @pytest.mark.parametrize('zeta', [0.0, 0.05, 1.0])
 def test_damped_motion_loses_energy_monotonically(integrator, dt, zeta):
