@@ -54,11 +54,11 @@ class ToolContact:
             Every candidate inside the tool at pose_to is among them, also one that was already
             inside at pose_from (tissue that moved into a still or slowly moving tool since the
             last step): particles touching or inside the tool at pose_from slide on it without
-            friction, and one the tool drew back from is projected from its own position (a
-            motion shorter than a sub-step projects each to the closest surface point at
-            pose_to). A particle the tool meets during the motion is carried on the face that
-            met it, so its target is on the side the tool came from, never behind the tool
-            (:mod:`.tools`).
+            friction, and one the tool drew back from is projected from its own position,
+            however far (a motion shorter than a sub-step projects each to the closest surface
+            point at pose_to). A particle the tool meets during the motion is carried on the
+            face that met it, so its target is on the side the tool came from, never behind the
+            tool (:mod:`.tools`).
         """
         positions = np.ascontiguousarray(positions, dtype=np.float64)
         return self.tool.sweep(positions, self.candidates, pose_from, pose_to, self.skin)

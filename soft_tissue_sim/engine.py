@@ -8,8 +8,12 @@ One :meth:`Engine.step` with the tool pose of this step (scene frame):
    sweep: no tool point moves more than a quarter of the tool's thickness), the query gives a
    particle inside the tool the closest point of the tool surface, from where it slides (step
    2); over longer motions the sweep carries particles along with the face that met them, which
-   suits fast strokes. A particle outside the tool but within the contact ``skin`` stays in
-   contact only if it was held in the last step.
+   suits fast strokes. A particle outside the tool stays in contact only if it was held in the
+   last step: however far the tool drew back from it in the step, it is set on the closest
+   point of the tool surface, and step 3 lets it go unless the tissue still pushes it onto the
+   tool. (Dropped once the tool had moved more than the ``skin`` away, the tissue of a tool
+   drawn back faster than skin / dt shot after it into the tool and was caught again the next
+   step: the force buzzed at 500 Hz.)
 2. Displacement-driven contact (step 4): those particles are set onto the tool surface, their
    velocity is their displacement over dt; they are held (not integrated) this step, like the
    particles fixed to hard tissue. Held on the surface, they slide on it without friction
@@ -611,13 +615,10 @@ class Engine:
     integrator : a name of :data:`~.integrators.INTEGRATORS` ('implicit', the default, or
         'explicit')
     dt : s, physics time step
-    skin : m, contact skin of :class:`~.collision.ToolContact`: a particle held in the last step
-        that the tool has moved away from by less than this is still held on the tool surface
-        (if the tissue pushes on the tool, see the release rule); a particle not held before
-        must be inside the tool to come into contact. Without a skin, a tool backing off by a
-        micrometre would drop every contact for a step and the force would chatter between full
-        and zero while the compressed tissue catches up with the tool; the default 0.1 mm keeps
-        the contact of a tool that backs off at up to 0.1 m/s at dt = 1 ms.
+    skin : m, contact skin of :class:`~.collision.ToolContact`: a particle within this outside
+        the tool surface counts as touching it (one the engine left exactly on the surface stays
+        whatever the rounding); a particle not held before must be inside the tool to come into
+        contact, one held in the last step stays in contact however far the tool moved (step 1).
     sleep_speed : m/s, sleep_time : s, the sleeping of the tissue (module docstring);
         sleep_speed 0 keeps it awake
     integrator_options : passed to the integrator (``tolerance``, ``velocity_tolerance``,

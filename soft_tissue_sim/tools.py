@@ -24,11 +24,12 @@ during one step, which cannot tunnel:
 - a particle touching or inside the tool at the start (a contact particle of the last step, or
   tissue that moved into the tool since) slides on the surface without friction: at each
   sub-step after the start at which it is inside, it is moved to the closest surface point. It
-  touches the tool at the end pose if its slid position is within ``skin`` of the surface there;
-  if not (the tool drew back from where it slid), it still does if its own position is, with
-  the closest surface point to its own position as target: tissue that relaxed into a still or
-  slowly retreating tool stays in contact. A motion of one sub-step thus projects each such
-  particle from its own position to the closest surface point at the end pose;
+  touches the tool at the end pose, at the closest surface point to its slid position if that is
+  within ``skin`` of the surface there, else (the tool drew back from where it slid) at the
+  closest surface point to its own position, however far the tool went: whether tissue that
+  relaxed into the tool stays, and whether tissue the tool draws back from follows it, is the
+  engine's release rule. A motion of one sub-step thus projects each such particle from its own
+  position to the closest surface point at the end pose;
 - a particle the tool meets during the motion is located where it met it (bisection within the
   sub-step) and carried there, fixed to the tool frame, to the end pose: it ends on the face that
   met it, the leading face, on the side the tool came from; a query at the end pose alone would
@@ -205,11 +206,12 @@ class Tool(Protocol):
 
         positions : (n, 3) particle positions, held still during the motion
         candidates : (k,) int, ascending indices of the particles that may touch the tool
-        skin : m; particles within it outside the surface at pose_to count as touching
+        skin : m; particles within it outside the surface at pose_from or pose_to count as
+            touching there
         returns : indices (c,) int, ascending, of the particles touching the tool at pose_to
-            (every candidate inside the tool at pose_to among them, and every one the tool
-            passed over); their targets (c, 3) on the tool surface at pose_to; outward tool
-            normals (c, 3)
+            (every candidate inside the tool at pose_to among them, every one the tool passed
+            over, and every one touching it at pose_from); their targets (c, 3) on the tool
+            surface at pose_to; outward tool normals (c, 3)
         """
 
 
@@ -349,9 +351,9 @@ def _segment_sweep(positions, candidates, p0, q0, p1, q1, radius, length, boundi
                     if d < 0.0:
                         px, py, pz = sx, sy, sz
                     continue
-                if d > skin:
-                    if k == n and held:  # the tool drew back from where it slid: is the
-                        # particle itself inside at the end (tissue that relaxed into the tool)?
+                if d > skin and k == n:
+                    if held:  # the tool drew back from where it slid: the particle's own
+                        # position decides (tissue that relaxed into the tool, or follows it)
                         px, py, pz = positions[i, 0], positions[i, 1], positions[i, 2]
                         continue
                     break
@@ -570,15 +572,13 @@ class MeshTool:
                 hit = (was_held | ~inside) & (sd <= skin)
                 found[active[hit]] = True
                 target[active[hit]], normal[active[hit]] = surface[hit], normals[hit]
-                # the tool drew back from where they slid: are the particles themselves inside
-                # at the end (tissue that relaxed into the tool)?
+                # the tool drew back from where they slid: the particles' own positions decide
+                # (tissue that relaxed into the tool, or follows it)
                 left = active[was_held & (sd > skin)]
                 if len(left):
-                    own_sd, own_surface, own_normal = self.signed_distance(
-                        pose, positions[index[left]], limit=skin)
-                    back = own_sd <= skin
-                    found[left[back]] = True
-                    target[left[back]], normal[left[back]] = own_surface[back], own_normal[back]
+                    _, own_surface, own_normal = self.signed_distance(pose, positions[index[left]])
+                    found[left] = True
+                    target[left], normal[left] = own_surface, own_normal
             else:
                 slide = was_held & inside
                 points[active[slide]] = surface[slide]

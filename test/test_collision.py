@@ -162,8 +162,14 @@ def test_contact_persists_slides_without_friction_and_releases():
     np.testing.assert_allclose(target_slid[held], np.where(inside[:, None], projected,
                                                             target_slid[held]), atol=1e-12)
     assert np.abs(target_slid[held] - (x[slid[held]] + [0.0002, 0, 0])).max() > 1e-5
-    # lifted clear: released
-    assert len(contact.update(x, pressed, above)[0]) == 0
+    # lifted clear in one step: still touching, on the lifted tool's surface (the engine lets
+    # go of what the tissue does not push onto the tool: test_engine)
+    lifted, target_lifted, _ = contact.update(x, pressed, above)
+    np.testing.assert_array_equal(lifted, index)
+    np.testing.assert_allclose(target_lifted, tool.signed_distance(above, x[index])[1],
+                               atol=1e-12)
+    # what did not touch the tool at the start is not touched by a tool moving away
+    assert len(contact.update(x + [0.0, 0.0, -1e-3], pressed, above)[0]) == 0
 
 
 def test_tissue_that_moved_into_a_still_or_slowly_moving_tool_is_caught():

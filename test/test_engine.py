@@ -122,6 +122,29 @@ def test_the_tool_does_not_glue_tissue_that_pulls_away():
     assert len(result.contacts) == 0 and np.array_equal(result.force, np.zeros(3))
 
 
+@pytest.mark.parametrize('speed', [0.2, 0.5])
+def test_a_tool_drawn_back_fast_lets_go_of_the_tissue_smoothly(speed):
+    # drawn back farther than the skin in a step (0.1 mm: 0.1 m/s at 1 ms), the tool dropped the
+    # particles it held; the tissue shot after it into the tool, was held again the next step,
+    # dropped the one after: the force buzzed at 500 Hz and tissue showed inside the tool
+    model = block(zeta=0.05)
+    engine = Engine(model, SphereTool(RADIUS))
+    for k in range(400):
+        engine.step(pressing(min(0.004, 2e-5 * (k + 1))))
+    depth, forces, deepest = 0.004, [], 0.0
+    for k in range(100):
+        depth -= speed * min(1.0, (k + 1) / 20) * 1e-3       # at full speed after 20 ms
+        pose = pressing(depth)
+        forces.append(engine.step(pose).force[2])
+        inside = RADIUS - np.linalg.norm(engine.positions - pose.position, axis=1)
+        deepest = max(deepest, inside.max())
+    forces = np.array(forces)
+    ends = np.flatnonzero(forces == 0.0)[0]
+    assert forces[0] > 0.1 and not forces[ends:].any()        # contact ends once
+    assert np.all(np.diff(forces[:ends]) < 0.0)                # the force falls step by step
+    assert deepest < 1e-4                      # tissue 0.1 mm inside the tool at most (was 0.6)
+
+
 @pytest.mark.parametrize('integrator', ['implicit', 'explicit'])
 def test_tissue_at_rest_stays_exactly_at_rest(integrator):
     model = block(gravity=(0.0, 0.0, 0.0))

@@ -179,16 +179,18 @@ def test_sweep_keeps_particles_already_deep_inside_a_still_or_slowly_moving_tool
 def test_sweep_keeps_a_deep_particle_the_tool_draws_back_from_over_several_substeps(tool):
     """The tool goes up 4 mm in one step (several sub-steps): a particle 1 mm below its centre
     slides down off the surface it left behind, yet is still 1 mm deep at the end pose: kept,
-    on the bottom of the tool. One 2.5 mm below the centre is 0.5 mm out at the end: released."""
-    points = np.array([[0.0, 0.0, -0.001], [0.0, 0.0, -0.0025]])
+    on the bottom of the tool. One 2.5 mm below the centre is 0.5 mm out at the end: kept too,
+    at the closest surface point to it (whether the tissue follows the tool there is the
+    engine's release rule). One that did not touch the tool at the start is not."""
+    points = np.array([[0.0, 0.0, -0.001], [0.0, 0.0, -0.0025], [0.0, 0.0, -0.0061]])
     start, end = Pose([0.0, 0.0, 0.0]), Pose([0.0, 0.0, 0.004])
-    index, target, normal = tool.sweep(points, np.arange(2), start, end, 1e-9)
-    assert index.tolist() == [0]
-    _, surface, normals = tool.project(end, points[:1])
+    index, target, normal = tool.sweep(points, np.arange(3), start, end, 1e-9)
+    assert index.tolist() == [0, 1]
+    _, surface, normals = tool.signed_distance(end, points[:2])
     np.testing.assert_allclose(target, surface, atol=1e-12)
     np.testing.assert_allclose(normal, normals, atol=1e-12)
-    np.testing.assert_allclose(target, [[0.0, 0.0, -0.002]], atol=2e-4)  # mesh: its facets
-    assert normal[0] @ [0, 0, -1] > 0.99
+    np.testing.assert_allclose(target, [[0.0, 0.0, -0.002]] * 2, atol=2e-4)  # mesh: its facets
+    assert np.all(normal @ [0, 0, -1] > 0.99)
 
 
 def test_non_watertight_or_bad_meshes_are_refused(tmp_path):
