@@ -2,7 +2,9 @@
 
 Every function takes and returns numpy arrays in SI units (metres, newtons, newton-metres);
 quaternions are (x, y, z, w); stamps are integer nanoseconds (``builtin_interfaces/Time`` inside
-messages); frames are named by the caller.
+messages, whose int32 seconds hold -2**31 s to 2**31 s - 1 ns: every encoder refuses a stamp
+outside with :class:`MessageError`, as it refuses any value its field cannot hold); frames are
+named by the caller.
 
 Costs (``bench/convert.py``, 5000 points, this 2-core machine, noisy): a PointCloud2 about
 35 us to build and 15 us to serialise. For the organ surfaces, ``geometry_msgs/Point`` objects
@@ -30,9 +32,30 @@ from soft_tissue_sim.errors import InputError
 NS_PER_S = 1_000_000_000
 
 
+#: int32 seconds of builtin_interfaces/Time: the stamps it holds are [-2**31 s, 2**31 s - 1 ns]
+_SEC_RANGE = (-2 ** 31, 2 ** 31 - 1)
+
+
+class MessageError(InputError):
+    """Serialised bytes that are not a message of the expected type, or values that a message
+    field cannot hold."""
+
+
+def _time_parts(stamp_ns: int) -> tuple[int, int]:
+    """(sec, nanosec) of builtin_interfaces/Time for ``stamp_ns`` (int, ns since the clock's
+    epoch); MessageError for a stamp that its int32 seconds cannot hold (before -2**31 s or from
+    2**31 s on: it would wrap)."""
+    sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
+    if not _SEC_RANGE[0] <= sec <= _SEC_RANGE[1]:
+        raise MessageError(f'stamp {int(stamp_ns)} ns is outside what a builtin_interfaces/Time '
+                           f'holds (int32 seconds: from {_SEC_RANGE[0]} s to just under '
+                           f'{_SEC_RANGE[1] + 1} s)')
+    return sec, nanosec
+
+
 def time_msg(stamp_ns: int) -> Time:
     """builtin_interfaces/Time of ``stamp_ns`` (int, nanoseconds since the clock's epoch)."""
-    sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
+    sec, nanosec = _time_parts(stamp_ns)
     return Time(sec=sec, nanosec=nanosec)
 
 
@@ -123,10 +146,6 @@ _PAYLOAD = {PoseStamped: lambda m: np.concatenate(pose_from_msg(m)[:2]),
 _HEADER_STAMP = struct.Struct('<iI')    # after the 4-byte encapsulation
 
 
-class MessageError(InputError):
-    """Serialised bytes that are not a message of the expected type."""
-
-
 class StampedCodec:
     """CDR bytes <-> values of one stamped type (PoseStamped, WrenchStamped) in one frame, for the
     topics at haptic rate.
@@ -153,9 +172,9 @@ class StampedCodec:
         self._frame_end = 16 + len(frame_id.encode()) + 1    # length, bytes, NUL
 
     def encode(self, stamp: int, values: Sequence[float]) -> bytes:
-        """CDR of the message; stamp : int ns; values : the payload (module of the class)."""
+        """CDR of the message; stamp : int ns; values : the payload (docstring of the class)."""
         data = bytearray(self._template)
-        _HEADER_STAMP.pack_into(data, 4, *divmod(int(stamp), NS_PER_S))
+        _HEADER_STAMP.pack_into(data, 4, *_time_parts(stamp))
         self._values.pack_into(data, self._at, *values)
         return bytes(data)
 
@@ -281,11 +300,15 @@ def point_cloud(positions: np.ndarray, organ_ids: np.ndarray, stamp: int, frame_
     """PointCloud2 (one row, :data:`CLOUD_FIELDS`) of the particles.
 
     positions : (n, 3) float, m, in ``frame_id`` (sent as float32)
-    organ_ids : (n,) int in [0, 65535], organ index of each particle
+    organ_ids : (n,) int in [0, 65535], organ index of each particle (MessageError outside:
+        the uint16 field cannot hold it)
     stamp : int, ns
     contact : (n,) bool, particles the tool holds (None: none)
     """
-    positions = np.asarray(positions)
+    positions, organ_ids = np.asarray(positions), np.asarray(organ_ids)
+    if organ_ids.size and not 0 <= organ_ids.min() <= organ_ids.max() <= 65535:
+        raise MessageError(f'organ ids {organ_ids.min()}..{organ_ids.max()} do not fit the '
+                           'uint16 organ_id field of the cloud (0..65535)')
     n = len(positions)
     buffer = np.zeros(n, dtype=_CLOUD_DTYPE)
     buffer['xyz'] = positions
@@ -425,9 +448,8 @@ class MarkerArrayEncoder:
         if positions.ndim != 2 or positions.shape[1] != 3 or len(positions) <= self._max_index:
             raise ValueError(f'positions must be (n > {self._max_index}, 3), got {positions.shape}')
         corners = np.ascontiguousarray(positions[self._index], dtype='<f8')
-        data = memoryview(corners).cast('B')
-        sec, nanosec = divmod(int(stamp), NS_PER_S)
-        stamp_bytes = struct.pack('<iI', sec, nanosec)
+        data = memoryview(corners.view(np.uint8).reshape(-1))   # bytes, no copy; may be empty
+        stamp_bytes = struct.pack('<iI', *_time_parts(stamp))
         seg, bounds = self._segments, self._bounds
         parts = []
         for organ, count in enumerate(self._counts):

@@ -21,6 +21,8 @@ from .recording import INFINITE_DURATION
 #: Infinite durations as Foxy-era rmw implementations wrote them; rosbag2 reads them as infinite.
 _FOXY_INFINITE = {INFINITE_DURATION, (2147483647, 4294967295), (2147483647, 2147483647)}
 _MATCHING = ('reliability', 'durability', 'deadline', 'liveliness', 'liveliness_lease_duration')
+#: The longest duration rmw holds (int64 ns); it stands for infinite.
+_MAX_NS = 2 ** 63 - 1
 
 
 def _policy(kind: type[enum.Enum], value: Any, topic: str, key: str) -> enum.Enum:
@@ -35,7 +37,8 @@ def _policy(kind: type[enum.Enum], value: Any, topic: str, key: str) -> enum.Enu
 def publisher_qos(topic: str, profiles: list[dict]) -> QoSProfile:
     """QoS profile to replay ``topic`` with, from its recorded offered_qos_profiles, as
     :func:`.reading.offered_qos` gives them (every key present:
-    :func:`.recording.parse_qos_profiles`)."""
+    :func:`.recording.parse_qos_profiles`). InputError naming the topic and the key for a value
+    that is no policy, or no duration (not sec and nsec, negative, or beyond int64 ns)."""
     agree = bool(profiles) and all(
         {k: p[k] for k in _MATCHING} == {k: profiles[0][k] for k in _MATCHING}
         for p in profiles)
@@ -51,8 +54,12 @@ def publisher_qos(topic: str, profiles: list[dict]) -> QoSProfile:
             raise InputError(f'topic {topic}: recorded QoS {key} {value!r} is not '
                              '{sec, nsec}') from None
         if (sec, nsec) in _FOXY_INFINITE:
-            return Duration(nanoseconds=2 ** 63 - 1)
-        return Duration(seconds=sec, nanoseconds=nsec)
+            return Duration(nanoseconds=_MAX_NS)
+        ns = sec * NS_PER_S + nsec
+        if not 0 <= ns <= _MAX_NS:
+            raise InputError(f'topic {topic}: recorded QoS {key} {value!r} is ' + (
+                'negative' if ns < 0 else 'longer than a duration holds (int64 ns)'))
+        return Duration(nanoseconds=ns)
 
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST, depth=10,

@@ -7,6 +7,13 @@ all agree on the policies that matter for matching (reliability, durability, dea
 history keep-last 10; rosbag2's default (reliable, volatile) otherwise. A chunk that does not
 decode is reported and skipped. The file must be a complete recording (``recover`` first) holding
 the workstation's topics, or the topics named with ``--topics``.
+
+Replay refuses to start (exit 2, before publishing anything) when a topic it would publish already
+has another publisher on the ROS domain: a running workstation would take the recorded tool poses
+and device force commands (these reach the device without the bridge's clamp) as live ones. To
+see them, it watches the graph for :data:`GRAPH_SETTLE_S` (4 s) at every start. With ``--loop``, a
+round lasts at least :data:`MIN_ROUND_S` (a selection whose messages all have one time, such as a
+latched topic alone, is sent once a second, not as fast as the CPU allows).
 """
 from __future__ import annotations
 
@@ -14,6 +21,7 @@ import argparse
 import signal
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any, Callable
 
@@ -31,6 +39,16 @@ from .recording import DefinitionError, message_class
 #: that a publisher already sees may not have matched that publisher yet (a best-effort message
 #: sent in between is lost to it).
 MATCH_SETTLE_S = 0.3
+#: s from the node's creation to watch the graph for other publishers of the replayed topics
+#: before publishing anything. Measured (Fast DDS, localhost discovery, this 2-core machine,
+#: loaded; 290 fresh processes each looking for an existing publisher): 72 % see it within 0.5 s;
+#: the others only once a periodic discovery announcement (every 3 s) gets through: 25 % after
+#: more than 1 s, 15 % after more than 2 s, 1 after 3 s (3.45 s).
+GRAPH_SETTLE_S = 4.0
+#: shortest wall-clock s of a round with ``--loop``
+MIN_ROUND_S = 1.0
+#: --rate accepted: at the slowest a 1 h session lasts 1000 h, at the fastest 3.6 ms
+RATES = (1e-3, 1e6)
 
 
 def play(summary: reading.Summary, publishers: dict[int, Any], rate: float,
@@ -43,29 +61,66 @@ def play(summary: reading.Summary, publishers: dict[int, Any], rate: float,
     for message in reading.iter_messages(summary, publishers, on_problem):
         if first is None:
             first = message.log_time
-        delay = start + (message.log_time - first) / (rate * NS_PER_S) - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
+        due = start + (message.log_time - first) / (rate * NS_PER_S)
+        while (delay := due - time.monotonic()) > 0:
+            time.sleep(min(delay, 3600.0))  # in steps: time.sleep overflows beyond 2**63 ns
         publishers[message.channel_id].publish(message.data)
         count += 1
     return count
 
 
+def foreign_topics(node: Any, own: Counter[str]) -> list[str]:
+    """The topics of ``own`` (topic -> how many publishers ``node`` has on it) that have more
+    publishers than those as far as the node's graph knows (sorted)."""
+    return sorted(topic for topic, count in own.items() if node.count_publishers(topic) > count)
+
+
+def wait_for_graph(node: Any, created: float, publishers: list[Any], own: Counter[str],
+                   delay: float) -> None:
+    """Wait for discovery: :data:`GRAPH_SETTLE_S` from ``created`` (monotonic s, before the
+    node's creation) at least, and up to ``delay`` s for every publisher to be matched by a
+    subscriber (then :data:`MATCH_SETTLE_S` more). InputError naming every topic of ``own`` that
+    another publisher showed on (:func:`foreign_topics`), once GRAPH_SETTLE_S is over."""
+    start = time.monotonic()
+    matched_at = None
+    foreign: set[str] = set()
+    while True:
+        foreign.update(foreign_topics(node, own))
+        now = time.monotonic()
+        if foreign and now >= created + GRAPH_SETTLE_S:
+            raise InputError(
+                f'another node already publishes {", ".join(sorted(foreign))} on ROS domain '
+                f'{node.context.get_domain_id()}: replaying would feed recorded poses and force '
+                'commands into the live graph; stop the workstation, set another ROS_DOMAIN_ID, '
+                'or leave these topics out with --topics')
+        if matched_at is None and all(p.get_subscription_count() for p in publishers):
+            matched_at = now
+        settled = (now >= matched_at + MATCH_SETTLE_S if matched_at is not None
+                   else now >= start + delay)
+        if settled and now >= created + GRAPH_SETTLE_S:
+            return
+        time.sleep(0.02)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('file', type=Path, help='session file (.mcap)')
     parser.add_argument('--rate', type=float, default=1.0,
-                        help='playback speed factor (2: twice as fast; default 1)')
+                        help=f'playback speed factor (2: twice as fast; {RATES[0]:g} to '
+                             f'{RATES[1]:g}; default 1)')
     parser.add_argument('--topics', nargs='+', metavar='TOPIC',
                         help='only these topics (default: every topic of the file)')
-    parser.add_argument('--loop', action='store_true', help='play again and again until Ctrl-C')
+    parser.add_argument('--loop', action='store_true',
+                        help=f'play again and again until Ctrl-C (a round lasts {MIN_ROUND_S:g} s '
+                             'at least)')
     parser.add_argument('--delay', type=float, default=2.0,
                         help='s to wait at most, after creating the publishers, for each to be '
-                             'matched by a subscriber (discovery; default 2)')
+                             'matched by a subscriber (discovery; default 2; the check for '
+                             f'other publishers of the topics always takes {GRAPH_SETTLE_S:g} s)')
 
 
 def run(args: argparse.Namespace) -> int:
-    if not args.rate > 0:
-        raise InputError(f'--rate must be > 0, not {args.rate}')
+    if not RATES[0] <= args.rate <= RATES[1]:
+        raise InputError(f'--rate must be from {RATES[0]:g} to {RATES[1]:g}, not {args.rate}')
     if not args.delay >= 0:
         raise InputError(f'--delay must be >= 0, not {args.delay}')
     summary = reading.read_summary(args.file)
@@ -84,15 +139,12 @@ def run(args: argparse.Namespace) -> int:
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:
+        created = time.monotonic()
         node = rclpy.create_node('session_replay', start_parameter_services=False)
         publishers = {cid: node.create_publisher(cls, topic, qos)
                       for cid, (topic, cls, qos) in plan.items()}
-        deadline = time.monotonic() + args.delay
-        while time.monotonic() < deadline and not all(
-                p.get_subscription_count() for p in publishers.values()):
-            time.sleep(0.02)
-        if all(p.get_subscription_count() for p in publishers.values()):
-            time.sleep(MATCH_SETTLE_S)
+        wait_for_graph(node, created, list(publishers.values()),
+                       Counter(topic for topic, _, _ in plan.values()), args.delay)
         reported: set[str] = set()
 
         def on_problem(problem: str) -> None:
@@ -103,11 +155,13 @@ def run(args: argparse.Namespace) -> int:
         rounds = total = 0
         started = time.monotonic()
         while True:
+            round_start = time.monotonic()
             played = play(summary, publishers, args.rate, on_problem)
             total += played
             rounds += 1
             if not args.loop or played == 0:
                 break
+            time.sleep(max(0.0, round_start + MIN_ROUND_S - time.monotonic()))
         time.sleep(0.1)  # let reliable messages reach their subscribers
         print(f'replayed {total} messages on {len(publishers)} topics'
               + (f' in {rounds} rounds' if rounds > 1 else '')

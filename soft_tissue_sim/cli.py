@@ -3,7 +3,9 @@
 Each subcommand lives in the module that does its work; that module provides
 ``add_arguments(parser)`` and ``run(args) -> int``; only the chosen subcommand's module is
 imported, so the core stays free of ROS unless a ROS subcommand (demo, replay, recover) is run.
-Bad input ends with its message on stderr and exit status 2, never a traceback.
+Bad input ends with its message on stderr and exit status 2, never a traceback; Ctrl-C ends
+quietly with status 130, whether it comes during the subcommand module's import (importing rclpy
+takes about 0.5 s) or during its run.
 """
 from __future__ import annotations
 
@@ -28,20 +30,21 @@ SUBCOMMANDS = {
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = argparse.ArgumentParser(prog='haptic-anatomy', description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
     chosen = next((a for a in argv if not a.startswith('-')), None)
-    module = None
-    for name, (module_name, summary) in SUBCOMMANDS.items():
-        command = sub.add_parser(name, help=summary, description=summary)
-        if name == chosen:  # only the chosen subcommand's module is imported
-            module = importlib.import_module(module_name)
-            module.add_arguments(command)
-    args = parser.parse_args(argv)
     try:
+        parser = argparse.ArgumentParser(prog='haptic-anatomy',
+                                         description=__doc__.splitlines()[0])
+        sub = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
+        module = None
+        for name, (module_name, summary) in SUBCOMMANDS.items():
+            command = sub.add_parser(name, help=summary, description=summary)
+            if name == chosen:  # only the chosen subcommand's module is imported
+                module = importlib.import_module(module_name)
+                module.add_arguments(command)
+        args = parser.parse_args(argv)
         return module.run(args)
     except InputError as exc:
-        print(f'haptic-anatomy {args.command}: error: {exc}', file=sys.stderr)
+        print(f'haptic-anatomy {chosen}: error: {exc}', file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

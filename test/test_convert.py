@@ -7,6 +7,7 @@ from rclpy.context import Context
 from rclpy.experimental import EventsExecutor
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from msgs_util.convert import (MarkerArrayEncoder, MessageError, StampedCodec, point_cloud,
@@ -232,7 +233,12 @@ def test_stamped_codec_writes_and_reads_what_rclpy_does(msg_type, build):
         values = rng.normal(size=size)
         stamp = 1_700_000_000_000_000_000 + int(rng.integers(0, 10 ** 12))
         data = codec.encode(stamp, values)
-        assert data == bytes(serialize_message(build(values, stamp, frame)))   # byte for byte
+        # byte for byte, but for the alignment padding before the float64 values, which rclpy's
+        # serialiser leaves uninitialised (in the codec's template too)
+        expected = bytes(serialize_message(build(values, stamp, frame)))
+        pad = slice(16 + len(frame) + 1, len(expected) - 8 * size)
+        assert len(data) == len(expected)
+        assert data[:pad.start] + data[pad.stop:] == expected[:pad.start] + expected[pad.stop:]
         decoded, decoded_stamp, decoded_frame = codec.decode(data)
         assert decoded.tolist() == values.tolist() and decoded_stamp == stamp
         assert decoded_frame == frame
@@ -250,3 +256,62 @@ def test_stamped_codec_writes_and_reads_what_rclpy_does(msg_type, build):
         bad.header.stamp.sec, bad.header.stamp.nanosec = 2 ** 31 - 1, 10 ** 9
         with pytest.raises(MessageError, match='nanoseconds must be below 1e9'):
             codec.decode(bytes(serialize_message(bad)))
+
+
+# --- values a message cannot hold ----------------------------------------------------------------
+
+LAST_STAMP = 2 ** 31 * 10 ** 9 - 1      # builtin_interfaces/Time: int32 seconds
+FIRST_STAMP = -2 ** 31 * 10 ** 9
+
+
+def _encoders(stamp):
+    """Every encoder of the module with this stamp, each giving what a subscriber reads back:
+    the stamps of the message (ns)."""
+    codec_pose, codec_wrench = StampedCodec(PoseStamped, 'scene'), StampedCodec(WrenchStamped, 'd')
+    marker = MarkerArrayEncoder(np.array([[0, 1, 2]]), [0, 1], np.ones((1, 3)), ['liver'], 'scene')
+    return {
+        'time_msg': lambda: [stamp_ns(_wire(Marker(header=Header(stamp=time_msg(stamp))))
+                                      .header.stamp)],
+        'pose_stamped': lambda: [pose_from_msg(_wire(pose_stamped(
+            np.zeros(3), np.array([0, 0, 0, 1.0]), stamp, 'scene')))[2]],
+        'wrench_stamped': lambda: [wrench_stamped_from_msg(_wire(wrench_stamped(
+            np.zeros(3), np.zeros(3), stamp, 'scene')))[2]],
+        'point_cloud': lambda: [stamp_ns(_wire(point_cloud(np.zeros((2, 3)), np.zeros(2, int),
+                                                           stamp, 'scene')).header.stamp)],
+        'StampedCodec(PoseStamped)': lambda: [stamp_ns(deserialize_message(
+            codec_pose.encode(stamp, np.zeros(7)), PoseStamped).header.stamp)],
+        'StampedCodec(WrenchStamped)': lambda: [stamp_ns(deserialize_message(
+            codec_wrench.encode(stamp, np.zeros(6)), WrenchStamped).header.stamp)],
+        'MarkerArrayEncoder': lambda: [stamp_ns(m.header.stamp) for m in deserialize_message(
+            marker.encode(np.zeros((3, 3)), stamp), MarkerArray).markers],
+    }
+
+
+@pytest.mark.parametrize('name', list(_encoders(0)))
+def test_every_encoder_refuses_a_stamp_a_time_cannot_hold(name):
+    for stamp in (FIRST_STAMP, -1, LAST_STAMP):     # the limits round-trip through rclpy
+        assert _encoders(stamp)[name]() == [stamp], stamp
+    for stamp in (LAST_STAMP + 1, 2 ** 32 * 10 ** 9 - 1, FIRST_STAMP - 1, 2 ** 70):
+        with pytest.raises(MessageError, match=f'stamp {stamp} ns is outside'):
+            _encoders(stamp)[name]()                # it would wrap to another time
+
+
+def test_point_cloud_refuses_organ_ids_its_field_cannot_hold():
+    positions = np.zeros((3, 3))
+    ids = point_cloud_arrays(_wire(point_cloud(positions, np.array([0, 7, 65535]), 0, 's')))[1]
+    assert ids.tolist() == [0, 7, 65535]
+    for bad in ([0, 65536, 1], [-1, 0, 1]):
+        with pytest.raises(MessageError, match='uint16 organ_id'):
+            point_cloud(positions, np.array(bad), 0, 's')
+
+
+@pytest.mark.parametrize('offsets', [[0, 0], [0, 0, 0], [0]])  # no organ has a triangle; none
+def test_marker_array_of_organs_without_triangles(offsets):
+    k = len(offsets) - 1
+    names = [f'organ{o}' for o in range(k)]
+    encoder = MarkerArrayEncoder(np.zeros((0, 3), int), offsets, np.ones((k, 3)), names, 'scene')
+    data = encoder.encode(np.zeros((4, 3)), 42)
+    expected = _wire(_naive_marker_array(np.zeros((4, 3)), np.zeros((0, 3), int), offsets,
+                                         np.ones((k, 3)).tolist(), names, 'scene', 42))
+    assert deserialize_message(data, MarkerArray) == expected
+    assert [(m.ns, len(m.points)) for m in expected.markers] == [(n, 0) for n in names]

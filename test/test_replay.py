@@ -1,6 +1,8 @@
 """`haptic-anatomy replay` over real DDS: the recorded bytes come back with their timing (rate 2
-halves the span), their QoS and topic selection; `--loop` repeats; bad files exit with status 2
-and a message, never a traceback; `recover` from the command line."""
+halves the span), their QoS and topic selection; `--loop` repeats, a round lasting a second at
+least; replay refuses topics that another node publishes; bad files and arguments exit with
+status 2 and a message, Ctrl-C at any moment with 130, never a traceback; `recover` from the
+command line."""
 from __future__ import annotations
 
 import signal
@@ -140,6 +142,98 @@ def test_loop_plays_again_until_interrupted(session, listener):
         assert run[0] <= 2 and run[-1] >= N - 3 and len(run) >= 0.95 * N     # a whole round
 
 
+def test_replay_refuses_topics_that_another_node_publishes(session, listener):
+    """A running workstation publishes the topics: replay would feed it recorded poses and force
+    commands. It refuses before publishing anything, and plays once the other publisher is gone."""
+    path, sent = session
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('live_bridge', context=context)
+    try:
+        live = node.create_publisher(WrenchStamped, '/servo_cf', 10)
+        proc = cli('replay', path)
+        received, _ = listener(proc)
+        out, err = proc.communicate(timeout=10)
+        assert proc.returncode == 2, err
+        assert err.startswith('haptic-anatomy replay: error: another node already publishes '
+                              '/servo_cf on ROS domain ') and err.count('\n') == 1, err
+        assert err.rstrip().endswith('stop the workstation, set another ROS_DOMAIN_ID, or leave '
+                                     'these topics out with --topics'), err
+        assert received == {'/measured_cp': [], '/servo_cf': []}    # nothing of the file
+        node.destroy_publisher(live)
+        proc = cli('replay', path, '--topics', '/servo_cf')
+        received, _ = listener(proc)
+        out, err = proc.communicate(timeout=10)
+        assert proc.returncode == 0, err
+        assert [data for _, data in received['/servo_cf']] == sent['/servo_cf']
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def test_loop_rounds_last_a_second_at_least(tmp_path, listener):
+    """A selection whose messages all have one time (here one message) is sent once a round, and
+    a round lasts MIN_ROUND_S = 1 s at least: not as fast as the CPU allows."""
+    path = tmp_path / 'one_time.mcap'
+    pose = bytes(serialize_message(pose_stamped(np.zeros(3), np.array([0, 0, 0, 1.0]), T0, 'd')))
+    with SessionWriter(path) as writer:
+        poses = writer.add_topic('/measured_cp', 'geometry_msgs/msg/PoseStamped',
+                                 qos_profiles_yaml([QOS]))
+        wrenches = writer.add_topic('/servo_cf', 'geometry_msgs/msg/WrenchStamped',
+                                    qos_profiles_yaml([QOS]))
+        writer.add_message(poses, T0, T0, pose)
+        for k in range(N):
+            writer.add_message(wrenches, T0 + k * 10_000_000, T0, bytes(serialize_message(
+                wrench_stamped(np.zeros(3), np.zeros(3), T0, 'd'))))
+    proc = cli('replay', path, '--loop', '--topics', '/measured_cp')
+    try:
+        received, _ = listener(proc, until=lambda got: got['/measured_cp'] and (
+            time.monotonic() - got['/measured_cp'][0][0] > 3.5))
+    finally:
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=10)
+    assert proc.returncode == 130 and 'Traceback' not in err, err
+    times = np.array([t for t, _ in received['/measured_cp']])
+    assert {data for _, data in received['/measured_cp']} == {pose}
+    assert 3 <= len(times) <= 5, len(times)     # rounds at 0, 1, 2, 3 s (best effort: one lost)
+    assert np.diff(times).min() > 0.9
+
+
+def _mapped(pid: int, library: str) -> bool:
+    """Whether process ``pid`` has a shared library of this name loaded."""
+    try:
+        return library in Path(f'/proc/{pid}/maps').read_text()
+    except OSError:     # it has ended
+        return False
+
+
+@pytest.mark.parametrize('after', [0.0, 0.1, 0.3, 1.0])
+def test_ctrl_c_at_any_moment_ends_quietly(session, after):
+    """Ctrl-C ``after`` s once rclpy's libraries load (the subcommand module's import, which
+    takes about 0.5 s), then during its arguments, file reading and discovery: status 130, no
+    traceback (Ctrl-C during playback: test_loop_plays_again_until_interrupted)."""
+    proc = cli('replay', session[0], '--loop')
+    deadline = time.monotonic() + 30
+    while not _mapped(proc.pid, 'librcl.so') and proc.poll() is None:
+        assert time.monotonic() < deadline, 'rclpy never loaded'
+        time.sleep(0.001)
+    time.sleep(after)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and 'Traceback' not in err and 'KeyboardInterrupt' not in err, \
+        (proc.returncode, err)
+
+
+def _with_deadline(tmp_path: Path, deadline: tuple[int, int]) -> Path:
+    """A session whose /measured_cp publishers offered this deadline (sec, nsec)."""
+    path = tmp_path / 'deadline.mcap'
+    with SessionWriter(path) as writer:
+        poses = writer.add_topic('/measured_cp', 'geometry_msgs/msg/PoseStamped',
+                                 qos_profiles_yaml([dict(QOS, deadline=deadline)]))
+        writer.add_message(poses, T0, T0, bytes(serialize_message(PoseStamped())))
+    return path
+
+
 def _cut(path: Path, tmp_path: Path) -> Path:
     cut = tmp_path / 'cut.mcap'
     cut.write_bytes(path.read_bytes()[:path.stat().st_size // 2])
@@ -152,7 +246,14 @@ def _cut(path: Path, tmp_path: Path) -> Path:
      'not an MCAP file'),
     (lambda p, t: t / 'missing.mcap', (), 'no such file'),
     (lambda p, t: p, ('--topics', '/tool_pose'), 'no topic /tool_pose'),
-    (lambda p, t: p, ('--rate', '0'), '--rate must be > 0'),
+    (lambda p, t: p, ('--rate', '0'), '--rate must be from 0.001 to 1e+06, not 0.0'),
+    (lambda p, t: p, ('--rate=1e-300',), '--rate must be from 0.001 to 1e+06, not 1e-300'),
+    (lambda p, t: p, ('--rate', 'inf'), '--rate must be from 0.001 to 1e+06, not inf'),
+    (lambda p, t: _with_deadline(t, (99999999999999, 0)),
+     (), "topic /measured_cp: recorded QoS deadline {'sec': 99999999999999, 'nsec': 0} is longer "
+         'than a duration holds'),
+    (lambda p, t: _with_deadline(t, (-1, 0)),
+     (), "topic /measured_cp: recorded QoS deadline {'sec': -1, 'nsec': 0} is negative"),
 ])
 def test_bad_input_exits_with_status_2_and_a_message(session, tmp_path, make, args, problem):
     path = make(session[0], tmp_path)
