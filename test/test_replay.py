@@ -34,7 +34,8 @@ N = 100  # per topic, 100 Hz: a 0.99 s recording
 def cli(*args: str, **kwargs) -> subprocess.Popen:
     """The CLI as the user runs it."""
     return subprocess.Popen([sys.executable, '-m', 'soft_tissue_sim.cli', *map(str, args)],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            **kwargs)
 
 
 @pytest.fixture(scope='module')
