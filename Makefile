@@ -11,7 +11,8 @@ DEPS := $(VENV)/.deps-installed
 SOURCES := $(shell find soft_tissue_sim haptic_bridge msgs_util config launch -type f \
                  -not -path '*/__pycache__/*' 2>/dev/null)
 
-$(DEPS): requirements.txt
+# requirements.txt includes requirements-libraries.txt (-r): a change of either reinstalls.
+$(DEPS): requirements.txt requirements-libraries.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --disable-pip-version-check -r requirements.txt
 	touch $(DEPS)

@@ -1,20 +1,26 @@
 """ament_python package of the haptic anatomy workstation."""
+import xml.etree.ElementTree as ET
 from glob import glob
+from pathlib import Path
 
 from setuptools import find_packages, setup
 
 PACKAGE = 'haptic_anatomy'
+#: package.xml holds the version (soft_tissue_sim/__init__.py repeats it; test_package checks)
+VERSION = ET.parse(Path(__file__).resolve().with_name('package.xml')).getroot().findtext('version')
 
 setup(
     name=PACKAGE,
-    version='0.1.0',
+    version=VERSION,
     packages=find_packages(include=['soft_tissue_sim*', 'haptic_bridge*', 'msgs_util*']),
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
-        ('share/' + PACKAGE, ['package.xml']),
+        ('share/' + PACKAGE, ['package.xml', 'LICENSE']),
         ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
         ('share/' + PACKAGE + '/config/scenes', glob('config/scenes/*.yaml')),
         ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
+        # the sample session (2.4 MB) and what it is, for resimulate, grade and replay
+        ('share/' + PACKAGE + '/bags', ['bags/sample_session.mcap', 'bags/README.md']),
     ],
     install_requires=['setuptools'],
     zip_safe=False,

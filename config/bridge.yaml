@@ -1,11 +1,14 @@
 # haptic_bridge parameters: `haptic_bridge --ros-args --params-file config/bridge.yaml`.
 # Every parameter is described, with its range, by `ros2 param describe /haptic_bridge NAME`.
+# A lab's own device: a file of its own loaded after this one (`--params-file` again, or the
+# launch file's bridge_params:=FILE) that sets what differs (README.md: "Connecting a real
+# device").
 # Frames: device = the stylus frame of measured_cp (a Geomagic Touch: x right, y up, z toward the
 # user); scene = the organs' frame of the default scene (RAS: x patient right, y anterior, z
 # superior; the patient lies supine, so anterior is up, like the device's y).
 haptic_bridge:
   ros__parameters:
-    device_frame: device
+    device_frame: device                # the driver's header.frame_id (other frames: refused)
     scene_frame: scene
     # p_scene = scale * R(rotation_rpy) p_device + offset, clamped into the workspace box.
     # A Touch workspace (about 16 x 12 x 7 cm) at scale 2 spans the 33 x 24 cm abdomen.

@@ -2,21 +2,15 @@
 # config/bridge.yaml and config/virtual_device.yaml (each node reads its own section; the demo
 # reads all of them and its own `demo` section).
 #
-# The probing target. The fixed target of config/virtual_device.yaml cannot follow the scene (it
-# missed the default scene's organs once they moved), so the demo computes it from the built
-# model: the tool centre touching the middle of the face of `probe_organ` that the press
-# direction reaches first with no other tissue in the way, mapped into the device frame through
-# the bridge's scale, rotation and offset; it is passed to the virtual device as `target`.
-# An empty probe_organ keeps the virtual device's own target.
+# The probing target. The fixed target of config/virtual_device.yaml cannot follow the scene, so
+# the demo computes it from the built model: the tool centre touching the middle of the face of
+# `probe_organ` that the press direction reaches first with no other tissue in the way, mapped
+# into the device frame through the bridge's scale, rotation and offset; it is passed to the
+# virtual device as `target`. The press direction, approach and depth are those of
+# config/virtual_device.yaml. An empty probe_organ keeps the virtual device's own target.
 demo:
   ros__parameters:
     probe_organ: liver
-
-virtual_device:
-  ros__parameters:
-    press_direction: [0.0, -1.0, 0.0]   # downward (device y is up, scene y is anterior)
-    approach: 0.01                      # m, device frame (2 cm in the scene at scale 2)
-    depth: 0.004                        # m, device frame (8 mm in the scene)
 
 simulator:
   ros__parameters:

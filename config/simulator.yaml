@@ -18,7 +18,7 @@ simulator:
     tool_radius: 0.008          # m (sphere, capsule). Contact is with the particles: a tool
                                 # smaller than their spacing (8 mm on the default scene's
                                 # liver) holds one at a time and slips in between them when
-                                # pressed about its radius deep (5 mm: at 6 mm)
+                                # pressed about its radius deep
     tool_length: 0.02           # m (capsule: along the tool's +z, toward the hand)
     tool_mesh: ''               # closed mesh file in the tool frame (tool_shape mesh)
     tool_mesh_units: m          # m, cm or mm

@@ -2,8 +2,9 @@
 
 Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`):
 
-- in  ``measured_cp`` (geometry_msgs/PoseStamped, device frame, m; best effort, depth 1): the
-  stylus pose (CRTK name). Every message is answered by one ``servo_cf`` message.
+- in  ``measured_cp`` (geometry_msgs/PoseStamped, frame ``device_frame``, m; taken best effort,
+  depth 1, so a reliable or a best-effort publisher matches): the stylus pose (CRTK name). Every
+  message is answered by one ``servo_cf`` message.
 - out ``tool_pose`` (geometry_msgs/PoseStamped, frame ``scene_frame``, stamped with the device
   pose's stamp, or with the bridge's ``time.time_ns()`` if the device pose's stamp is 0): the
   mapped tool pose, the simulator's displacement constraint. Not published
@@ -15,12 +16,16 @@ Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`):
   Feedback stamped before the tool poses of the last ``feedback_timeout`` or after the latest one
   is refused (:mod:`.safety`, rule 1): a replayed recording, or a simulator answering poses of
   another bridge or none, never reaches the device.
-- out ``servo_cf`` (geometry_msgs/WrenchStamped, frame ``device_frame``; best effort, depth 1): the
-  filtered device wrench (CRTK name), stamped with the stamp of the device pose it answers.
+- out ``servo_cf`` (geometry_msgs/WrenchStamped, frame ``device_frame``; offered reliable, depth
+  1, ``COMMAND_QOS``: a driver subscribing reliable, the rclpy/rclcpp default, or best effort
+  gets it): the filtered device wrench (CRTK name), stamped with the stamp of the device pose it
+  answers.
 - out ``servo_cf_wrench`` (geometry_msgs/Wrench) if ``wrench_adapter``, for drivers that take an
   unstamped wrench (Touch X); out ``servo_cf_array`` (std_msgs/Float64MultiArray, [fx fy fz] or
-  [fx fy fz tx ty tz]) if ``array_adapter`` is 3 or 6 (Force Dimension through ros2_control).
-- in  ``joy`` (sensor_msgs/Joy; best effort) if ``clutch_button`` >= 0: the clutch.
+  [fx fy fz tx ty tz]) if ``array_adapter`` is 3 or 6 (Force Dimension through ros2_control's
+  forward_command_controller, which subscribes reliable); both with the QoS of ``servo_cf``.
+- in  ``joy`` (sensor_msgs/Joy; taken best effort, depth 10: any publisher matches) if
+  ``clutch_button`` >= 0: the clutch, held while that button is pressed.
 - out ``workspace`` (visualization_msgs/Marker, scene frame; reliable, transient local): the
   workspace box, once.
 - out ``/diagnostics`` (diagnostic_msgs/DiagnosticArray) at ``diagnostics_rate`` if > 0.
@@ -58,7 +63,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker
 
 from msgs_util.convert import StampedCodec, wrench, wrench_array
-from msgs_util.nodes import (EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS, declare,
+from msgs_util.nodes import (COMMAND_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS, declare,
                              declare_vector, run_node)
 from soft_tissue_sim.errors import InputError
 
@@ -67,7 +72,8 @@ from .safety import SafetyFilter, SafetyLimits
 
 #: s between two warnings of the same kind
 WARN_PERIOD_S = 1.0
-#: How often the zero wrench is sent on shutdown, and how far apart (s): best effort may drop one.
+#: How often the zero wrench is sent on shutdown, and how far apart (s): a best-effort driver may
+#: drop one.
 SHUTDOWN_REPEATS, SHUTDOWN_GAP_S = 3, 0.01
 #: Buttons: best effort so that any publisher matches (joy_node publishes reliable), depth 10.
 BUTTON_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -164,10 +170,10 @@ class HapticBridge(Node):
         self._ramping = False                    # watchdog is sending the ramp to zero
 
         self._tool_pub = self.create_publisher(PoseStamped, 'tool_pose', RECORD_QOS)
-        self._servo_pub = self.create_publisher(WrenchStamped, 'servo_cf', STREAM_QOS)
-        self._wrench_pub = (self.create_publisher(Wrench, 'servo_cf_wrench', STREAM_QOS)
+        self._servo_pub = self.create_publisher(WrenchStamped, 'servo_cf', COMMAND_QOS)
+        self._wrench_pub = (self.create_publisher(Wrench, 'servo_cf_wrench', COMMAND_QOS)
                             if wrench_adapter else None)
-        self._array_pub = (self.create_publisher(Float64MultiArray, 'servo_cf_array', STREAM_QOS)
+        self._array_pub = (self.create_publisher(Float64MultiArray, 'servo_cf_array', COMMAND_QOS)
                            if self._array_components else None)
         # CDR bytes in and out of the haptic-rate topics (msgs_util.convert.StampedCodec)
         self._device_pose = StampedCodec(PoseStamped, self.device_frame)
@@ -376,7 +382,8 @@ def _age(seconds: float) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_node(HapticBridge, argv, description=__doc__.splitlines()[0])
+    return run_node(HapticBridge, argv, description=__doc__.splitlines()[0],
+                    params_file='bridge.yaml')
 
 
 if __name__ == '__main__':

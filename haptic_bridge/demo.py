@@ -13,7 +13,12 @@ recorder takes the simulator's steps and the tool poses, so that the session fil
 (``--record DIR``, default ``sessions/``) holds every step from the first and re-simulates
 exactly; after the run the session is graded with the default rubric and the summary names the
 HTML report written beside it. It runs on its own ROS domain (``--domain-id``, default
-100 + pid % 100) with localhost-only discovery, so it never talks to another graph.
+1 + pid % 100: the ROS 2 docs call domains 0-101 safe on Linux, whose ephemeral ports
+32768-60999 hold the ports of domains 102-214, and 0 is the domain of every unconfigured ROS
+graph) with localhost-only discovery. Before starting a node it looks at that domain for
+:data:`DOMAIN_CHECK_S` seconds and refuses (exit 2, naming what it found) if another process
+has a node or topic there: its bridge would take that graph's device poses, and that graph's
+device would feel this demo's forces.
 
 This process is a ROS node too (:class:`Monitor`): once the loop device -> bridge -> simulator is
 closed (a feedback wrench answers a device pose), it watches ``measured_cp``, ``servo_cf``,
@@ -87,11 +92,24 @@ RECORDER, DEVICE = 'session_recorder', 'virtual_device'
 DEFAULT_RECORD_DIR = Path('sessions')
 DEFAULT_DURATION_S = 10.0
 STARTUP_TIMEOUT_S = 60.0
-#: s after SIGINT: SIGTERM to a child still running, then SIGKILL
-STOP_GRACE_S, STOP_TIMEOUT_S = 2.0, 10.0
+#: s after SIGINT: SIGTERM to a child still running, then SIGKILL (a node's clean shutdown
+#: took over 2 s on this machine under load, and the SIGTERM then cut its exit short)
+STOP_GRACE_S, STOP_TIMEOUT_S = 5.0, 10.0
 #: s to wait for the simulator's diagnostics after the run
 DIAGNOSTICS_TIMEOUT_S = 5.0
 LOG_TAIL_LINES = 25
+#: The default ROS domain is DEFAULT_DOMAINS[pid % len(DEFAULT_DOMAINS)].
+DEFAULT_DOMAINS = range(1, 101)
+#: s of discovery before the domain counts as free. Measured on this machine (Fast DDS,
+#: localhost, 70 fresh processes): a node of another process was seen within 0.52 s of rclpy.init
+#: in 59, and in the other 11 only at that participant's next periodic announcement (every 3 s),
+#: 1.1-2.9 s after init.
+DOMAIN_CHECK_S = 3.5
+#: s to wait, once a topic of another process is seen, for the name of a node (node names come
+#: after the topics; a plain DDS participant has none)
+DOMAIN_SETTLE_S = 1.0
+#: names of another graph's nodes and topics given in the DomainInUse message
+DOMAIN_LISTED = 6
 #: m of free path the probe needs before the surface it presses (its rest and approach)
 PROBE_REACH_M = 0.05
 #: The monitor's queue per stream (messages) and how often it is emptied (s).
@@ -103,6 +121,10 @@ class DemoFailed(Exception):
     """The workstation did not run through: the message says why, with the children's logs."""
 
 
+class DomainInUse(InputError):
+    """The demo's ROS domain already holds nodes or topics of another process."""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--duration', type=float, default=DEFAULT_DURATION_S, metavar='S',
                         help=f'seconds of probing to summarise (default {DEFAULT_DURATION_S:g})')
@@ -112,7 +134,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar='FILE', dest='params_files',
                         help='extra ROS parameter file for the nodes, loaded last (repeatable)')
     parser.add_argument('--domain-id', type=int, default=None, metavar='N',
-                        help='ROS domain of the demo (default: 100 + pid %% 100)')
+                        help='ROS domain of the demo, refused if another process uses it '
+                             '(default: 1 + pid %% 100)')
     parser.add_argument('--startup-timeout', type=float, default=STARTUP_TIMEOUT_S, metavar='S',
                         help=f'seconds for the nodes to close the loop (default '
                              f'{STARTUP_TIMEOUT_S:g})')
@@ -144,13 +167,15 @@ def run_workstation(scene: Path | None, duration: float, params_files: list[Path
 
     record : folder of the session file (None: no recorder)
 
-    Raises InputError for a bad scene, duration or parameter file (before anything starts),
+    Raises InputError for a bad scene, duration or parameter file, DomainInUse (an InputError)
+    if another process has nodes or topics on the ROS domain (both before anything starts),
     DemoFailed if the run does not go through, KeyboardInterrupt on Ctrl-C or SIGTERM; the
     children are stopped in every case.
     """
     if not (math.isfinite(duration) and duration > 0):
         raise InputError(f'--duration must be a positive number of seconds, got {duration}')
-    domain_id = 100 + os.getpid() % 100 if domain_id is None else domain_id
+    if domain_id is None:
+        domain_id = DEFAULT_DOMAINS[os.getpid() % len(DEFAULT_DOMAINS)]
     if not 0 <= domain_id <= 232:
         raise InputError(f'--domain-id must be 0 to 232, got {domain_id}')
     scene = (scene or default_scene()).resolve()
@@ -172,7 +197,6 @@ def run_workstation(scene: Path | None, duration: float, params_files: list[Path
     if record is not None:
         session_id = time.strftime('%Y%m%dT%H%M%SZ', time.gmtime()) + f'-demo{os.getpid()}'
         session = (record / f'session_{session_id}.mcap').resolve()
-        session.parent.mkdir(parents=True, exist_ok=True)
         overrides[RECORDER] = {'output': str(session), 'session_id': session_id,
                                'scene_path': str(scene), 'model_hash': model.hash,
                                'discovery_period': 0.1}
@@ -181,6 +205,19 @@ def run_workstation(scene: Path | None, duration: float, params_files: list[Path
         overrides['virtual_device'] = {'target': probe['target_device']}
         _log(f'probing {probe["organ"]} at scene {probe["target_scene"]} m '
              f'(device {probe["target_device"]} m)')
+    _log(f'looking for other nodes on ROS domain {domain_id} ...')
+    found = {kind: names for kind, names in zip(('nodes', 'topics'), domain_users(domain_id))
+             if names}
+    if found:
+        shown = '; '.join(f'{kind} {", ".join(names[:DOMAIN_LISTED])}'
+                          + (f' and {len(names) - DOMAIN_LISTED} more'
+                             if len(names) > DOMAIN_LISTED else '')
+                          for kind, names in found.items())
+        raise DomainInUse(f'ROS domain {domain_id} is in use by another process ({shown}): its '
+                          f'device poses and forces would mix with the demo\'s; choose a free '
+                          f'domain with --domain-id N (e.g. --domain-id {domain_id % 100 + 1})')
+    if session is not None:
+        session.parent.mkdir(parents=True, exist_ok=True)
     _INTERRUPTED.clear()
     previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     workstation = Workstation(domain_id, nodes, configs, extra, overrides)
@@ -210,6 +247,50 @@ def run_workstation(scene: Path | None, duration: float, params_files: list[Path
                    domain_id=domain_id, probe=probe, exit_codes=exits,
                    session_file=str(session) if session else None)
     return summary
+
+
+def domain_users(domain_id: int) -> tuple[list[str], list[str]]:
+    """What other processes have on ROS domain ``domain_id`` (localhost discovery): the full
+    names of their nodes and the topics where they have a publisher or subscription, each
+    sorted; both empty if nothing showed up within DOMAIN_CHECK_S of discovery. Once a topic is
+    seen it returns as soon as a node name is, within DOMAIN_SETTLE_S."""
+    context = _ros_context(domain_id)
+    node = Node(f'demo_domain_check_{os.getpid()}', context=context)
+    own = (node.get_name(), node.get_namespace())
+    try:
+        deadline = time.monotonic() + DOMAIN_CHECK_S
+        while True:
+            nodes, topics = _graph_of_others(node, own)
+            if nodes or time.monotonic() >= deadline:
+                return nodes, topics
+            if topics:
+                deadline = min(deadline, time.monotonic() + DOMAIN_SETTLE_S)
+            time.sleep(0.05)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def _graph_of_others(node: Node, own: tuple[str, str]) -> tuple[list[str], list[str]]:
+    """Nodes (full names) and topics (with an endpoint of a node that is not ``own``), sorted."""
+    nodes = sorted(f'{namespace.rstrip("/")}/{name}'
+                   for name, namespace in node.get_node_names_and_namespaces()
+                   if (name, namespace) != own)
+    topics = sorted(topic for topic, _ in node.get_topic_names_and_types()
+                    if any((e.node_name, e.node_namespace) != own
+                           for e in node.get_publishers_info_by_topic(topic)
+                           + node.get_subscriptions_info_by_topic(topic)))
+    return nodes, topics
+
+
+def _ros_context(domain_id: int) -> Context:
+    """An initialised rclpy context of this process on ``domain_id``, localhost discovery, with
+    no signal handlers (this process handles SIGINT and SIGTERM itself)."""
+    os.environ.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    context = Context()
+    rclpy.init(context=context, domain_id=domain_id,
+               signal_handler_options=SignalHandlerOptions.NO)
+    return context
 
 
 def grade_recording(session: Path) -> dict:
@@ -466,10 +547,7 @@ def _cpu_seconds(pid: int | str) -> float:
 def _monitor(workstation: Workstation, domain_id: int, duration: float,
              startup_timeout: float) -> dict:
     """Wait for the loop to close, watch it for ``duration`` s, return the measured figures."""
-    os.environ.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    context = Context()
-    rclpy.init(context=context, domain_id=domain_id,
-               signal_handler_options=SignalHandlerOptions.NO)
+    context = _ros_context(domain_id)
     executor = EventsExecutor(context=context)
     monitor = Monitor(context)
     executor.add_node(monitor)

@@ -12,7 +12,8 @@ With ``hand_model`` on, the stylus is not moved along the pattern directly: a ha
 and damper, :class:`HandModel`) pulls it toward the pattern's set-point while the device force
 pushes it, integrated at the publishing rate: the loop device -> bridge -> simulator -> bridge ->
 device is closed, and its stability is exercised without hardware. With it off, the pattern is
-played open loop.
+played open loop. A hand that its integration cannot hold at ``rate`` (:attr:`HandModel.max_dt`)
+is refused at start, naming the parameters and the limit.
 
 Nothing unsafe is published: poses are always finite; a hand state that goes non-finite or
 strays more than ``max_deviation`` from the set-point is reset onto the set-point (warned); device
@@ -34,7 +35,7 @@ from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.node import Node
 
 from msgs_util.convert import StampedCodec
-from msgs_util.nodes import STREAM_QOS, declare, declare_vector, run_node
+from msgs_util.nodes import STREAM_QOS, ParameterError, declare, declare_vector, run_node
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.trajectory import UNITS, Trajectory, read_trajectory
 
@@ -146,8 +147,21 @@ def _half_cosine(u: float, start: float, travel: float, duration: float) -> tupl
 class HandModel:
     """A hand holding the stylus: m x'' = k (x_set - x) + c (v_set - v) + F_device.
 
-    mass : kg; stiffness : N/m; damping : N s/m (all > 0). Integrated by semi-implicit Euler
-    (velocity, then position), stable for dt well under 2 sqrt(m / k) (0.045 s at the defaults).
+    mass : kg; stiffness : N/m; damping : N s/m (mass, stiffness > 0, damping >= 0).
+
+    Integrated by semi-implicit Euler (velocity, then position): with e = x - x_set and a fixed
+    set-point and force, one step of dt = h maps (e, v) by
+
+        [e']   [1 - h^2 k/m   h (1 - h c/m)] [e]
+        [v'] = [ -h k/m          1 - h c/m ] [v],   trace 2 - h^2 k/m - h c/m, det 1 - h c/m.
+
+    Both eigenvalues lie inside the unit circle (Jury: |det| < 1 and |trace| < 1 + det) iff
+    h c < 2 m and k h^2 + 2 c h < 4 m; the second implies the first. The step is therefore stable
+    iff dt < :meth:`max_dt` = 4 m / (c + sqrt(c^2 + 4 m k)), which is 2 sqrt(m / k) undamped and
+    less with damping (0.024 s at the defaults 0.1 kg, 200 N/m, 6 N s/m). At the limit an
+    eigenvalue reaches -1: the stylus flips from side to side of the set-point every step. The
+    limit is that of the hand alone; the device force (tissue felt through the bridge) stiffens
+    the closed loop further.
     """
 
     def __init__(self, mass: float, stiffness: float, damping: float,
@@ -158,6 +172,12 @@ class HandModel:
         self.mass, self.stiffness, self.damping = float(mass), float(stiffness), float(damping)
         self.position = np.array(position, dtype=float)    # (3,) m, device frame
         self.velocity = np.zeros(3)                         # (3,) m/s
+
+    @property
+    def max_dt(self) -> float:
+        """s, the longest stable step: 4 m / (c + sqrt(c^2 + 4 m k)) (see the class docstring)."""
+        m, k, c = self.mass, self.stiffness, self.damping
+        return 4.0 * m / (c + math.sqrt(c * c + 4.0 * m * k))
 
     def step(self, setpoint: np.ndarray, setpoint_velocity: np.ndarray, force: np.ndarray,
              dt: float) -> np.ndarray:
@@ -238,6 +258,13 @@ class VirtualDevice(Node):
         self._dt = 1.0 / rate
         start = self.pattern.setpoint(0.0)[0]
         self.hand = HandModel(mass, stiffness, damping, start) if use_hand else None
+        if self.hand is not None and not self._dt < self.hand.max_dt:
+            raise ParameterError(
+                f'{self.get_name()}: parameters hand_mass {mass:g} kg, hand_stiffness '
+                f'{stiffness:g} N/m and hand_damping {damping:g} N s/m make the hand model '
+                f'unstable at rate {rate:g} Hz: its step of {self._dt * 1e3:.3g} ms must be under '
+                f'4 m / (c + sqrt(c^2 + 4 m k)) = {self.hand.max_dt * 1e3:.3g} ms (raise '
+                f'hand_mass or rate, or lower hand_stiffness or hand_damping)')
         self.published = self.answered = self.resets = 0
         self._force = np.zeros(3)                    # N, device frame, last valid device wrench
         self._t_force = -math.inf                    # monotonic s of its arrival
@@ -323,7 +350,8 @@ class VirtualDevice(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_node(VirtualDevice, argv, description=__doc__.splitlines()[0])
+    return run_node(VirtualDevice, argv, description=__doc__.splitlines()[0],
+                    params_file='virtual_device.yaml')
 
 
 if __name__ == '__main__':

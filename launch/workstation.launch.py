@@ -3,14 +3,20 @@ with ``record:=true``, the session_recorder.
 
     ros2 launch haptic_anatomy workstation.launch.py [scene:=/path/scene.yaml]
         [virtual_device:=false]   # with a real device driver publishing measured_cp
+        [device_pose:=TOPIC] [device_wrench:=TOPIC] [device_array:=TOPIC] [joy:=TOPIC]
+        [bridge_params:=/path/my_device.yaml]
         [record:=true] [sessions:=/path/folder]
 
 Parameters come from the package share (config/simulator.yaml, config/bridge.yaml,
-config/virtual_device.yaml, config/recorder.yaml). The recorder records the simulator's model
-hash from the simulator's parameters; the session re-simulates exactly when the recorder is up
-before the first tool pose (``haptic-anatomy resimulate`` says when it is not). A real
-driver connects by remapping its topics onto measured_cp (PoseStamped in) and servo_cf
-(WrenchStamped out), e.g. ``device_pose:=/touch/measured_cp``.
+config/virtual_device.yaml, config/recorder.yaml); ``bridge_params`` is a lab's own parameter
+file of the bridge (device_frame, mapping, force limits, clutch: README.md, "Connecting a real
+device"), loaded after config/bridge.yaml, so it overrides what it sets. The recorder records the
+simulator's model hash from the simulator's parameters; the session re-simulates exactly when the
+recorder is up before the first tool pose (``haptic-anatomy resimulate`` says when it is not). A
+real driver connects by remapping its topics onto measured_cp (PoseStamped in), servo_cf
+(WrenchStamped out) or servo_cf_array (Float64MultiArray out, with the bridge's array_adapter:
+a ros2_control forward command controller), and joy (sensor_msgs/Joy in, the clutch), e.g.
+``device_pose:=/touch/measured_cp``.
 """
 import os
 
@@ -30,6 +36,10 @@ def generate_launch_description() -> LaunchDescription:
     scene = LaunchConfiguration('scene')
     device_pose = LaunchConfiguration('device_pose')
     device_wrench = LaunchConfiguration('device_wrench')
+    device_topics = [('measured_cp', device_pose), ('servo_cf', device_wrench),
+                     ('joy', LaunchConfiguration('joy'))]
+    bridge_config = os.path.join(config, 'bridge.yaml')
+    bridge_topics = [*device_topics, ('servo_cf_array', LaunchConfiguration('device_array'))]
     return LaunchDescription([
         DeclareLaunchArgument('scene', default_value=os.path.join(config, 'scenes', 'default.yaml'),
                               description='scene file the simulator loads'),
@@ -39,6 +49,15 @@ def generate_launch_description() -> LaunchDescription:
                               description='topic of the device pose (PoseStamped)'),
         DeclareLaunchArgument('device_wrench', default_value='servo_cf',
                               description='topic of the device wrench (WrenchStamped)'),
+        DeclareLaunchArgument('device_array', default_value='servo_cf_array',
+                              description='topic of the device force as Float64MultiArray (the '
+                                          'bridge parameter array_adapter: 3 or 6)'),
+        DeclareLaunchArgument('joy', default_value='joy',
+                              description='topic of the device buttons (sensor_msgs/Joy): the '
+                                          'clutch, with the bridge parameter clutch_button'),
+        DeclareLaunchArgument('bridge_params', default_value=bridge_config,
+                              description='a parameter file of the bridge loaded after '
+                                          'config/bridge.yaml (default: that file alone)'),
         DeclareLaunchArgument('record', default_value='false',
                               description='record the session (session_recorder)'),
         DeclareLaunchArgument('sessions', default_value='.',
@@ -47,13 +66,12 @@ def generate_launch_description() -> LaunchDescription:
              output='screen', parameters=[os.path.join(config, 'recorder.yaml'),
                                           {'scene_path': scene,
                                            'output_dir': LaunchConfiguration('sessions')}],
-             remappings=[('measured_cp', device_pose), ('servo_cf', device_wrench)],
-             condition=IfCondition(LaunchConfiguration('record'))),
+             remappings=device_topics, condition=IfCondition(LaunchConfiguration('record'))),
         Node(package=PACKAGE, executable='simulator', name='simulator', output='screen',
              parameters=[os.path.join(config, 'simulator.yaml'), {'scene': scene}]),
         Node(package=PACKAGE, executable='haptic_bridge', name='haptic_bridge', output='screen',
-             parameters=[os.path.join(config, 'bridge.yaml')],
-             remappings=[('measured_cp', device_pose), ('servo_cf', device_wrench)]),
+             parameters=[bridge_config, LaunchConfiguration('bridge_params')],
+             remappings=bridge_topics),
         Node(package=PACKAGE, executable='virtual_device', name='virtual_device',
              output='screen', parameters=[os.path.join(config, 'virtual_device.yaml')],
              remappings=[('measured_cp', device_pose), ('servo_cf', device_wrench)],

@@ -6,7 +6,8 @@ Measured with the rclpy wheels of this project (MEASURED.md): the EventsExecutor
 slower and the MultiThreadedExecutor collapses. :func:`run_node` is the one main() of every node:
 
     def main(argv=None):
-        return run_node(MyNode, argv, description='what the node does')
+        return run_node(MyNode, argv, description='what the node does',
+                        params_file='my_node.yaml')
 
 Shutdown: rclpy's own signal handler invalidates the context before Python sees the
 KeyboardInterrupt, after which nothing can be published. :func:`run_node` therefore installs plain
@@ -43,6 +44,18 @@ from soft_tissue_sim.errors import InputError
 STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                         reliability=ReliabilityPolicy.BEST_EFFORT,
                         durability=DurabilityPolicy.VOLATILE)
+
+#: Commands to a device (the bridge's servo_cf and its adapters): newest sample only, reliable. A
+#: reliable writer matches a reliable reader (what rclpy and rclcpp give for
+#: ``create_subscription(type, topic, depth)``, and what ros2_control's
+#: forward_command_controller asks for) and a best-effort one, toward which it behaves as best
+#: effort; a best-effort writer matches best-effort readers only. With a history of one it never
+#: blocks: a newer command replaces one not yet acknowledged. Measured (bench/latency.py): no cost
+#: toward a best-effort reader (the virtual device); a reliable one acknowledges every sample
+#: (the session recorder: about 2 % of a core more, :mod:`msgs_util.recorder_node`).
+COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
 
 #: Static data published once (rest topology, workspace): late joiners still receive it.
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
@@ -140,13 +153,50 @@ def spin_until(executor: EventsExecutor, done: Callable[[], bool], timeout_s: fl
     return True
 
 
+class _NodeArgumentParser(argparse.ArgumentParser):
+    """A node's parser: its ``--help`` ends with :func:`parameters_help` of the node's parameter
+    file, looked up only when the help is shown."""
+
+    def __init__(self, params_file: str, **kwargs) -> None:
+        super().__init__(formatter_class=argparse.RawDescriptionHelpFormatter, **kwargs)
+        self.params_file = params_file
+
+    def format_help(self) -> str:
+        self.epilog = parameters_help(self.params_file)
+        return super().format_help()
+
+
+def parameters_help(params_file: str) -> str:
+    """How to give parameters to the node whose parameter file is ``config/<params_file>`` of the
+    package: that file's path (the source tree's, else the installed share's:
+    :func:`soft_tissue_sim.simulator_node.share_path`), the ROS arguments, and
+    ``ros2 param describe``, with the node name the file's first key gives."""
+    import yaml
+    # imported here, for --help only: the module loads the whole engine (about 2 s)
+    from soft_tissue_sim.simulator_node import PACKAGE, share_path
+    path = share_path('config', params_file)
+    try:
+        node = next(iter(yaml.safe_load(path.read_text()) or {}), 'NODE')
+    except (OSError, yaml.YAMLError):
+        node = 'NODE'
+    return (f'parameters (read-only: set at start-up) follow --ros-args:\n'
+            f'  --ros-args --params-file FILE.yaml -p NAME:=VALUE ...\n'
+            f'this node\'s parameter file, each parameter commented:\n  {path}\n'
+            f'(installed in <prefix>/share/{PACKAGE}/config/; in a colcon workspace\n'
+            f'install/{PACKAGE}/share/{PACKAGE}/config/{params_file})\n'
+            f'each parameter of the running node, with its unit and range:\n'
+            f'  ros2 param describe /{node} NAME')
+
+
 def run_node(make_node: Callable[[], Node], argv: Sequence[str] | None = None, *,
-             description: str = '') -> int:
+             description: str = '', params_file: str) -> int:
     """The main() of a workstation node: init, spin until SIGINT/SIGTERM, clean shutdown.
 
     make_node : builds the node after rclpy.init (parameters come from ``--ros-args``)
     argv : full argument list including the program name (default: sys.argv)
     description : shown by ``--help``; the node takes no arguments of its own besides ROS ones
+    params_file : the name of the node's parameter file in the package's ``config/``
+        (``bridge.yaml``), which ``--help`` names with its path (:func:`parameters_help`)
 
     Returns the exit status: the node's ``exit_status`` attribute (0 if it has none) after a
     signal or external shutdown, 2 if the node refused its parameters (the message is printed,
@@ -155,10 +205,8 @@ def run_node(make_node: Callable[[], Node], argv: Sequence[str] | None = None, *
     other nodes (``/**``), so it does not stop the node.
     """
     args = list(sys.argv if argv is None else argv)
-    parser = argparse.ArgumentParser(prog=args[0].rsplit('/', 1)[-1] if args else None,
-                                     description=description,
-                                     epilog='ROS arguments follow --ros-args, e.g. '
-                                            '--ros-args --params-file config/bridge.yaml')
+    parser = _NodeArgumentParser(params_file, prog=args[0].rsplit('/', 1)[-1] if args else None,
+                                 description=description)
     parser.parse_args(rclpy.utilities.remove_ros_args(args)[1:])
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     # The handler only sets a flag: an exception raised inside a callback would be swallowed by

@@ -22,9 +22,11 @@ subscriptions live on a second node, ``<name>_io``, that no executor spins; a ti
 drains them every ``poll_period`` (50 ms) with ``take_message`` and writes the batch in
 receive-time order. Nothing is late for it: the times come from the middleware, not from when the
 batch is taken; the reader history (``history_depth``) holds what arrives in between. Measured
-(bench/sessions.py, 1 kHz pose + 1 kHz wrench + 60 Hz 5000-point cloud): 6-7 % of a core
-(7-8.5 % at a 10 ms poll), of which 2-4.6 % is Fast DDS's receive thread and 2.5 % this Python
-code (about 12 us a message).
+(bench/sessions.py, 1 kHz pose + 1 kHz wrench + 60 Hz 5000-point cloud, five runs of 20 s on
+the shared 2-core machine): 5.4-6.7 % of a core with every stream best effort, as that bench
+publishes them; 6.8-10.6 % (median 7.7) with the wrench reliable, depth 1, as the bridge offers
+``servo_cf`` (the recorder then takes it reliable, and acknowledges it). An earlier measurement
+put about 2.5 % in this Python code (about 12 us a message), the rest in Fast DDS's threads.
 
 Each file starts with a ``haptic_anatomy_session`` metadata record (session id, scene path and
 hash, model hash, the recorder's parameters, software version, ``session_format``) and the scene
@@ -395,7 +397,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # a file-size limit must end the recording with an error, not kill the process
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     return run_node(SessionRecorder, argv, description='Record the workstation topics to an MCAP '
-                    'session file (rosbag2 layout).')
+                    'session file (rosbag2 layout).', params_file='recorder.yaml')
 
 
 if __name__ == '__main__':

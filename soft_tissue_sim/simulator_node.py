@@ -549,7 +549,8 @@ def _period(rate: float) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_node(Simulator, argv, description=__doc__.splitlines()[0])
+    return run_node(Simulator, argv, description=__doc__.splitlines()[0],
+                    params_file='simulator.yaml')
 
 
 if __name__ == '__main__':

@@ -20,6 +20,7 @@ from rclpy.context import Context
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Joy
 from std_msgs.msg import Float64MultiArray
@@ -87,9 +88,13 @@ class Probe(Node):
         self.tool[stamp] = (p, q, frame)
         self.tool_stamp = stamp
 
-    def send_pose(self, position, quaternion=IDENTITY, frame='device', stamp=None) -> int:
+    def next_stamp(self) -> int:
+        """A device pose stamp after every one sent so far (ns)."""
         self._stamp += 1_000_000
-        stamp = self._stamp if stamp is None else stamp
+        return self._stamp
+
+    def send_pose(self, position, quaternion=IDENTITY, frame='device', stamp=None) -> int:
+        stamp = self.next_stamp() if stamp is None else stamp
         self.sent_at[stamp] = time.monotonic()
         self.pose_pub.publish(pose_stamped(np.asarray(position, float),
                                            np.asarray(quaternion, float), stamp, frame))
@@ -223,6 +228,54 @@ def test_pose_in_gives_tool_pose_in_scene_and_rotated_wrench_in_device_frame(gra
     spin_until(executor, lambda: probe.adapters['wrench'] and probe.adapters['array'], 1.0)
     assert probe.adapters['wrench'][-1].force.x == pytest.approx(1.5)
     np.testing.assert_allclose(probe.adapters['array'][-1].data, [1.5, 0, 0, 0, 0, 0], atol=1e-12)
+
+
+def test_a_driver_with_default_qos_gets_the_wrenches_and_is_heard(graph):
+    # A driver written the usual way, create_publisher/create_subscription(type, topic, 10): its
+    # subscriptions are reliable, as is ros2_control's forward_command_controller's. The bridge's
+    # device outputs were best effort, which matches no reliable reader: no force at all reached
+    # such a driver. Its reliable measured_cp, and a best-effort joy, are heard.
+    executor, bridge, probe = graph(**FAST, wrench_adapter=True, array_adapter=3, clutch_button=0)
+    driver = Node('driver', context=probe.context)
+    executor.add_node(driver)
+    stamped: dict[int, np.ndarray] = {}              # pose stamp -> servo_cf force, N
+    unstamped: list[Wrench] = []
+    arrays: list[Float64MultiArray] = []
+
+    def on_servo_cf(msg: WrenchStamped) -> None:
+        force, _, stamp, _ = wrench_stamped_from_msg(msg)
+        stamped[stamp] = force
+
+    try:
+        poses = driver.create_publisher(PoseStamped, 'measured_cp', 10)
+        joy = driver.create_publisher(Joy, 'joy', QoSProfile(
+            depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+        driver.create_subscription(WrenchStamped, 'servo_cf', on_servo_cf, 10)
+        driver.create_subscription(Wrench, 'servo_cf_wrench', unstamped.append, 10)
+        driver.create_subscription(Float64MultiArray, 'servo_cf_array', arrays.append, 10)
+        assert spin_until(executor, lambda: poses.get_subscription_count() == 1
+                          and joy.get_subscription_count() == 1, CONNECT_TIMEOUT)
+        deadline = time.monotonic() + CONNECT_TIMEOUT
+        force = None
+        while force is None or not np.allclose(force, [0.0, 0.0, 0.5]):
+            assert time.monotonic() < deadline, \
+                (f'the driver received {len(stamped)} servo_cf, the best-effort probe '
+                 f'{len(probe.by_stamp)}')
+            probe.send_feedback((0.0, 0.0, 0.5))
+            stamp = probe.next_stamp()
+            poses.publish(pose_stamped(np.zeros(3), np.array(IDENTITY), stamp, 'device'))
+            spin_until(executor, lambda: stamp in stamped, REPLY_TIMEOUT)
+            force = stamped.get(stamp)
+        # the driver's reliable poses were heard: answered to the best-effort probe too
+        assert spin_until(executor, lambda: stamp in probe.by_stamp, REPLY_TIMEOUT)
+        assert spin_until(executor, lambda: unstamped and arrays, REPLY_TIMEOUT)
+        assert unstamped[-1].force.z == pytest.approx(0.5)
+        np.testing.assert_allclose(arrays[-1].data, [0.0, 0.0, 0.5])
+        joy.publish(Joy(buttons=[1]))          # the clutch, from a best-effort publisher
+        assert spin_until(executor, lambda: bridge.clutch, REPLY_TIMEOUT)
+    finally:
+        executor.remove_node(driver)
+        driver.destroy_node()
 
 
 def test_force_clamp_and_rate_limit_hold(graph):

@@ -14,8 +14,12 @@ import time
 from pathlib import Path
 
 import pytest
+import rclpy
+from geometry_msgs.msg import PoseStamped, WrenchStamped
+from rclpy.context import Context
 
 from msgs_util import reading
+from msgs_util.nodes import STREAM_QOS
 from msgs_util.resimulate import resimulate
 from soft_tissue_sim.builder import model_for_scene
 from test_simulator_node import TOOL_RADIUS, write_scene
@@ -151,3 +155,34 @@ def test_ctrl_c_stops_every_child_and_closes_the_recording(scene, tmp_path):
     assert_gone(children_of(err).values())
     summary = reading.read_summary(next(tmp_path.glob('session_*.mcap')))   # closed: complete
     assert summary.message_counts()['/physics_step'] > 0
+
+
+def test_a_domain_in_use_is_refused_before_any_node_starts(scene):
+    """Another station's device on the demo's domain (a node publishing measured_cp): the demo
+    starts no node, says in one line what it found and which --domain-id to use instead, exit 2.
+    Its bridge would have taken these poses and its virtual device driven that station."""
+    context = Context()
+    rclpy.init(context=context)
+    station = rclpy.create_node('other_station', context=context)
+    device = station.create_publisher(PoseStamped, 'measured_cp', STREAM_QOS)
+    forces = station.create_subscription(WrenchStamped, 'servo_cf', lambda _: None, STREAM_QOS)
+    matched = 0                                 # the demo's endpoints on the station's topics
+    try:
+        process = demo(scene, '--duration', '3', '--no-record')
+        while process.poll() is None:
+            matched = max(matched, device.get_subscription_count(),
+                          forces.get_publisher_count())
+            time.sleep(0.02)
+        out, err = process.communicate(timeout=60)
+    finally:
+        station.destroy_node()
+        rclpy.shutdown(context=context)
+    assert process.returncode == 2, err
+    assert not out and matched == 0 and not children_of(err)
+    errors = [line for line in err.splitlines() if not line.startswith('[demo] ')]
+    assert len(errors) == 1, err
+    domain = os.environ['ROS_DOMAIN_ID']
+    assert errors[0].startswith(f'haptic-anatomy demo: error: ROS domain {domain} is in use')
+    assert 'nodes /other_station;' in errors[0] and '/measured_cp' in errors[0]
+    assert re.search(r'--domain-id (\d+)\)$', errors[0]).group(1) != domain
+

@@ -1,4 +1,5 @@
-"""msgs_util.nodes, over real rclpy: the parameters a node is given but does not declare."""
+"""msgs_util.nodes, over real rclpy: the parameters a node is given but does not declare, and
+what each node's --help says about its parameters."""
 from __future__ import annotations
 
 import signal
@@ -11,10 +12,14 @@ import pytest
 import rclpy
 
 from haptic_bridge.bridge_node import HapticBridge
+from haptic_bridge.bridge_node import main as bridge_main
 from haptic_bridge.virtual_device import VirtualDevice
+from haptic_bridge.virtual_device import main as virtual_device_main
 from msgs_util.nodes import undeclared_overrides
 from msgs_util.recorder_node import SessionRecorder
+from msgs_util.recorder_node import main as recorder_main
 from soft_tissue_sim.simulator_node import Simulator
+from soft_tissue_sim.simulator_node import main as simulator_main
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / 'config'
@@ -73,3 +78,28 @@ def test_a_node_started_with_a_typo_warns_and_runs(tmp_path):
     assert "parameter 'aproach' is not a parameter of this node: ignored (did you mean " \
            "'approach'?)" in text, text
     assert 'WARN' in text
+
+
+@pytest.mark.parametrize('main, params_file, node', [
+    (bridge_main, 'bridge.yaml', 'haptic_bridge'),
+    (virtual_device_main, 'virtual_device.yaml', 'virtual_device'),
+    (simulator_main, 'simulator.yaml', 'simulator'),
+    (recorder_main, 'recorder.yaml', 'session_recorder'),
+], ids=['bridge', 'virtual_device', 'simulator', 'recorder'])
+def test_help_names_the_nodes_own_parameter_file_and_ros2_param_describe(main, params_file, node,
+                                                                         capsys):
+    # every node's --help once named config/bridge.yaml, a relative path of the source tree
+    file_size_signal = signal.getsignal(signal.SIGXFSZ)     # the recorder's main() sets it
+    try:
+        with pytest.raises(SystemExit) as done:
+            main(['node', '--help'])
+    finally:
+        signal.signal(signal.SIGXFSZ, file_size_signal)
+    assert done.value.code == 0
+    text = capsys.readouterr().out
+    assert f'{CONFIG / params_file}\n' in text               # the file the node's code uses
+    assert f'share/haptic_anatomy/config/{params_file}' in text     # where it is installed
+    assert f'ros2 param describe /{node} NAME' in text
+    assert 'read-only' in text
+    assert [f for f in ('bridge.yaml', 'virtual_device.yaml', 'simulator.yaml', 'recorder.yaml')
+            if f in text] == [params_file]

@@ -12,12 +12,17 @@ from rclpy.context import Context
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from haptic_bridge.bridge_node import HapticBridge
-from haptic_bridge.virtual_device import (HandModel, ProbingPattern, TrajectoryPattern,
+from haptic_bridge.demo import node_parameters, probe_target
+from haptic_bridge.mapping import DeviceMapping
+from haptic_bridge.virtual_device import (IDENTITY, HandModel, ProbingPattern, TrajectoryPattern,
                                           VirtualDevice, VirtualDeviceError)
 from msgs_util.convert import pose_from_msg, wrench_stamped, wrench_stamped_from_msg
-from msgs_util.nodes import STREAM_QOS, spin_until
+from msgs_util.nodes import STREAM_QOS, ParameterError, spin_until
+from soft_tissue_sim.builder import model_for_scene
+from soft_tissue_sim.simulator_node import default_scene
 from soft_tissue_sim.trajectory import TrajectoryError, read_trajectory
 
 REPO = Path(__file__).resolve().parents[1]
@@ -91,6 +96,107 @@ def test_hand_model_settles_where_spring_and_device_force_balance():
     np.testing.assert_allclose(hand.velocity, 0.0, atol=1e-7)
     with pytest.raises(VirtualDeviceError):
         HandModel(mass=0.0, stiffness=1.0, damping=0.0, position=np.zeros(3))
+
+
+@pytest.mark.parametrize('mass, stiffness, damping', [
+    (0.1, 200.0, 6.0),          # the defaults
+    (1e-3, 4000.0, 0.0),        # undamped: the limit is 2 sqrt(m / k) = 1 ms
+    (1e-3, 1.0, 10.0),          # damping-bound: 2 c dt < 4 m
+    (1e-3, 10000.0, 6.0),       # both
+    (10.0, 1e5, 100.0)])
+def test_hand_model_step_limit_is_where_its_free_response_turns_unstable(mass, stiffness, damping):
+    """Semi-implicit Euler of m x'' = -k x - c v: bounded at 0.97 max_dt, blows up at 1.03."""
+    hand = HandModel(mass, stiffness, damping, position=np.zeros(3))
+    limit = hand.max_dt
+    assert limit == pytest.approx((np.sqrt(damping ** 2 + 4 * mass * stiffness) - damping)
+                                  / stiffness, rel=1e-9)     # the root of k h^2 + 2 c h = 4 m
+    if damping == 0.0:
+        assert limit == pytest.approx(2 * np.sqrt(mass / stiffness), rel=1e-12)
+    for factor, stable in ((0.97, True), (1.03, False)):
+        hand.reset(np.array([1e-3, 0.0, 0.0]))
+        peak = 0.0
+        with np.errstate(over='ignore', invalid='ignore'):
+            for _ in range(1000):
+                x = hand.step(np.zeros(3), np.zeros(3), np.zeros(3), factor * limit)[0]
+                peak = max(peak, abs(x)) if np.isfinite(x) else np.inf
+        if stable:
+            assert peak < 5e-3, (factor, peak)              # 1 mm start: bounded
+        else:
+            assert peak > 1e3, (factor, peak)               # a kilometre: diverged
+
+
+@pytest.mark.parametrize('mass, stiffness, damping', [
+    (0.001, 10000.0, 6.0),      # the review's case: 447 resets in 2.4 s, 53 mm jumps
+    (0.001, 2100.0, 1.0)])      # just outside: max_dt 0.984 ms at 1 kHz
+def test_virtual_device_refuses_a_hand_its_integrator_cannot_hold(mass, stiffness, damping):
+    limit = 4 * mass / (damping + np.sqrt(damping ** 2 + 4 * mass * stiffness))    # s
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        # (no `as`: the exception's traceback would keep the half-made node on the graph)
+        with pytest.raises(ParameterError, match=rf'hand_mass .*hand_stiffness .*hand_damping '
+                           rf'.*rate .*step of 1 ms .*= {limit * 1e3:.3g} ms'):
+            VirtualDevice(context=context, parameter_overrides=[
+                Parameter('hand_mass', value=mass), Parameter('hand_stiffness', value=stiffness),
+                Parameter('hand_damping', value=damping)])
+    finally:
+        rclpy.shutdown(context=context)
+
+
+@pytest.mark.parametrize('hand', [{}, {'hand_mass': 0.001, 'hand_stiffness': 1900.0,
+                                       'hand_damping': 1.0}],    # max_dt 1.017 ms at 1 kHz
+                         ids=['defaults', 'just_inside'])
+def test_virtual_device_runs_a_hand_inside_the_limit_smoothly(hand):
+    """The stylus follows the pattern (20 mm above to 10 mm below the target) with no reset, in
+    steps of the pattern's: at most 0.16 mm a tick (30 mm in a 0.3 s half cosine), more only
+    where this loaded machine stalled the timer; an unstable hand jumps by up to 5 cm
+    (max_deviation) in most ticks."""
+    context = Context()
+    rclpy.init(context=context)
+    executor = EventsExecutor(context=context)
+    listener = Node('listener', context=context)
+    z = []
+    listener.create_subscription(PoseStamped, 'measured_cp', lambda m: z.append(m.pose.position.z),
+                                 QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT))
+    nodes = [listener]
+    timing = {'press_time': 0.3, 'hold_time': 0.2, 'release_time': 0.3, 'rest_time': 0.2}
+    try:
+        executor.add_node(listener)
+        device = VirtualDevice(context=context, parameter_overrides=[
+            Parameter(k, value=v) for k, v in (hand | timing).items()])
+        nodes.append(device)
+        executor.add_node(device)
+        spin_until(executor, lambda: False, 1.2)
+    finally:
+        close(executor, nodes, context)
+    assert device.resets == 0
+    assert len(z) > 300
+    assert np.mean(np.abs(np.diff(z)) > 5e-4) < 0.02
+    assert min(z) < -0.008 and max(z) > 0.018
+
+
+def test_configured_press_reaches_the_default_scene_liver_as_the_demo_probe_does():
+    """config/virtual_device.yaml's fixed target, through config/bridge.yaml (what the launch file
+    loads, without config/demo.yaml), is where the demo's probe computation puts the tool on the
+    current default scene's liver; at rest the tool is clear of tissue, pressed it is in the
+    liver and no other organ."""
+    params = node_parameters([REPO / 'config' / name for name in
+                              ('simulator.yaml', 'bridge.yaml', 'virtual_device.yaml')])
+    device, radius = params['virtual_device'], params['simulator']['tool_radius']
+    mapping = DeviceMapping.from_parameters(params['haptic_bridge'])
+    model = model_for_scene(default_scene())
+    direction = mapping.matrix @ np.asarray(device['press_direction'])   # scene, unit
+    touch = probe_target(model, 'liver', direction, radius)
+    target = mapping.map_pose(np.asarray(device['target']), IDENTITY)[0]
+    np.testing.assert_allclose(target, touch, atol=1e-3)    # scene metres
+    rest = target - mapping.scale * device['approach'] * direction
+    deepest = target + mapping.scale * device['depth'] * direction
+    tissue = np.vstack([model.rest_positions, model.hard_vertices])
+    assert np.linalg.norm(tissue - rest, axis=1).min() > radius
+    pressed = np.linalg.norm(model.rest_positions - deepest, axis=1) < radius
+    assert pressed.any()
+    assert set(model.particle_organ[pressed].tolist()) == {model.organ_index('liver')}
+    assert mapping.scale * device['depth'] >= 0.005     # in by 5 mm or more at the deepest point
 
 
 class Wall(Node):
