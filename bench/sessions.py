@@ -1,8 +1,8 @@
 """Session benchmark: the recorder under the workstation's load, grading, re-simulation.
 
-1. Recording: a load process publishes device poses (measured_cp, PoseStamped) and wrenches
-   (servo_cf, WrenchStamped) at 1 kHz, best effort, and a 5000-point particle cloud (particles,
-   PointCloud2) at 60 Hz; session_recorder records them with its default parameters (particles
+1. Recording: a load process publishes device poses (measured_cp, PoseStamped, best effort) and
+   wrenches (servo_cf, WrenchStamped, reliable as the bridge offers them) at 1 kHz, and a
+   5000-point particle cloud (particles, PointCloud2) at 60 Hz; session_recorder records them with its default parameters (particles
    kept at 10 Hz, zstd chunks of 1 s): recorder_cpu_percent (of one core, user + system, all its
    threads including Fast DDS's, over the measured window), mb_per_minute (file size over
    recorded duration), recorded_hz per topic (did it keep up).
@@ -37,7 +37,7 @@ sys.path.insert(0, str(REPO))
 from msgs_util import grade  # noqa: E402
 from msgs_util.convert import (MarkerArrayEncoder, StampedCodec, point_cloud,  # noqa: E402
                                pose_stamped, wrench_stamped)
-from msgs_util.nodes import STREAM_QOS  # noqa: E402
+from msgs_util.nodes import COMMAND_QOS, STREAM_QOS  # noqa: E402
 from msgs_util.reading import read_summary  # noqa: E402
 from msgs_util.recording import (INFINITE_DURATION, SESSION_FORMAT,  # noqa: E402
                                  SESSION_METADATA, SessionWriter, qos_profiles_yaml)
@@ -53,7 +53,7 @@ def publish_load(seconds: float) -> None:
     rclpy.init()
     node = rclpy.create_node('session_bench_load')
     poses = node.create_publisher(PoseStamped, 'measured_cp', STREAM_QOS)
-    wrenches = node.create_publisher(WrenchStamped, 'servo_cf', STREAM_QOS)
+    wrenches = node.create_publisher(WrenchStamped, 'servo_cf', COMMAND_QOS)   # as the bridge
     clouds = node.create_publisher(PointCloud2, 'particles', STREAM_QOS)
     rng = np.random.default_rng(0)
     particles = rng.normal(scale=0.05, size=(5000, 3))

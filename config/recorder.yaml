@@ -10,6 +10,7 @@ session_recorder:
     topics: [measured_cp, servo_cf, tool_pose, feedback_wrench, physics_step, simulator_events, joy,
              /diagnostics, particles, rest_particles, rest_surfaces]
     parameter_nodes: [simulator, haptic_bridge]   # their parameters go into the file
+    best_effort_topics: ['servo_cf']    # subscribed best effort whatever is offered
     rate_limits: ['particles=10.0']     # 'topic=Hz': keep at most this rate, drop the rest
     output: ''                          # file to write; empty: <output_dir>/session_<id>.mcap
     output_dir: .

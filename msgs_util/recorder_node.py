@@ -3,9 +3,10 @@
 The file is laid out as rosbag2 records it (:mod:`.recording`); ``ros2 bag info/play``, Foxglove
 and ``rosbags`` read it. Each topic of ``topics`` is subscribed as soon as a publisher appears
 (topics that appear later are picked up; the type comes from the graph), with the QoS rosbag2
-would request (reliable if every publisher offers it, transient local likewise). Messages are taken
-raw, never re-serialised: log time = the middleware's receive time, publish time = the source
-time, sequence = the publisher's sequence number. ``rate_limits`` thin a topic (the particles) by
+would request (reliable if every publisher offers it, but for the ``best_effort_topics``;
+transient local likewise). Messages are taken raw, never re-serialised: log time = the
+middleware's receive time, publish time = the source time, sequence = the publisher's sequence
+number. ``rate_limits`` thin a topic (the particles) by
 dropping messages (a limit of a topic that is not recorded is ignored, with a warning).
 
 Reader history depth: ``history_depth`` (500) for a volatile topic, enough for what arrives between
@@ -119,6 +120,10 @@ class SessionRecorder(Node):
                    'in the node namespace); each is subscribed when a publisher appears')
         parameter_nodes = p('parameter_nodes', list(WORKSTATION_NODES), 'nodes whose parameters '
                             'are recorded (relative names resolve in the node namespace)')
+        best_effort = p('best_effort_topics', ['servo_cf'], 'topics subscribed best effort '
+                        'whatever their publishers offer (the device commands, offered reliable '
+                        'for drivers: at 1 kHz an acknowledged subscription cost the recorder '
+                        'about 2 % of a core)')
         rate_limits = p('rate_limits', ['particles=10.0'],
                         "'topic=Hz': keep at most this many messages a second (drop the rest)")
         output = p('output', '', 'session file to write (empty: '
@@ -156,6 +161,7 @@ class SessionRecorder(Node):
         if unrecorded:
             self.get_logger().warning(f'rate_limits of topics that are not recorded are ignored: '
                                       f'{", ".join(unrecorded)}')
+        self._best_effort = {self._resolve(t, 'best_effort_topics') for t in best_effort}
         self._period_ns = {t: int(NS_PER_S / hz) for t, hz in limits.items()
                            if t in self._topics}
         self._history_depth = history_depth
@@ -277,7 +283,8 @@ class SessionRecorder(Node):
             except RecordingStopped as exc:
                 self._stop(exc)
                 return
-            reliable = all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
+            reliable = topic not in self._best_effort and all(
+                i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
             latched = all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
                           for i in infos)
             # a latched publisher's backlog arrives at once on matching (module docstring)

@@ -121,9 +121,12 @@ def test_records_what_is_published_as_rosbag2_would(node, tmp_path):
                       'parameter_nodes:=[recorder_test_publisher, absent_node]') as proc:
             # published after the recorder started: picked up when they appear
             poses = node.create_publisher(PoseStamped, 'measured_cp', RELIABLE)
-            wrenches = node.create_publisher(WrenchStamped, 'servo_cf', BEST_EFFORT)
+            # offered reliable, as the bridge does for drivers; recorded best effort
+            wrenches = node.create_publisher(WrenchStamped, 'servo_cf', RELIABLE)
             clouds = node.create_publisher(PointCloud2, 'particles', RELIABLE)
             wait_matched([poses, wrenches, clouds])
+            taken = {t: {i.qos_profile.reliability for i in node.get_subscriptions_info_by_topic(t)}
+                     for t in ('/measured_cp', '/servo_cf')}
             sent_at = []
             rng = np.random.default_rng(1)
             start = time.monotonic()
@@ -187,7 +190,9 @@ def test_records_what_is_published_as_rosbag2_would(node, tmp_path):
         assert channels[topic].metadata['topic_type_hash'] == installed \
             == jazzy.hash_rihs01(type_name)
     assert 'reliability: reliable' in channels['/measured_cp'].metadata['offered_qos_profiles']
-    assert 'reliability: best_effort' in channels['/servo_cf'].metadata['offered_qos_profiles']
+    assert 'reliability: reliable' in channels['/servo_cf'].metadata['offered_qos_profiles']
+    assert taken == {'/measured_cp': {ReliabilityPolicy.RELIABLE},
+                     '/servo_cf': {ReliabilityPolicy.BEST_EFFORT}}
 
     summary = reading.read_summary(output)
     session = summary.metadata[SESSION_METADATA]
