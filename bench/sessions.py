@@ -2,10 +2,11 @@
 
 1. Recording: a load process publishes device poses (measured_cp, PoseStamped, best effort) and
    wrenches (servo_cf, WrenchStamped, reliable as the bridge offers them) at 1 kHz, and a
-   5000-point particle cloud (particles, PointCloud2) at 60 Hz; session_recorder records them with its default parameters (particles
-   kept at 10 Hz, zstd chunks of 1 s): recorder_cpu_percent (of one core, user + system, all its
-   threads including Fast DDS's, over the measured window), mb_per_minute (file size over
-   recorded duration), recorded_hz per topic (did it keep up).
+   5000-point particle cloud (particles, PointCloud2) at 60 Hz; session_recorder records them
+   with its default parameters (particles kept at 10 Hz, zstd chunks of 1 s):
+   recorder_cpu_percent (of one core, user + system, all its threads including Fast DDS's, over
+   the measured window), mb_per_minute (file size over recorded duration), recorded_hz per topic
+   (did it keep up).
 2. Grading: a synthetic 10-minute session (five 1 kHz streams, 10 Hz particle frames of 5306
    points, as the recorder lays them out) graded with the default rubric: grade_s_per_10min
    (reading and metrics, :func:`msgs_util.grade.grade_session`), report_s (JSON + HTML).
@@ -222,8 +223,8 @@ def main() -> None:
         'mb_per_minute': round(size / 1e6 / (duration / 60), 2),
         **bench_grading(), **bench_resimulation(),
         'recorded_hz': hz, 'recorded_s': round(duration, 2), 'file_mb': round(size / 1e6, 2),
-        'load': '1 kHz PoseStamped + 1 kHz WrenchStamped (best effort) + 58.8 Hz 5000-point '
-                'PointCloud2 (recorder keeps 10 Hz)',
+        'load': '1 kHz PoseStamped (best effort) + 1 kHz WrenchStamped (reliable) + 58.8 Hz '
+                '5000-point PointCloud2 (recorder keeps 10 Hz)',
         'note': 'CPU of one core; noisy shared machine',
     }))
 
