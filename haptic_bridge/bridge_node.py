@@ -14,8 +14,8 @@ Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`):
 - in  ``feedback_wrench`` (geometry_msgs/WrenchStamped, scene frame, N and N m; best effort): the
   simulator's feedback force on the hand, stamped with the stamp of the tool pose it answers.
   Feedback stamped before the tool poses of the last ``feedback_timeout`` or after the latest one
-  is refused (:mod:`.safety`, rule 1): a replayed recording, or a simulator answering poses of
-  another bridge or none, never reaches the device.
+  is refused (:mod:`.safety`, rule 1): replayed feedback, or a simulator answering poses of
+  another bridge or none, never reaches the device (replay itself refuses a live graph).
 - out ``servo_cf`` (geometry_msgs/WrenchStamped, frame ``device_frame``; offered reliable, depth
   1, ``COMMAND_QOS``: a driver subscribing reliable, the rclpy/rclcpp default, or best effort
   gets it): the filtered device wrench (CRTK name), stamped with the stamp of the device pose it

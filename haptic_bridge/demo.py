@@ -16,9 +16,9 @@ HTML report written beside it. It runs on its own ROS domain (``--domain-id``, d
 1 + pid % 100: the ROS 2 docs call domains 0-101 safe on Linux, whose ephemeral ports
 32768-60999 hold the ports of domains 102-214, and 0 is the domain of every unconfigured ROS
 graph) with localhost-only discovery. Before starting a node it looks at that domain for
-:data:`DOMAIN_CHECK_S` seconds and refuses (exit 2, naming what it found) if another process
-has a node or topic there: its bridge would take that graph's device poses, and that graph's
-device would feel this demo's forces.
+:data:`~msgs_util.nodes.DISCOVERY_SETTLE_S` seconds and refuses (exit 2, naming what it found)
+if another process has a node or topic there: its bridge would take that graph's device poses,
+and that graph's device would feel this demo's forces.
 
 This process is a ROS node too (:class:`Monitor`): once the loop device -> bridge -> simulator is
 closed (a feedback wrench answers a device pose), it watches ``measured_cp``, ``servo_cf``,
@@ -75,7 +75,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from msgs_util import grade
 from msgs_util.convert import pose_stamped_arrays, wrench_stamped_arrays
-from msgs_util.nodes import EVENT_QOS
+from msgs_util.nodes import DISCOVERY_SETTLE_S, EVENT_QOS
 from soft_tissue_sim.builder import model_for_scene
 from soft_tissue_sim.errors import InputError, yaml_problem
 from soft_tissue_sim.model import TissueModel
@@ -100,11 +100,6 @@ DIAGNOSTICS_TIMEOUT_S = 5.0
 LOG_TAIL_LINES = 25
 #: The default ROS domain is DEFAULT_DOMAINS[pid % len(DEFAULT_DOMAINS)].
 DEFAULT_DOMAINS = range(1, 101)
-#: s of discovery before the domain counts as free. Measured on this machine (Fast DDS,
-#: localhost, 70 fresh processes): a node of another process was seen within 0.52 s of rclpy.init
-#: in 59, and in the other 11 only at that participant's next periodic announcement (every 3 s),
-#: 1.1-2.9 s after init.
-DOMAIN_CHECK_S = 3.5
 #: s to wait, once a topic of another process is seen, for the name of a node (node names come
 #: after the topics; a plain DDS participant has none)
 DOMAIN_SETTLE_S = 1.0
@@ -252,13 +247,14 @@ def run_workstation(scene: Path | None, duration: float, params_files: list[Path
 def domain_users(domain_id: int) -> tuple[list[str], list[str]]:
     """What other processes have on ROS domain ``domain_id`` (localhost discovery): the full
     names of their nodes and the topics where they have a publisher or subscription, each
-    sorted; both empty if nothing showed up within DOMAIN_CHECK_S of discovery. Once a topic is
+    sorted; both empty if nothing showed up within DISCOVERY_SETTLE_S of discovery. Once a topic is
     seen it returns as soon as a node name is, within DOMAIN_SETTLE_S."""
+    start = time.monotonic()
     context = _ros_context(domain_id)
     node = Node(f'demo_domain_check_{os.getpid()}', context=context)
     own = (node.get_name(), node.get_namespace())
     try:
-        deadline = time.monotonic() + DOMAIN_CHECK_S
+        deadline = start + DISCOVERY_SETTLE_S
         while True:
             nodes, topics = _graph_of_others(node, own)
             if nodes or time.monotonic() >= deadline:

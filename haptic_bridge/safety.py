@@ -12,7 +12,7 @@ Rules, in the order they apply to the target (the latest accepted feedback wrenc
    have caused: each device pose is noted with the stamp of the tool pose it gave (which the
    simulator copies onto the feedback that answers it), and the stamp must lie between the
    oldest and the newest stamp noted in the last ``feedback_timeout`` (a stamp in between that
-   no pose had is accepted). So a replayed recording (stamps from the past) and feedback
+   no pose had is accepted). So replayed feedback (stamps from the past) and feedback
    answering no recent pose are refused. A noted stamp earlier than the previous one (a new
    timeline: a restarted driver) forgets the earlier stamps, so that feedback of the old
    timeline is refused too.

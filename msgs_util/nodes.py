@@ -82,6 +82,13 @@ EVENT_LOG_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
 #: How long spin_once() waits: also the longest delay before a signal is acted on.
 SPIN_TIMEOUT_S = 0.05
 
+#: s from rclpy.init after which a new process has seen the nodes and endpoints that other
+#: processes already have on its domain (localhost). Measured on this machine (Fast DDS, loaded;
+#: 290 fresh processes looking for an existing publisher, 70 for an existing node): about three
+#: quarters see them within 0.5 s, the others only at the next periodic announcement of the other
+#: participant (every 3 s): the slowest after 3.45 s.
+DISCOVERY_SETTLE_S = 4.0
+
 
 class ParameterError(InputError):
     """A node parameter that cannot be used; the message names the node and the parameter."""

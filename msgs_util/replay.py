@@ -11,9 +11,9 @@ the workstation's topics, or the topics named with ``--topics``.
 Replay refuses to start (exit 2, before publishing anything) when a topic it would publish already
 has another publisher on the ROS domain: a running workstation would take the recorded tool poses
 and device force commands (these reach the device without the bridge's clamp) as live ones. To
-see them, it watches the graph for :data:`GRAPH_SETTLE_S` (4 s) at every start. With ``--loop``, a
-round lasts at least :data:`MIN_ROUND_S` (a selection whose messages all have one time, such as a
-latched topic alone, is sent once a second, not as fast as the CPU allows).
+see them, it watches the graph for :data:`~.nodes.DISCOVERY_SETTLE_S` (4 s) at every start. With
+``--loop``, a round lasts at least :data:`MIN_ROUND_S` (a selection whose messages all have one
+time, such as a latched topic alone, is sent once a second, not as fast as the CPU allows).
 """
 from __future__ import annotations
 
@@ -32,6 +32,7 @@ from soft_tissue_sim.errors import InputError
 
 from . import reading
 from .convert import NS_PER_S
+from .nodes import DISCOVERY_SETTLE_S
 from .qos import publisher_qos
 from .recording import DefinitionError, message_class
 
@@ -39,12 +40,6 @@ from .recording import DefinitionError, message_class
 #: that a publisher already sees may not have matched that publisher yet (a best-effort message
 #: sent in between is lost to it).
 MATCH_SETTLE_S = 0.3
-#: s from the node's creation to watch the graph for other publishers of the replayed topics
-#: before publishing anything. Measured (Fast DDS, localhost discovery, this 2-core machine,
-#: loaded; 290 fresh processes each looking for an existing publisher): 72 % see it within 0.5 s;
-#: the others only once a periodic discovery announcement (every 3 s) gets through: 25 % after
-#: more than 1 s, 15 % after more than 2 s, 1 after 3 s (3.45 s).
-GRAPH_SETTLE_S = 4.0
 #: shortest wall-clock s of a round with ``--loop``
 MIN_ROUND_S = 1.0
 #: --rate accepted: at the slowest a 1 h session lasts 1000 h, at the fastest 3.6 ms
@@ -77,17 +72,17 @@ def foreign_topics(node: Any, own: Counter[str]) -> list[str]:
 
 def wait_for_graph(node: Any, created: float, publishers: list[Any], own: Counter[str],
                    delay: float) -> None:
-    """Wait for discovery: :data:`GRAPH_SETTLE_S` from ``created`` (monotonic s, before the
+    """Wait for discovery: :data:`DISCOVERY_SETTLE_S` from ``created`` (monotonic s, before the
     node's creation) at least, and up to ``delay`` s for every publisher to be matched by a
     subscriber (then :data:`MATCH_SETTLE_S` more). InputError naming every topic of ``own`` that
-    another publisher showed on (:func:`foreign_topics`), once GRAPH_SETTLE_S is over."""
+    another publisher showed on (:func:`foreign_topics`), once DISCOVERY_SETTLE_S is over."""
     start = time.monotonic()
     matched_at = None
     foreign: set[str] = set()
     while True:
         foreign.update(foreign_topics(node, own))
         now = time.monotonic()
-        if foreign and now >= created + GRAPH_SETTLE_S:
+        if foreign and now >= created + DISCOVERY_SETTLE_S:
             raise InputError(
                 f'another node already publishes {", ".join(sorted(foreign))} on ROS domain '
                 f'{node.context.get_domain_id()}: replaying would feed recorded poses and force '
@@ -97,7 +92,7 @@ def wait_for_graph(node: Any, created: float, publishers: list[Any], own: Counte
             matched_at = now
         settled = (now >= matched_at + MATCH_SETTLE_S if matched_at is not None
                    else now >= start + delay)
-        if settled and now >= created + GRAPH_SETTLE_S:
+        if settled and now >= created + DISCOVERY_SETTLE_S:
             return
         time.sleep(0.02)
 
@@ -115,7 +110,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--delay', type=float, default=2.0,
                         help='s to wait at most, after creating the publishers, for each to be '
                              'matched by a subscriber (discovery; default 2; the check for '
-                             f'other publishers of the topics always takes {GRAPH_SETTLE_S:g} s)')
+                             'other publishers of the topics always takes '
+                             f'{DISCOVERY_SETTLE_S:g} s)')
 
 
 def run(args: argparse.Namespace) -> int:
@@ -141,10 +137,14 @@ def run(args: argparse.Namespace) -> int:
     try:
         created = time.monotonic()
         node = rclpy.create_node('session_replay', start_parameter_services=False)
+        own = Counter(topic for topic, _, _ in plan.values())
+        for topic, _ in node.get_publisher_names_and_types_by_node(node.get_name(),
+                                                                    node.get_namespace()):
+            if topic in own:            # its own /rosout and /parameter_events publishers
+                own[topic] += 1
         publishers = {cid: node.create_publisher(cls, topic, qos)
                       for cid, (topic, cls, qos) in plan.items()}
-        wait_for_graph(node, created, list(publishers.values()),
-                       Counter(topic for topic, _, _ in plan.values()), args.delay)
+        wait_for_graph(node, created, list(publishers.values()), own, args.delay)
         reported: set[str] = set()
 
         def on_problem(problem: str) -> None:

@@ -57,10 +57,16 @@ def scene(tmp_path_factory) -> Path:
     return path
 
 
+def demo_domain() -> int:
+    """The demos' ROS domain: not the test session's, whose nodes (of any test of this process)
+    the demo would find there and refuse."""
+    return 100 + int(os.environ['ROS_DOMAIN_ID']) % 100
+
+
 def demo(scene: Path, *args: str) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, '-m', 'haptic_bridge.demo', '--scene', str(scene), '--params-file',
-         str(scene.parent / 'params.yaml'), '--domain-id', os.environ['ROS_DOMAIN_ID'], *args],
+         str(scene.parent / 'params.yaml'), '--domain-id', str(demo_domain()), *args],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -162,7 +168,7 @@ def test_a_domain_in_use_is_refused_before_any_node_starts(scene):
     starts no node, says in one line what it found and which --domain-id to use instead, exit 2.
     Its bridge would have taken these poses and its virtual device driven that station."""
     context = Context()
-    rclpy.init(context=context)
+    rclpy.init(context=context, domain_id=demo_domain())
     station = rclpy.create_node('other_station', context=context)
     device = station.create_publisher(PoseStamped, 'measured_cp', STREAM_QOS)
     forces = station.create_subscription(WrenchStamped, 'servo_cf', lambda _: None, STREAM_QOS)
@@ -181,7 +187,7 @@ def test_a_domain_in_use_is_refused_before_any_node_starts(scene):
     assert not out and matched == 0 and not children_of(err)
     errors = [line for line in err.splitlines() if not line.startswith('[demo] ')]
     assert len(errors) == 1, err
-    domain = os.environ['ROS_DOMAIN_ID']
+    domain = str(demo_domain())
     assert errors[0].startswith(f'haptic-anatomy demo: error: ROS domain {domain} is in use')
     assert 'nodes /other_station;' in errors[0] and '/measured_cp' in errors[0]
     assert re.search(r'--domain-id (\d+)\)$', errors[0]).group(1) != domain

@@ -5,6 +5,7 @@ status 2 and a message, Ctrl-C at any moment with 130, never a traceback; `recov
 command line."""
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -18,6 +19,7 @@ from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.experimental import EventsExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
+from rcl_interfaces.msg import Log
 
 from msgs_util.convert import pose_stamped, wrench_stamped
 from msgs_util.recording import SessionWriter, qos_profiles_yaml
@@ -170,6 +172,20 @@ def test_replay_refuses_topics_that_another_node_publishes(session, listener):
     finally:
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def test_topics_replay_publishes_on_its_own_node_are_not_taken_for_another_node(tmp_path):
+    """Replay's own node publishes /rosout and /parameter_events: a file that holds them (ros2
+    bag record -a) plays on a free domain."""
+    path = tmp_path / 'rosout.mcap'
+    with SessionWriter(path) as writer:
+        channel = writer.add_topic('/rosout', 'rcl_interfaces/msg/Log', qos_profiles_yaml([QOS]))
+        writer.add_message(channel, T0, T0, bytes(serialize_message(Log(msg='hello'))))
+    free = dict(os.environ, ROS_DOMAIN_ID=str(150 + os.getpid() % 50))     # no other node there
+    proc = cli('replay', path, '--topics', '/rosout', '--delay', '0', env=free)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert 'replayed 1 messages on 1 topics' in out, out
 
 
 def test_loop_rounds_last_a_second_at_least(tmp_path, listener):
