@@ -19,7 +19,7 @@ $(DEPS): requirements.txt requirements-libraries.txt
 
 # A regular (not editable) install: pip puts the console scripts in .venv/bin, where setup.cfg's
 # ament layout (lib/haptic_anatomy, for `ros2 run`) would otherwise send an editable install.
-$(STAMP): $(DEPS) setup.py setup.cfg package.xml $(SOURCES)
+$(STAMP): $(DEPS) setup.py setup.cfg package.xml LICENSE $(wildcard resource/* bags/*) $(SOURCES)
 	$(BIN)/python -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation \
 	    --force-reinstall .
 	rm -rf build haptic_anatomy.egg-info

@@ -32,14 +32,14 @@
   <exec_depend>python3-rtree</exec_depend>
   <exec_depend>python3-skimage</exec_depend>
   <exec_depend>python3-meshio</exec_depend>
-  <exec_depend>python3-lz4</exec_depend>
-  <exec_depend>python3-zstandard</exec_depend>
   <!-- Python libraries that rosdep cannot install on Jazzy: no definition in rosdistro's
        rosdep/python.yaml (or, python3-numba, none for Ubuntu 24.04), or a -pip key, which rosdep
        would pip-install into the system Python (refused there: PEP 668). `rosdep install` skips
        them (skip-keys), pip installs them from requirements-libraries.txt into a venv
        (README.md, "On a ROS 2 Jazzy install"). -->
   <exec_depend>python3-numba</exec_depend>
+  <exec_depend>python3-lz4</exec_depend>
+  <exec_depend>python3-zstandard</exec_depend>
   <exec_depend>python3-trimesh-pip</exec_depend>
   <exec_depend>python3-fcl-pip</exec_depend>
   <exec_depend>python3-fast-simplification-pip</exec_depend>

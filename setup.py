@@ -19,7 +19,7 @@ setup(
         ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
         ('share/' + PACKAGE + '/config/scenes', glob('config/scenes/*.yaml')),
         ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
-        # the sample session (2.4 MB) and what it is, for resimulate, grade and replay
+        # the sample session (2.6 MB) and what it is, for resimulate, grade and replay
         ('share/' + PACKAGE + '/bags', ['bags/sample_session.mcap', 'bags/README.md']),
     ],
     install_requires=['setuptools'],

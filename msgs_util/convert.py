@@ -417,7 +417,7 @@ class MarkerArrayEncoder:
 
     def _split(self, one: bytes, two: bytes, k: int) -> list[bytes]:
         """Constant template bytes between the holes (stamp, point count, points) of each marker."""
-        stamp = struct.pack('<iI', self._SENTINEL_SEC, self._SENTINEL_NSEC)
+        stamp = _HEADER_STAMP.pack(self._SENTINEL_SEC, self._SENTINEL_NSEC)
         segments, start = [], 0
         for organ in range(k):
             p = self._sentinel_point(organ)
@@ -449,7 +449,7 @@ class MarkerArrayEncoder:
             raise ValueError(f'positions must be (n > {self._max_index}, 3), got {positions.shape}')
         corners = np.ascontiguousarray(positions[self._index], dtype='<f8')
         data = memoryview(corners.view(np.uint8).reshape(-1))   # bytes, no copy; may be empty
-        stamp_bytes = struct.pack('<iI', *_time_parts(stamp))
+        stamp_bytes = _HEADER_STAMP.pack(*_time_parts(stamp))
         seg, bounds = self._segments, self._bounds
         parts = []
         for organ, count in enumerate(self._counts):

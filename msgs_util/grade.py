@@ -565,9 +565,11 @@ def attribute_steps(t: np.ndarray, in_contact: np.ndarray, frame_t: np.ndarray,
     run_of = np.full(n, -1)
     for r, (a, b) in enumerate(zip(first.tolist(), last.tolist())):
         run_of[a:b + 1] = r
-    # the run of each frame that shows contact: that of the step nearest to it in time
+    # the run of each frame that shows contact: that of the step nearest to it in time, none for
+    # a frame in a gap (farther than MAX_CONTACT_GAP_S from every step)
     ft = frame_t[shown]
-    frame_run = run_of[nearest(t, ft)]
+    near = nearest(t, ft)
+    frame_run = np.where(np.abs(t[near] - ft) <= MAX_CONTACT_GAP_S, run_of[near], -1)
     # for each step: the frames just before and after it, if they are of its run
     right = np.searchsorted(ft, t[steps])
     left = np.maximum(right - 1, 0)

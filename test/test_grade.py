@@ -254,10 +254,11 @@ def test_steps_are_attributed_to_the_nearest_frame_of_their_own_run():
 def test_a_frame_does_not_attribute_steps_across_a_gap_in_the_steps():
     # one run of contact flags, but no step came for 1 s in its middle (a pause, or steps the
     # recording lost): the liver frame before the gap says nothing of the steps after it
+    # (nor does a frame received in the gap, 0.4 s before the steps resume)
     t = np.concatenate([np.arange(50), 150 + np.arange(50)]) * 0.01
-    organs, unresolved = grade.attribute_steps(t, np.ones(100, bool), np.array([0.1]),
-                                               np.array([[True, False]]))
-    assert organs[:50, 0].all() and not organs[50:].any()
+    organs, unresolved = grade.attribute_steps(t, np.ones(100, bool), np.array([0.1, 1.1]),
+                                               np.array([[True, False], [False, True]]))
+    assert organs[:50, 0].all() and not organs[:, 1].any() and not organs[50:].any()
     assert unresolved.tolist() == list(range(50, 100))
 
 

@@ -4,6 +4,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from soft_tissue_sim.errors import number_text_hint, yaml_problem
 from soft_tissue_sim.scene import SceneError, load
 
 GOOD = {
@@ -78,3 +79,14 @@ def test_missing_mesh_file_and_bad_yaml(tmp_path):
     assert '\n' not in str(error.value)
     with pytest.raises(SceneError, match='cannot read'):
         load(tmp_path / 'absent.yaml')
+
+
+def test_the_number_hint_and_yaml_messages_say_what_the_parser_saw():
+    # only an exponent without a point is a float YAML 1.1 reads as text; a quoted number is not
+    assert 'write it with a point' in number_text_hint('5e3') and number_text_hint('1E-4')
+    assert number_text_hint('5') == number_text_hint('nan') == number_text_hint(5) == ''
+    for text, said in (('a: 1\n---\nb: 2\n', 'at line 2, column 1: expected a single document'),
+                       ('a: \x07\n', 'at an unknown place: unacceptable character')):
+        with pytest.raises(yaml.YAMLError) as error:
+            yaml.safe_load(text)
+        assert yaml_problem(error.value).startswith(said)
