@@ -79,7 +79,8 @@ from msgs_util.nodes import DISCOVERY_SETTLE_S, EVENT_QOS
 from soft_tissue_sim.builder import model_for_scene
 from soft_tissue_sim.errors import InputError, yaml_problem
 from soft_tissue_sim.model import TissueModel
-from soft_tissue_sim.simulator_node import default_scene, share_path
+from msgs_util.recording import share_path
+from soft_tissue_sim.simulator_node import default_scene
 
 from .mapping import DeviceMapping
 
@@ -103,7 +104,7 @@ DEFAULT_DOMAINS = range(1, 101)
 #: s to wait, once a topic of another process is seen, for the name of a node (node names come
 #: after the topics; a plain DDS participant has none)
 DOMAIN_SETTLE_S = 1.0
-#: names of another graph's nodes and topics given in the DomainInUse message
+#: names of another graph's nodes and topics given in the refusal of a domain in use
 DOMAIN_LISTED = 6
 #: m of free path the probe needs before the surface it presses (its rest and approach)
 PROBE_REACH_M = 0.05
@@ -114,10 +115,6 @@ _PR_SET_PDEATHSIG = 1
 
 class DemoFailed(Exception):
     """The workstation did not run through: the message says why, with the children's logs."""
-
-
-class DomainInUse(InputError):
-    """The demo's ROS domain already holds nodes or topics of another process."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -162,10 +159,10 @@ def run_workstation(scene: Path | None, duration: float, params_files: list[Path
 
     record : folder of the session file (None: no recorder)
 
-    Raises InputError for a bad scene, duration or parameter file, DomainInUse (an InputError)
-    if another process has nodes or topics on the ROS domain (both before anything starts),
-    DemoFailed if the run does not go through, KeyboardInterrupt on Ctrl-C or SIGTERM; the
-    children are stopped in every case.
+    Raises InputError for a bad scene, duration or parameter file, or if another process has
+    nodes or topics on the ROS domain (both before anything starts), DemoFailed if the run does
+    not go through, KeyboardInterrupt on Ctrl-C or SIGTERM; the children are stopped in every
+    case.
     """
     if not (math.isfinite(duration) and duration > 0):
         raise InputError(f'--duration must be a positive number of seconds, got {duration}')
@@ -208,7 +205,7 @@ def run_workstation(scene: Path | None, duration: float, params_files: list[Path
                           + (f' and {len(names) - DOMAIN_LISTED} more'
                              if len(names) > DOMAIN_LISTED else '')
                           for kind, names in found.items())
-        raise DomainInUse(f'ROS domain {domain_id} is in use by another process ({shown}): its '
+        raise InputError(f'ROS domain {domain_id} is in use by another process ({shown}): its '
                           f'device poses and forces would mix with the demo\'s; choose a free '
                           f'domain with --domain-id N (e.g. --domain-id {domain_id % 100 + 1})')
     if session is not None:

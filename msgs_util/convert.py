@@ -246,12 +246,13 @@ def _decode_stamped(datas: Sequence[bytes], k: int) -> StampedArrays:
             good = (strlen >= 1) & (4 + (12 + strlen + 7) // 8 * 8 + 8 * k == length)
             good[good] = part[good, 16 + strlen[good] - 1] == 0  # the string's NUL
             # a stamp that is no time, as StampedCodec.decode refuses it
-            good &= part[:, 8:12].copy().view(order + 'u4').ravel() < NS_PER_S
+            nsec = part[:, 8:12].copy().view(order + 'u4').ravel()
+            good &= nsec < NS_PER_S
             part, strlen, rows_at = part[good], strlen[good], members[sel[good]]
             if not len(part):
                 continue
             sec = part[:, 4:8].copy().view(order + 'i4').ravel().astype(np.int64)
-            nanosec = part[:, 8:12].copy().view(order + 'u4').ravel().astype(np.int64)
+            nanosec = nsec[good].astype(np.int64)
             stamps[rows_at] = sec * NS_PER_S + nanosec
             values[rows_at] = part[:, length - 8 * k:].copy().view(order + 'f8')
             valid[rows_at] = True

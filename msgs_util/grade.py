@@ -87,12 +87,13 @@ from visualization_msgs.msg import MarkerArray
 
 from soft_tissue_sim import __version__
 from soft_tissue_sim.errors import InputError, number_text_hint, yaml_problem
-from soft_tissue_sim.simulator_node import MAX_CONTACT_GAP_S, share_path
+from soft_tissue_sim.simulator_node import MAX_CONTACT_GAP_S
 
 from .convert import (NS_PER_S, point_cloud_arrays, pose_stamped_arrays, stamp_ns,
                       wrench_stamped_arrays)
 from .reading import (Problems, RecordingFileError, Summary, iter_messages, read_channels,
                       read_summary, recorded_parameters, session_metadata, topic_channels)
+from .recording import share_path
 from .report import ReportData, render_html
 
 #: Topics grading needs (matched by their last name component), and their types.
@@ -164,7 +165,7 @@ _ORGAN_KEYS = ('safe_force_n', 'max_time_above_safe_s', 'min_contact_s')
 
 
 def default_rubric_path() -> Path:
-    """The package's ``config/rubric.yaml`` (:func:`~soft_tissue_sim.simulator_node.share_path`)."""
+    """The package's ``config/rubric.yaml`` (:func:`~.recording.share_path`)."""
     return share_path('config', 'rubric.yaml')
 
 

@@ -176,11 +176,10 @@ class _NodeArgumentParser(argparse.ArgumentParser):
 def parameters_help(params_file: str) -> str:
     """How to give parameters to the node whose parameter file is ``config/<params_file>`` of the
     package: that file's path (the source tree's, else the installed share's:
-    :func:`soft_tissue_sim.simulator_node.share_path`), the ROS arguments, and
+    :func:`msgs_util.recording.share_path`), the ROS arguments, and
     ``ros2 param describe``, with the node name the file's first key gives."""
     import yaml
-    # imported here, for --help only: the module loads the whole engine (about 2 s)
-    from soft_tissue_sim.simulator_node import PACKAGE, share_path
+    from .recording import PACKAGE, share_path       # for --help only (mcap, zstd: 44 ms)
     path = share_path('config', params_file)
     try:
         node = next(iter(yaml.safe_load(path.read_text()) or {}), 'NODE')

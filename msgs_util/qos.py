@@ -9,20 +9,18 @@ from __future__ import annotations
 import enum
 from typing import Any
 
-from rclpy.duration import Duration
+from rclpy.duration import Duration, Infinite
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
                        ReliabilityPolicy)
 
 from soft_tissue_sim.errors import InputError
 
 from .convert import NS_PER_S
-from .recording import INFINITE_DURATION
 
-#: Infinite durations as Foxy-era rmw implementations wrote them; rosbag2 reads them as infinite.
-_FOXY_INFINITE = {INFINITE_DURATION, (2147483647, 4294967295), (2147483647, 2147483647)}
+#: Infinite durations as Foxy-era rmw implementations wrote them; rosbag2 reads them as infinite
+#: (today's, int64 ns at their largest, are rclpy's Infinite as they are).
+_FOXY_INFINITE = {(2147483647, 4294967295), (2147483647, 2147483647)}
 _MATCHING = ('reliability', 'durability', 'deadline', 'liveliness', 'liveliness_lease_duration')
-#: The longest duration rmw holds (int64 ns); it stands for infinite.
-_MAX_NS = 2 ** 63 - 1
 
 
 def _policy(kind: type[enum.Enum], value: Any, topic: str, key: str) -> enum.Enum:
@@ -47,16 +45,16 @@ def publisher_qos(topic: str, profiles: list[dict]) -> QoSProfile:
     p = profiles[0]
 
     def duration(key: str) -> Duration:
-        value = p.get(key, {})
+        value = p[key]
         try:
             sec, nsec = int(value['sec']), int(value['nsec'])
         except (KeyError, TypeError, ValueError):
             raise InputError(f'topic {topic}: recorded QoS {key} {value!r} is not '
                              '{sec, nsec}') from None
         if (sec, nsec) in _FOXY_INFINITE:
-            return Duration(nanoseconds=_MAX_NS)
+            return Infinite
         ns = sec * NS_PER_S + nsec
-        if not 0 <= ns <= _MAX_NS:
+        if not 0 <= ns <= Infinite.nanoseconds:
             raise InputError(f'topic {topic}: recorded QoS {key} {value!r} is ' + (
                 'negative' if ns < 0 else 'longer than a duration holds (int64 ns)'))
         return Duration(nanoseconds=ns)
@@ -68,7 +66,7 @@ def publisher_qos(topic: str, profiles: list[dict]) -> QoSProfile:
         deadline=duration('deadline'), lifespan=duration('lifespan'),
         liveliness=_policy(LivelinessPolicy, p['liveliness'], topic, 'liveliness'),
         liveliness_lease_duration=duration('liveliness_lease_duration'),
-        avoid_ros_namespace_conventions=bool(p.get('avoid_ros_namespace_conventions', False)))
+        avoid_ros_namespace_conventions=bool(p['avoid_ros_namespace_conventions']))
 
 
 def profile_dict(qos: QoSProfile) -> dict[str, Any]:

@@ -146,6 +146,8 @@ def _decode_exact(opcode: int, body: bytes) -> McapRecord:
         crc, = struct.unpack_from('<I', body, len(body) - 4)
         if crc and crc != zlib.crc32(body[:-4]):
             raise _Damaged('attachment CRC mismatch')
+        if crc:             # it covers every byte: nothing left for the re-encoding to find
+            return record
         again, body = again[:-4], body[:-4]  # mcap writes the CRC; a writer may leave it 0
     if again != body:
         raise _Damaged(f'{_name(opcode)} record does not match its own fields (a length in it is '

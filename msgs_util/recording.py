@@ -127,6 +127,10 @@ def cpu_name() -> str:
     return f'{fields["model name"]} ({platform.machine()}, flags {flags})'
 
 
+#: The name of this package (its share folder, its colcon install folder).
+PACKAGE = 'haptic_anatomy'
+
+
 def share_directories() -> list[Path]:
     """Where interface packages keep ``<pkg>/msg/*.msg``: each ``$AMENT_PREFIX_PATH/share`` (a
     sourced ROS install), then ``<sys.prefix>/share`` (the ROS wheels of this venv)."""
@@ -137,6 +141,20 @@ def share_directories() -> list[Path]:
         if share.is_dir() and share not in dirs:
             dirs.append(share)
     return dirs
+
+
+def share_path(*parts: str) -> Path:
+    """A file of the package's share folder (``config/...``, ``launch/...``).
+
+    Looked up beside the Python packages first, when they run from the source tree (the code and
+    its configuration then come from the same tree), then in ``<prefix>/share/haptic_anatomy``
+    of each install prefix (:func:`share_directories`: a colcon install on
+    ``AMENT_PREFIX_PATH``, then this venv, where ``pip install`` puts the data files). Returns the
+    first that exists, else the source-tree path (whose absence the caller reports).
+    """
+    source = Path(__file__).resolve().parents[1].joinpath(*parts)
+    installed = [share.joinpath(PACKAGE, *parts) for share in share_directories()]
+    return next((c for c in [source, *installed] if c.exists()), source)
 
 
 def _split_type_name(type_name: str) -> tuple[str, str, str]:

@@ -18,10 +18,10 @@ time, such as a latched topic alone, is sent once a second, not as fast as the C
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import time
-from collections import Counter
 from pathlib import Path
 from typing import Any, Callable
 
@@ -64,23 +64,27 @@ def play(summary: reading.Summary, publishers: dict[int, Any], rate: float,
     return count
 
 
-def foreign_topics(node: Any, own: Counter[str]) -> list[str]:
-    """The topics of ``own`` (topic -> how many publishers ``node`` has on it) that have more
-    publishers than those as far as the node's graph knows (sorted)."""
-    return sorted(topic for topic, count in own.items() if node.count_publishers(topic) > count)
+def foreign_topics(node: Any, topics: list[str]) -> list[str]:
+    """The ``topics`` (sorted) with a publisher of another node than ``node`` (whose name is
+    unique: its own /rosout and /parameter_events count as its own)."""
+    own = (node.get_name(), node.get_namespace())
+    return sorted(topic for topic in topics
+                  if any((e.node_name, e.node_namespace) != own
+                         for e in node.get_publishers_info_by_topic(topic)))
 
 
-def wait_for_graph(node: Any, created: float, publishers: list[Any], own: Counter[str],
+def wait_for_graph(node: Any, created: float, publishers: list[Any], topics: list[str],
                    delay: float) -> None:
     """Wait for discovery: :data:`DISCOVERY_SETTLE_S` from ``created`` (monotonic s, before the
     node's creation) at least, and up to ``delay`` s for every publisher to be matched by a
-    subscriber (then :data:`MATCH_SETTLE_S` more). InputError naming every topic of ``own`` that
-    another publisher showed on (:func:`foreign_topics`), once DISCOVERY_SETTLE_S is over."""
+    subscriber (then :data:`MATCH_SETTLE_S` more). InputError naming every topic of ``topics``
+    that another node's publisher showed on (:func:`foreign_topics`), once DISCOVERY_SETTLE_S is
+    over."""
     start = time.monotonic()
     matched_at = None
     foreign: set[str] = set()
     while True:
-        foreign.update(foreign_topics(node, own))
+        foreign.update(foreign_topics(node, topics))
         now = time.monotonic()
         if foreign and now >= created + DISCOVERY_SETTLE_S:
             raise InputError(
@@ -136,15 +140,12 @@ def run(args: argparse.Namespace) -> int:
     node = None
     try:
         created = time.monotonic()
-        node = rclpy.create_node('session_replay', start_parameter_services=False)
-        own = Counter(topic for topic, _, _ in plan.values())
-        for topic, _ in node.get_publisher_names_and_types_by_node(node.get_name(),
-                                                                    node.get_namespace()):
-            if topic in own:            # its own /rosout and /parameter_events publishers
-                own[topic] += 1
+        # named for this process: another replay's node is another node
+        node = rclpy.create_node(f'session_replay_{os.getpid()}', start_parameter_services=False)
         publishers = {cid: node.create_publisher(cls, topic, qos)
                       for cid, (topic, cls, qos) in plan.items()}
-        wait_for_graph(node, created, list(publishers.values()), own, args.delay)
+        wait_for_graph(node, created, list(publishers.values()),
+                       sorted({topic for topic, _, _ in plan.values()}), args.delay)
         reported: set[str] = set()
 
         def on_problem(problem: str) -> None:

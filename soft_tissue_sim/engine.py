@@ -139,10 +139,6 @@ _RENDER_SLOPE = math.tan(math.radians(RENDER_CONE_DEGREES))
 SLEEP_SPEED = 1e-4
 SLEEP_TIME = 0.5
 
-#: m; particles beyond this from the scene origin (or NaN) mean that the run has diverged (the
-#: explicit scheme beyond its step limit): the tissue-tissue push-out is skipped, and
-#: :attr:`Engine.diverged` tells the caller, which resets.
-DIVERGED = MAX_DISTANCE_M
 
 
 class EngineConfigError(InputError):
@@ -789,7 +785,7 @@ class Engine:
             island.integrator.advance(island.field, x[p], v[p], f_int[p], weight[p], held[p])
             iterations += island.integrator.iterations
         pushed[:] = False
-        self._diverged = bool(_diverged(x, DIVERGED))
+        self._diverged = bool(_diverged(x, MAX_DISTANCE_M))
         if self.tissue is not None and not self._diverged:
             if self.tissue.resolve(x, v, skip=held_contacts):
                 _mark(self._island_of, self.tissue.moved, pushed)
@@ -821,9 +817,9 @@ class Engine:
 
     @property
     def diverged(self) -> bool:
-        """Whether the last step left a particle non-finite or farther than DIVERGED from the
-        scene origin (the explicit scheme beyond its step limit): the state means nothing any
-        more; reset."""
+        """Whether the last step left a particle non-finite or farther than
+        :data:`~.tools.MAX_DISTANCE_M` from the scene origin (the explicit scheme beyond its step
+        limit): the tissue-tissue push-out was skipped, the state means nothing any more; reset."""
         return self._diverged
 
     @property

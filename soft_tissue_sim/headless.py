@@ -23,7 +23,7 @@ import yaml
 from .engine import Engine
 from .errors import InputError, yaml_problem
 from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS
-from .tools import DEFAULT_TOOL_RADIUS
+from .tools import DEFAULT_TOOL_RADIUS, tool_from_config
 from .trajectory import UNITS, read_trajectory
 
 DEFAULT_TOOL = {'shape': 'sphere', 'radius': DEFAULT_TOOL_RADIUS}
@@ -51,7 +51,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from .builder import model_for_scene
-    from .tools import tool_from_config
 
     trajectory = read_trajectory(args.trajectory, args.trajectory_units)
     try:

@@ -95,7 +95,7 @@ from visualization_msgs.msg import MarkerArray
 from msgs_util.convert import MarkerArrayEncoder, StampedCodec, point_cloud
 from msgs_util.nodes import (EVENT_LOG_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS,
                              ParameterError, declare, run_node)
-from msgs_util.recording import share_directories
+from msgs_util.recording import share_path
 
 from .builder import model_for_scene
 from .engine import Engine
@@ -103,7 +103,6 @@ from .errors import InputError
 from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS
 from .tools import DEFAULT_TOOL_RADIUS, Pose, Tool, tool_from_config
 
-PACKAGE = 'haptic_anatomy'
 TOOL_SHAPES = ('sphere', 'capsule', 'mesh')
 #: The parameters of the tool (:func:`tool_for_parameters`).
 TOOL_PARAMETERS = ('tool_shape', 'tool_radius', 'tool_length', 'tool_mesh', 'tool_mesh_units')
@@ -115,20 +114,6 @@ BONE_COLOR = (0.9, 0.88, 0.8)
 MAX_CONTACT_GAP_S = 0.1
 #: Real-time factor below which the physics is reported as not keeping up.
 KEEP_UP_FRACTION = 0.95
-
-
-def share_path(*parts: str) -> Path:
-    """A file of the package's share folder (``config/...``, ``launch/...``).
-
-    Looked up beside the Python packages first, when they run from the source tree (the code and
-    its configuration then come from the same tree), then in ``<prefix>/share/haptic_anatomy``
-    of each install prefix (:func:`msgs_util.recording.share_directories`: a colcon install on
-    ``AMENT_PREFIX_PATH``, then this venv, where ``pip install`` puts the data files). Returns the
-    first that exists, else the source-tree path (whose absence the caller reports).
-    """
-    source = Path(__file__).resolve().parents[1].joinpath(*parts)
-    installed = [share.joinpath(PACKAGE, *parts) for share in share_directories()]
-    return next((c for c in [source, *installed] if c.exists()), source)
 
 
 def default_scene() -> Path:

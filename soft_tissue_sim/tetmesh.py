@@ -246,6 +246,4 @@ def tetrahedralize(vertices: np.ndarray, faces: np.ndarray, edge_length: float,
     if len(tets) == 0:
         raise TetMeshError(f'{name}: gmsh produced no tetrahedra from the surface')
     positions, tets = compact(positions, tets)
-    tets = orient(positions, tets)
-    check(positions, tets, name)
-    return positions, tets
+    return positions, orient(positions, tets)     # checked, like every part, by assemble_model

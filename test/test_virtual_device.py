@@ -129,7 +129,7 @@ def test_hand_model_step_limit_is_where_its_free_response_turns_unstable(mass, s
     (0.001, 10000.0, 6.0),      # the review's case: 447 resets in 2.4 s, 53 mm jumps
     (0.001, 2100.0, 1.0)])      # just outside: max_dt 0.984 ms at 1 kHz
 def test_virtual_device_refuses_a_hand_its_integrator_cannot_hold(mass, stiffness, damping):
-    limit = 4 * mass / (damping + np.sqrt(damping ** 2 + 4 * mass * stiffness))    # s
+    limit = HandModel(mass, stiffness, damping, position=np.zeros(3)).max_dt    # s
     context = Context()
     rclpy.init(context=context)
     try:
