@@ -42,6 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from . import portable
 from .volume import Volume, VolumeError
 
 #: Ground-truth label values of :func:`abdominal_ct`.
@@ -276,7 +277,7 @@ def abdominal_ct(voxel_size: float = 0.0015, seed: int = 0) -> Phantom:
     labels[ribs] = LABELS['ribs']
     del ribs
 
-    ndimage.gaussian_filter(tissue, _BLUR_VOXELS, output=tissue)
+    portable.gaussian_filter(tissue, _BLUR_VOXELS, output=tissue)
     tissue += rng.standard_normal(g.shape, dtype=np.float32) * np.float32(_NOISE_HU)
     ct = np.rint(tissue).clip(-1024, 3071).astype(np.int16)
     # Drawn with the patient's right at -x: mirror along x into RAS (voxel i <-> n-1-i is x <-> -x).
@@ -295,7 +296,7 @@ _RIB_START = math.radians(40.0)
 def _rib_angle(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Angle round the body from the posterior midline (0) to the anterior midline (pi)."""
     ax, ay = _BODY_SEMI_AXES
-    return np.arctan2(np.abs(x) / ax, -y / ay)
+    return portable.arctan2(np.abs(x) / ax, -y / ay)
 
 
 def _rib_necks(g: _Grid, depth: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:

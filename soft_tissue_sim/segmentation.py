@@ -35,6 +35,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from . import portable
 from .volume import Volume, VolumeError
 
 #: Standard deviation of the denoising Gaussian, voxels.
@@ -84,7 +85,7 @@ def segment(volume: Volume, window_hu: tuple[float, float], seed: np.ndarray,
                           f'centres span {corners.min(axis=0).round(4).tolist()} to '
                           f'{corners.max(axis=0).round(4).tolist()} m)')
     voxel = tuple(int(v) for v in np.rint(volume.world_to_index(seed[None])[0]))
-    smooth = ndimage.gaussian_filter(volume.data.astype(np.float32), DENOISE_SIGMA_VOXELS)
+    smooth = portable.gaussian_filter(volume.data.astype(np.float32), DENOISE_SIGMA_VOXELS)
     found = float(smooth[voxel])
     if not low <= found <= high:
         raise VolumeError(f'{where}the seed {seed.tolist()} m (voxel {list(voxel)}) has '

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import portable
+
 #: Lloyd 2007 tetrahedral stiffness factor: k = LLOYD_FACTOR * E * l_t per tet sharing the edge.
 LLOYD_FACTOR = 2.0 * np.sqrt(2.0) / 25.0
 
@@ -45,7 +47,7 @@ def equivalent_edge_length(volumes: np.ndarray) -> np.ndarray:
     volumes : (m,) float, m^3 (positive)
     returns : (m,) float, m
     """
-    return np.cbrt(6.0 * np.sqrt(2.0) * volumes)
+    return portable.cbrt(6.0 * np.sqrt(2.0) * volumes)
 
 
 def lloyd_stiffness(volumes: np.ndarray, inverse: np.ndarray, n_edges: int,

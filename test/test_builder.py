@@ -214,3 +214,34 @@ def test_a_volume_in_metres_that_holds_millimetres_is_refused(tmp_path, capsys):
     err = _build_error(capsys, path)
     assert f"liver (volume 'ct': {volume}): 30 m across with voxels of 1500 x 1500 x 1500 mm" \
         in err and 'not plausible for an organ' in err
+
+
+#: numpy's transcendental functions, whose vector code (and so whose last bits) is chosen per
+#: processor at run time: AVX-512 routines on an Intel Xeon, the C library's on an AMD EPYC.
+VECTOR_MATHS = ('exp', 'exp2', 'expm1', 'log', 'log2', 'log10', 'log1p', 'cbrt', 'sin', 'cos',
+                'tan', 'arcsin', 'arccos', 'arctan', 'arctan2', 'sinh', 'cosh', 'tanh', 'power',
+                'hypot')
+
+
+def test_the_default_model_does_not_depend_on_the_processors_vector_maths(monkeypatch):
+    """The model (and its hash) must be the same on every processor: numpy's transcendental
+    functions, each moved by one unit in the last place as another processor's would be, leave
+    the default scene's model bit for bit as it was (np.cbrt in the spring stiffness changed it)."""
+    from soft_tissue_sim import builder, scene
+    default = Path(__file__).resolve().parents[1] / 'config/scenes/default.yaml'
+    expected = model_for_scene(default).hash
+    called = set()
+
+    def moved(name, ufunc):
+        def function(*args, **kwargs):
+            out = ufunc(*args, **kwargs)
+            if isinstance(out, np.ndarray) and out.dtype.kind == 'f' and out.size:
+                called.add(name)
+                return np.nextafter(out, np.inf).astype(out.dtype)
+            return out
+        return function
+
+    for name in VECTOR_MATHS:
+        monkeypatch.setattr(np, name, moved(name, getattr(np, name)))
+    assert builder.build(scene.load(default)).hash == expected
+    assert called == {'sin'}, called   # the phantom's float32 waves, rounded away to int16 HU
