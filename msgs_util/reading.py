@@ -348,6 +348,15 @@ def read_attachment(summary: Summary, index: AttachmentIndex) -> Attachment:
     return _read_indexed(summary, index, Opcode.ATTACHMENT)
 
 
+def attachment_named(summary: Summary, name: str) -> bytes | None:
+    """The data of the attachment called ``name`` (the first, if several), None if there is none;
+    RecordingFileError as :func:`read_attachment`."""
+    for index in summary.attachment_indexes:
+        if name and index.name == name:
+            return read_attachment(summary, index).data
+    return None
+
+
 def session_metadata(summary: Summary) -> dict[str, str]:
     """The ``haptic_anatomy_session`` record of a workstation session of this software's
     ``session_format``; RecordingFileError for a file without one (not recorded by the

@@ -30,8 +30,8 @@ publishes them; 6.8-10.6 % (median 7.7) with the wrench reliable, depth 1, as th
 put about 2.5 % in this Python code (about 12 us a message), the rest in Fast DDS's threads.
 
 Each file starts with a ``haptic_anatomy_session`` metadata record (session id, scene path and
-hash, model hash, the recorder's parameters, software version, ``session_format``) and the scene
-file as an attachment. The parameters of the nodes of ``parameter_nodes`` (the simulator and the
+hash, model hash, the recorder's parameters, software version, ``session_format``), the scene
+file and its model (``model.npz``, from the model cache) as attachments. The parameters of the nodes of ``parameter_nodes`` (the simulator and the
 bridge: what re-simulation needs) follow, one metadata record ``parameters:<node>`` each (name ->
 JSON value), fetched through the node's parameter services as soon as they appear.
 SIGINT/SIGTERM close the file properly; after SIGKILL or power loss everything up to the last chunk
@@ -62,12 +62,15 @@ from rclpy.subscription import Subscription
 from rcl_interfaces.srv import GetParameters, ListParameters
 
 from soft_tissue_sim import __version__
+from soft_tissue_sim.builder import model_for_scene
+from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.model import TissueModel
 
 from .convert import NS_PER_S
 from .nodes import RECORD_QOS, ParameterError, declare, run_node
 from .qos import profile_dict
-from .recording import (COMPRESSIONS, PARAMETERS_METADATA, SESSION_FORMAT, SESSION_METADATA,
-                        WORKSTATION_NODES, WORKSTATION_TOPICS, DefinitionError, RecordingStopped,
+from .recording import (COMPRESSIONS, MODEL_ATTACHMENT, MODEL_MEDIA_TYPE, PARAMETERS_METADATA,
+                        SESSION_FORMAT, SESSION_METADATA, WORKSTATION_NODES, WORKSTATION_TOPICS, DefinitionError, RecordingStopped,
                         SessionWriter, cpu_name, message_class, qos_profiles_yaml)
 
 
@@ -168,6 +171,7 @@ class SessionRecorder(Node):
         self.session_id = session_id or (time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())
                                          + '-' + uuid.uuid4().hex[:6])
         scene = self._read_scene(scene_path)
+        model = self._scene_model(scene, model_hash)
         path = Path(output) if output else Path(output_dir) / f'session_{self.session_id}.mcap'
         self.path = path
         self._taps: list[_Tap] = []
@@ -181,7 +185,7 @@ class SessionRecorder(Node):
             except OSError as exc:
                 raise ParameterError(f'{name}: cannot create the session file {path}: '
                                      f'{exc.strerror or exc}') from None
-            self._write_session_header(scene, model_hash)
+            self._write_session_header(scene, model)
         except RecordingStopped as exc:  # the disk is full from the start: as when it fills later
             self._stop(exc)
             return
@@ -228,11 +232,29 @@ class SessionRecorder(Node):
             raise ParameterError(f'{self.get_name()}: parameter scene_path: cannot read '
                                  f'{scene_path}: {exc.strerror or exc}') from None
 
-    def _write_session_header(self, scene: tuple[Path, bytes] | None, model_hash: str) -> None:
+    def _scene_model(self, scene: tuple[Path, bytes] | None, model_hash: str) -> TissueModel | None:
+        """The model of the scene (from the model cache, where the simulator left it), checked
+        against ``model_hash`` when that is given."""
+        if scene is None:
+            return None
+        try:
+            model = model_for_scene(scene[0])
+        except InputError as exc:
+            raise ParameterError(f'{self.get_name()}: parameter scene_path: {exc}') from None
+        if model_hash and model.hash != model_hash:
+            raise ParameterError(f'{self.get_name()}: parameter model_hash: the scene '
+                                 f'{scene[0]} gives model {model.hash[:12]}, not '
+                                 f'{model_hash[:12]}')
+        return model
+
+    def _write_session_header(self, scene: tuple[Path, bytes] | None,
+                              model: TissueModel | None) -> None:
         now = time.time_ns()
         self._values['use_sim_time'] = self.get_parameter('use_sim_time').value
         info = {'session_id': self.session_id, 'software_version': __version__,
-                'model_hash': model_hash, 'scene_path': str(scene[0]) if scene else '',
+                'model_hash': model.hash if model else self._values['model_hash'],
+                'model_attachment': MODEL_ATTACHMENT if model else '',
+                'scene_path': str(scene[0]) if scene else '',
                 'scene_attachment': scene[0].name if scene else '',
                 'scene_sha256': hashlib.sha256(scene[1]).hexdigest() if scene else '',
                 'started_at_ns': str(now), 'node': self.get_fully_qualified_name(),
@@ -243,6 +265,9 @@ class SessionRecorder(Node):
         if scene:
             self.writer.add_attachment(scene[0].name, 'application/yaml', scene[1],
                                        log_time=now, create_time=scene[0].stat().st_mtime_ns)
+        if model:
+            self.writer.add_attachment(MODEL_ATTACHMENT, MODEL_MEDIA_TYPE, model.to_bytes(),
+                                       log_time=now)
 
     # -- topics ---------------------------------------------------------------------------------
 

@@ -75,6 +75,8 @@ SESSION_METADATA = 'haptic_anatomy_session'
 SESSION_FORMAT = '1'
 #: Metadata record of a node's parameters: this prefix + the node's name (name -> JSON value).
 PARAMETERS_METADATA = 'parameters:'
+#: Attachment of the simulated model (its .npz file), and its media type.
+MODEL_ATTACHMENT, MODEL_MEDIA_TYPE = 'model.npz', 'application/x-npz'
 #: Writer identification in the MCAP header, in the form of rosbag2's ``libmcap 1.4.0``.
 LIBRARY = f'haptic_anatomy {__version__}, mcap-python {_package_version("mcap")}'
 COMPRESSIONS = ('zstd', 'lz4', 'none')

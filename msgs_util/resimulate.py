@@ -10,24 +10,26 @@ machine allows, and compares it with what was recorded:
    (:class:`~haptic_bridge.mapping.DeviceMapping` with the clutch),
    built from the bridge parameters the session recorded: this gives the tool pose of each device
    stamp, compared with the recorded ``tool_pose``;
-2. the engine is built from the simulator parameters and the scene the session recorded (the file
-   at the recorded scene path if its content is unchanged, else the attached copy) and must give
-   the recorded model hash;
+2. the engine is built from the simulator parameters and the model attached to the session (in
+   files without one, the model of the scene the session recorded: the file at the recorded
+   scene path if its content is unchanged, else the attached copy), which must have the recorded
+   model hash;
 3. each recorded physics step (``physics_step``: its sequence number is the step's index since the
    simulator started, its stamp names the tool pose it used) is stepped again at that pose, with
    the resets of ``simulator_events`` at the recorded step counts, and its force and torque are
    compared with the recorded ones.
 
-The engine is deterministic (bit-identical on the same machine, whatever the thread count), so with
-the same software and scene every difference is exactly zero: that proves the recording intact and
-its grade reproducible. A step whose device pose was not recorded (a best-effort sample the
+The engine is deterministic (bit-identical on the same kind of processor, whatever the thread
+count), so with the same software and model every difference is exactly zero: that proves the
+recording intact and its grade reproducible. A session recorded on another kind of processor is
+compared within :data:`FORCE_TOLERANCE` instead, and the result says which comparison it made. A step whose device pose was not recorded (a best-effort sample the
 recorder missed) falls back to the recorded tool pose of that stamp; steps missing from the
 recording (a gap in the sequence numbers) are stepped at the last known pose and reported, and
 the comparison is then no longer exact.
 
-Exit status: 0 when every recorded step is reproduced exactly, 1 when some differ, 2 when the file
-cannot be re-simulated (not a workstation session, an older session format, a model that this
-software builds differently, a recording that starts after the physics did).
+Exit status: 0 when every recorded step is reproduced, 1 when some differ, 2 when the file cannot
+be re-simulated (not a workstation session, an older session format, a model that is not the
+recorded one, a recording that starts after the physics did).
 """
 from __future__ import annotations
 
@@ -54,6 +56,7 @@ from haptic_bridge.mapping import (MAPPING_PARAMETERS, DeviceMapping, StampOrder
 from soft_tissue_sim.builder import model_for_scene
 from soft_tissue_sim.engine import Engine
 from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.model import TissueModel, from_bytes
 from soft_tissue_sim.simulator_node import TOOL_PARAMETERS, tool_for_parameters
 from soft_tissue_sim.tools import Pose
 
@@ -69,6 +72,11 @@ RESET_EVENTS = ('reset', 'failure')
 #: Most physics steps missing from a recording that re-simulation steps through (a larger gap
 #: means that the sequence numbers are not the simulator's).
 MAX_STEP_GAP = 1_000_000
+#: N: the largest force difference that still reproduces a session recorded on another kind of
+#: processor, far below what a hand feels or a grade reports.
+FORCE_TOLERANCE = 1e-4
+#: m: torque differences are bounded by the force tolerance times this lever arm.
+TORQUE_ARM = 0.1
 
 
 @dataclass
@@ -86,6 +94,8 @@ class Resimulation:
     unposed_steps : steps with neither pose recorded (stepped at the previous pose)
     missing_steps : steps absent from the recording (gaps in the sequence numbers)
     resets : resets and failures replayed
+    model_source : where the model came from (attached to the session, or built from its scene)
+    same_processor : re-simulated on the kind of processor that recorded the session
     problems : what makes the comparison inexact, or parts of the file that could not be read
     """
 
@@ -107,6 +117,8 @@ class Resimulation:
     unposed_steps: int = 0
     missing_steps: int = 0
     resets: int = 0
+    model_source: str = ''
+    same_processor: bool = True
     problems: reading.Problems = field(default_factory=reading.Problems)
 
     @property
@@ -114,6 +126,22 @@ class Resimulation:
         """Every recorded step reproduced bit for bit."""
         return (self.steps > 0 and self.identical_steps == self.steps and not self.missing_steps
                 and not self.unposed_steps)
+
+    @property
+    def reproduced(self) -> bool:
+        """Exact, or, on another kind of processor, every step within :data:`FORCE_TOLERANCE`."""
+        return self.exact or (not self.same_processor and self.steps > 0
+                              and not self.missing_steps and not self.unposed_steps
+                              and self.max_force_diff <= FORCE_TOLERANCE
+                              and self.max_torque_diff <= FORCE_TOLERANCE * TORQUE_ARM)
+
+    @property
+    def comparison(self) -> str:
+        """Which comparison decides :attr:`reproduced`, in words."""
+        if self.same_processor:
+            return 'bit for bit (recorded on this kind of processor)'
+        return (f'within {FORCE_TOLERANCE:g} N (recorded on another kind of processor, whose '
+                'floating-point results may differ in the last bits)')
 
     @property
     def realtime_factor(self) -> float:
@@ -139,14 +167,36 @@ def scene_file(summary: reading.Summary, session: dict[str, str], folder: Path) 
             hashlib.sha256(recorded.read_bytes()).hexdigest() == session.get('scene_sha256'):
         return recorded
     name = session.get('scene_attachment', '')
-    for index in summary.attachment_indexes:
-        if name and index.name == name:
-            path = folder / Path(name).name
-            path.write_bytes(reading.read_attachment(summary, index).data)
-            return path
+    data = reading.attachment_named(summary, name)
+    if data is not None:
+        path = folder / Path(name).name
+        path.write_bytes(data)
+        return path
     raise InputError(f'{summary.path}: the scene of the session is neither at its recorded path '
                      f'({session.get("scene_path") or "none"}) with the recorded content nor '
                      'attached: give it with --scene')
+
+
+def session_model(summary: reading.Summary, session: dict[str, str], model_hash: str,
+                  scene: str | Path | None = None) -> tuple[TissueModel, str]:
+    """The model the session simulated and where it came from: built from ``scene`` if given,
+    else the attached model, else built from the session's scene (files recorded before models
+    were attached); InputError if it is not the recorded model."""
+    data = None if scene else reading.attachment_named(summary, session.get('model_attachment'))
+    if data is not None:
+        model = from_bytes(data, f'{summary.path}: attachment {session["model_attachment"]}')
+        source = 'attached to the session'
+    else:
+        with tempfile.TemporaryDirectory(prefix='resimulate_') as folder:
+            model = model_for_scene(Path(scene) if scene else
+                                    scene_file(summary, session, Path(folder)))
+        source = 'built from the scene'
+    if model.hash != model_hash:
+        raise InputError(
+            f'{summary.path}: recorded with model {model_hash[:12] or "(none)"} (software '
+            f'{session.get("software_version", "unknown")}); the model {source} is '
+            f'{model.hash[:12]}, so a re-simulation would not be the session')
+    return model, source
 
 
 def _read(summary: reading.Summary, mapping: DeviceMapping, bridge: dict[str, Any],
@@ -228,17 +278,12 @@ def resimulate(path: str | Path, scene: str | Path | None = None) -> Resimulatio
                           session.get('model_hash') or simulator.get('model_hash', ''))
     on_problem = result.problems
 
-    with tempfile.TemporaryDirectory(prefix='resimulate_') as folder:
-        model = model_for_scene(Path(scene) if scene else
-                                scene_file(summary, session, Path(folder)))
-    if model.hash != result.model_hash:
-        raise InputError(
-            f'{summary.path}: recorded with model {result.model_hash[:12] or "(none)"} (software '
-            f'{session.get("software_version", "unknown")}); this software builds model '
-            f'{model.hash[:12]} from its scene, so a re-simulation would not be the session')
-    if session.get('cpu') != cpu_name():
-        on_problem(f'recorded on the CPU {session.get("cpu") or "(not recorded)"}, re-simulated '
-                   f'on {cpu_name()}: floating-point results may differ in the last bits')
+    simulated = simulator.get('model_hash')
+    if simulated and result.model_hash and simulated != result.model_hash:
+        raise InputError(f'{summary.path}: the session names model {result.model_hash[:12]}, '
+                         f'its simulator model {simulated[:12]}: not one session')
+    model, result.model_source = session_model(summary, session, result.model_hash, scene)
+    result.same_processor = session.get('cpu') == cpu_name()
     try:
         engine = Engine(model, tool, simulator['integrator'], float(simulator['dt']))
     except (TypeError, ValueError) as exc:
@@ -320,12 +365,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     result = resimulate(args.file, args.scene)
     if args.json:
-        print(json.dumps(asdict(result) | {'exact': result.exact,
+        print(json.dumps(asdict(result) | {'exact': result.exact, 'reproduced': result.reproduced,
+                                          'comparison': result.comparison,
                                           'realtime_factor': result.realtime_factor}, indent=2))
     else:
         for problem in result.problems:
             print(f'resimulate: {problem}', file=sys.stderr)
-        print(f'{result.file}: session {result.session_id}, model {result.model_hash[:12]}')
+        print(f'{result.file}: session {result.session_id}, model {result.model_hash[:12]} '
+              f'({result.model_source})')
         print(f'  {result.steps} physics steps ({result.simulated_s:.3f} s simulated, '
               f'{result.session_s:.3f} s of session) in {result.wall_s:.2f} s: '
               f'{result.realtime_factor:.1f}x real time')
@@ -335,6 +382,11 @@ def run(args: argparse.Namespace) -> int:
         print(f'  tool poses: {result.device_poses} device poses mapped '
               f'({result.refused_device_poses} refused), largest difference from the recorded '
               f'tool pose {result.max_tool_pose_diff:.3g} m')
-        print('  exact: the recording reproduces its forces' if result.exact
-              else '  NOT exact: the recomputed forces differ from the recorded ones')
-    return 0 if result.exact else 1
+        if result.exact:
+            print('  exact: the recording reproduces its forces bit for bit')
+        elif result.reproduced:
+            print(f'  reproduced {result.comparison}')
+        else:
+            print(f'  NOT reproduced ({result.comparison}): the recomputed forces differ from '
+                  'the recorded ones')
+    return 0 if result.reproduced else 1

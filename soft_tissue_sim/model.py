@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
 import os
 import tempfile
+import typing
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -175,37 +177,56 @@ class TissueModel:
             h.update(a.tobytes())
         return h.hexdigest()
 
+    def to_bytes(self) -> bytes:
+        """The model as the bytes of its .npz file (what :meth:`save` writes)."""
+        meta = dict(self._metadata(), hash=self.hash)
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, metadata=np.array(json.dumps(meta, sort_keys=True)),
+                            **{name: getattr(self, name) for name in ARRAY_FIELDS})
+        return buffer.getvalue()
+
     def save(self, path: str | os.PathLike) -> str:
         """Write the model to ``path`` (.npz) atomically (no partial file is left); returns its hash."""
         path = Path(path)
-        digest = self.hash
-        meta = dict(self._metadata(), hash=digest)
+        data = self.to_bytes()
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=path.name + '.', suffix='.tmp', dir=path.parent)
         try:
             with os.fdopen(fd, 'wb') as f:
-                np.savez_compressed(f, metadata=np.array(json.dumps(meta, sort_keys=True)),
-                                    **{name: getattr(self, name) for name in ARRAY_FIELDS})
+                f.write(data)
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise
-        return digest
+        return self.hash
 
 
 def load(path: str | os.PathLike) -> TissueModel:
     """Read a model written by :meth:`TissueModel.save`; checks format version and hash."""
-    path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as data:
+        with open(path, 'rb') as f:
+            return _read(f, str(path))
+    except OSError as exc:
+        raise ModelFormatError(f'{path}: not a haptic_anatomy model file ({exc})') from exc
+
+
+def from_bytes(data: bytes, name: str) -> TissueModel:
+    """Read a model from the bytes of its .npz file (:meth:`TissueModel.to_bytes`); ``name``
+    names it in errors."""
+    return _read(io.BytesIO(data), name)
+
+
+def _read(file: typing.BinaryIO, name: str) -> TissueModel:
+    try:
+        with np.load(file, allow_pickle=False) as data:
             meta = json.loads(str(data['metadata']))
             if not isinstance(meta, dict):
-                raise ModelFormatError(f'{path}: not a haptic_anatomy model file (its metadata '
+                raise ModelFormatError(f'{name}: not a haptic_anatomy model file (its metadata '
                                        f'is a JSON {type(meta).__name__}, not an object)')
             version = meta.get('format_version')
             if version != FORMAT_VERSION:
                 raise ModelFormatError(
-                    f'{path}: model format version {version}, this software reads version '
+                    f'{name}: model format version {version}, this software reads version '
                     f'{FORMAT_VERSION}; rebuild it with `haptic-anatomy build-model`')
             arrays = {k: data[k] for k in ARRAY_FIELDS}
             model = TissueModel(
@@ -220,7 +241,7 @@ def load(path: str | os.PathLike) -> TissueModel:
     except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as exc:
         if isinstance(exc, ModelFormatError):
             raise
-        raise ModelFormatError(f'{path}: not a haptic_anatomy model file ({exc})') from exc
+        raise ModelFormatError(f'{name}: not a haptic_anatomy model file ({exc})') from exc
     if model.hash != meta.get('hash'):
-        raise ModelFormatError(f'{path}: content hash mismatch, the file is corrupt')
+        raise ModelFormatError(f'{name}: content hash mismatch, the file is corrupt')
     return model

@@ -32,8 +32,10 @@ from sensor_msgs.msg import PointCloud2
 from msgs_util import reading, recover as recover_mod
 from msgs_util.convert import point_cloud, pose_stamped, wrench_stamped
 from msgs_util.nodes import RECORD_QOS
-from msgs_util.recording import (PARAMETERS_METADATA, SESSION_FORMAT, SESSION_METADATA,
-                                 WORKSTATION_TOPICS, share_directories)
+from msgs_util.recording import (MODEL_ATTACHMENT, PARAMETERS_METADATA, SESSION_FORMAT,
+                                 SESSION_METADATA, WORKSTATION_TOPICS, share_directories)
+from soft_tissue_sim.builder import model_for_scene
+from soft_tissue_sim.model import from_bytes
 
 REPO = Path(__file__).resolve().parents[1]
 RELIABLE = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -106,7 +108,13 @@ def stop(proc: subprocess.Popen, sig: int = signal.SIGINT) -> str:
     return out
 
 
-def test_records_what_is_published_as_rosbag2_would(node, tmp_path):
+@pytest.fixture(scope='module')
+def default_model():
+    """The default scene's model, in the model cache the recorders of these tests load it from."""
+    return model_for_scene(REPO / 'config/scenes/default.yaml')
+
+
+def test_records_what_is_published_as_rosbag2_would(node, tmp_path, default_model):
     output = tmp_path / 'session.mcap'
     if not node.has_parameter('gain'):
         node.declare_parameter('gain', 2.5)
@@ -116,7 +124,7 @@ def test_records_what_is_published_as_rosbag2_would(node, tmp_path):
     spinner = threading.Thread(target=executor.spin, daemon=True)
     spinner.start()
     try:
-        with recorder(output, 'scene_path:=config/scenes/default.yaml', 'model_hash:=sha-xyz',
+        with recorder(output, 'scene_path:=config/scenes/default.yaml',
                       'chunk_period:=0.3', 'session_id:=s-42',
                       'parameter_nodes:=[recorder_test_publisher, absent_node]') as proc:
             # published after the recorder started: picked up when they appear
@@ -196,7 +204,7 @@ def test_records_what_is_published_as_rosbag2_would(node, tmp_path):
 
     summary = reading.read_summary(output)
     session = summary.metadata[SESSION_METADATA]
-    assert session['session_id'] == 's-42' and session['model_hash'] == 'sha-xyz'
+    assert session['session_id'] == 's-42' and session['model_hash'] == default_model.hash
     assert session['session_format'] == SESSION_FORMAT
     # the parameters of the nodes named: of those that were there
     recorded = summary.metadata[PARAMETERS_METADATA + '/recorder_test_publisher']
@@ -207,6 +215,11 @@ def test_records_what_is_published_as_rosbag2_would(node, tmp_path):
     assert parameters['chunk_period'] == 0.3 and parameters['rate_limits'] == ['particles=10.0']
     scene = reading.read_attachment(summary, summary.attachment_indexes[0])
     assert scene.data == (REPO / 'config/scenes/default.yaml').read_bytes()
+    # the model the simulator ran travels with the session, whatever rebuilds it later
+    assert session['model_attachment'] == MODEL_ATTACHMENT
+    attached = from_bytes(reading.attachment_named(summary, MODEL_ATTACHMENT), 'attached')
+    assert attached.hash == default_model.hash
+    assert np.array_equal(attached.rest_positions, default_model.rest_positions)
     assert summary.statistics.chunk_count >= 2  # closed by age (0.3 s) during ~0.7 s
 
 
@@ -312,15 +325,18 @@ def test_sigterm_closes_the_file(tmp_path):
         assert reader.message_count == 0
 
 
-@pytest.mark.parametrize('param, problem', [
-    ('rate_limits:=[particles]', "rate_limits entry 'particles' is not 'topic=rate'"),
-    ('scene_path:=/nonexistent/scene.yaml', 'scene_path: cannot read /nonexistent/scene.yaml'),
-    ('compression:=brotli', 'compression must be one of zstd, lz4, none'),
+@pytest.mark.parametrize('params, problem', [
+    (['rate_limits:=[particles]'], "rate_limits entry 'particles' is not 'topic=rate'"),
+    (['scene_path:=/nonexistent/scene.yaml'], 'scene_path: cannot read /nonexistent/scene.yaml'),
+    (['compression:=brotli'], 'compression must be one of zstd, lz4, none'),
+    (['scene_path:=config/scenes/default.yaml', 'model_hash:=sha-xyz'],
+     'gives model '),
 ])
-def test_bad_parameters_are_refused_before_recording(tmp_path, param, problem):
+def test_bad_parameters_are_refused_before_recording(tmp_path, params, problem, default_model):
     output = tmp_path / 'never.mcap'
     done = subprocess.run([sys.executable, '-m', 'msgs_util.recorder_node', '--ros-args',
-                           '-p', f'output:={output}', '-p', param], cwd=REPO,
+                           '-p', f'output:={output}',
+                           *[a for p in params for a in ('-p', p)]], cwd=REPO,
                           capture_output=True, text=True, timeout=30)
     assert done.returncode == 2 and problem in done.stderr, done.stderr
     assert 'Traceback' not in done.stderr and not output.exists()

@@ -1,6 +1,7 @@
 """Re-simulation of recorded sessions: the sample session (bags/, recorded from the demo) is
-reproduced bit for bit; altered copies of it (a force changed, a step dropped, a late start, an
-older format, another model) are told apart with the right exit status and message."""
+reproduced, bit for bit on the kind of processor that recorded it and within the stated tolerance
+on another; altered copies of it (a force changed, a step dropped, a late start, an older format,
+another model) are told apart with the right exit status and message."""
 from __future__ import annotations
 
 import json
@@ -17,7 +18,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from msgs_util import reading
 from msgs_util.reading import Message
-from msgs_util.recording import SESSION_METADATA, SessionWriter, cpu_name
+from msgs_util.recording import MODEL_ATTACHMENT, SESSION_METADATA, SessionWriter, cpu_name
 from msgs_util.resimulate import resimulate
 from soft_tissue_sim.cli import main as cli
 
@@ -28,9 +29,11 @@ REGENERATE = 'regenerate it with `make sample-session`'
 
 def rewrite(source: Path, target: Path,
             edit: Callable[[str, Message], Message | None] = lambda topic, m: m,
-            metadata: Callable[[str, dict], dict] = lambda name, data: data) -> Path:
-    """Copy a complete session, passing each message (topic, message) and each metadata record
-    (name, data) through an edit; a message edited to None is dropped."""
+            metadata: Callable[[str, dict], dict] = lambda name, data: data,
+            attachment: Callable[[str, bytes], bytes | None] = lambda name, data: data) -> Path:
+    """Copy a complete session, passing each message (topic, message), each metadata record
+    (name, data) and each attachment (name, data) through an edit; a message or attachment
+    edited to None is dropped."""
     summary = reading.read_summary(source)
     with SessionWriter(target) as writer:
         channels = {}
@@ -43,9 +46,11 @@ def rewrite(source: Path, target: Path,
             if name != 'rosbag2':
                 writer.add_metadata(name, metadata(name, dict(data)))
         for index in summary.attachment_indexes:
-            attachment = reading.read_attachment(summary, index)
-            writer.add_attachment(attachment.name, attachment.media_type, attachment.data,
-                                  log_time=attachment.log_time)
+            found = reading.read_attachment(summary, index)
+            data = attachment(found.name, found.data)
+            if data is not None:
+                writer.add_attachment(found.name, found.media_type, data,
+                                      log_time=found.log_time)
         for message in reading.iter_messages(summary):
             edited = edit(summary.channels[message.channel_id].topic, message)
             if edited is not None:
@@ -65,7 +70,7 @@ def sample_result(sample):
     return resimulate(sample)
 
 
-def test_the_sample_session_is_reproduced_exactly(sample, sample_result):
+def test_the_sample_session_is_reproduced(sample, sample_result):
     result = sample_result
     summary = reading.read_summary(sample)
     session = summary.metadata[SESSION_METADATA]
@@ -76,13 +81,15 @@ def test_the_sample_session_is_reproduced_exactly(sample, sample_result):
     # subscribes once the device appears): the recorded tool poses stand in for those
     assert result.poses_from_tool_pose < 0.2 * result.steps
     assert result.max_tool_pose_diff == 0.0      # the bridge mapping, replayed, gives its poses
-    if session['cpu'] != cpu_name():
-        pytest.skip(f'the sample was recorded on {session["cpu"]}, this is {cpu_name()}: '
-                    f'floating-point results may differ in the last bits ({REGENERATE})')
-    assert result.exact, (f'the sample session is no longer reproduced (max difference '
-                          f'{result.max_force_diff} N): the physics or the model builder '
-                          f'changed; {REGENERATE}')
-    assert result.max_force_diff == 0.0 and result.problems == []
+    # the model is the one the session ran, attached to it: no rebuild on this processor
+    assert result.model_source == 'attached to the session'
+    assert result.reproduced, (f'the sample session is no longer reproduced {result.comparison} '
+                               f'(max difference {result.max_force_diff} N): the physics '
+                               f'changed; {REGENERATE}')
+    assert result.same_processor == (session['cpu'] == cpu_name())
+    if result.same_processor:
+        assert result.exact and result.max_force_diff == 0.0
+    assert result.problems == []
 
 
 def test_the_sample_session_touches_the_liver(sample):
@@ -96,12 +103,36 @@ def test_the_sample_session_touches_the_liver(sample):
 
 
 def test_the_command_prints_the_comparison_and_exits_0(sample, sample_result, capsys):
-    if not sample_result.exact:
-        pytest.skip('the sample is not reproduced here (see the test above)')
     assert cli(['resimulate', str(sample), '--json']) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out['exact'] is True and out['steps'] == sample_result.steps
-    assert out['realtime_factor'] > 0 and out['max_force_diff'] == 0.0
+    assert out['reproduced'] is True and out['steps'] == sample_result.steps
+    assert out['exact'] is sample_result.exact and out['comparison'] == sample_result.comparison
+    assert out['realtime_factor'] > 0
+    assert out['max_force_diff'] == sample_result.max_force_diff
+    assert cli(['resimulate', str(sample)]) == 0
+    text = capsys.readouterr().out
+    assert '(attached to the session)' in text
+    assert ('exact: the recording reproduces its forces bit for bit' if sample_result.exact
+            else f'reproduced {sample_result.comparison}') in text
+
+
+def test_a_session_without_its_model_is_rebuilt_from_its_scene(sample, sample_result, tmp_path):
+    """Files recorded before the model was attached: the model is built from the scene, which on
+    any processor gives the recorded model (the builder's arithmetic is processor-independent)."""
+    bare = rewrite(sample, tmp_path / 'bare.mcap', attachment=lambda name, data: (
+        None if name == MODEL_ATTACHMENT else data))
+    result = resimulate(bare)
+    assert result.model_source == 'built from the scene'
+    assert result.reproduced and result.max_force_diff == sample_result.max_force_diff
+
+
+def test_a_damaged_model_attachment_is_refused(sample, tmp_path, capsys):
+    copy = rewrite(sample, tmp_path / 'damaged.mcap', attachment=lambda name, data: (
+        data[:len(data) // 2] if name == MODEL_ATTACHMENT else data))
+    assert cli(['resimulate', str(copy)]) == 2
+    err = capsys.readouterr().err
+    assert f'attachment {MODEL_ATTACHMENT}: not a haptic_anatomy model file' in err
+    assert 'Traceback' not in err
 
 
 def _changed_force(step: int):
@@ -117,11 +148,11 @@ def _changed_force(step: int):
 def test_an_altered_force_is_found(sample, sample_result, tmp_path, capsys):
     altered = rewrite(sample, tmp_path / 'altered.mcap', _changed_force(300))
     result = resimulate(altered)
-    assert result.identical_steps == sample_result.identical_steps - 1
-    assert result.max_force_diff == pytest.approx(max(1e-3, sample_result.max_force_diff))
-    assert not result.exact
+    assert result.identical_steps <= sample_result.identical_steps
+    assert result.max_force_diff == pytest.approx(1e-3, abs=2 * sample_result.max_force_diff)
+    assert not result.exact and not result.reproduced
     assert cli(['resimulate', str(altered)]) == 1
-    assert 'NOT exact' in capsys.readouterr().out
+    assert 'NOT reproduced' in capsys.readouterr().out
 
 
 def test_a_step_missing_from_the_recording_is_reported(sample, tmp_path):
@@ -155,10 +186,19 @@ def test_another_model_is_refused(sample, tmp_path, capsys):
     def other_model(name: str, data: dict) -> dict:
         if name == SESSION_METADATA:
             data['model_hash'] = '0' * 64
+        elif name.endswith('/simulator'):
+            data['model_hash'] = json.dumps('0' * 64)
         return data
     changed = rewrite(sample, tmp_path / 'model.mcap', metadata=other_model)
     assert cli(['resimulate', str(changed)]) == 2
-    assert 'recorded with model 000000000000' in capsys.readouterr().err
+    assert ('recorded with model 000000000000 (software 0.1.0); the model attached to the '
+            'session is ') in capsys.readouterr().err
+    # the recorder's model is not the simulator's
+    mixed = rewrite(sample, tmp_path / 'mixed.mcap', metadata=lambda name, data: (
+        dict(data, model_hash='0' * 64) if name == SESSION_METADATA else data))
+    assert cli(['resimulate', str(mixed)]) == 2
+    assert 'the session names model 000000000000, its simulator model ' in \
+        capsys.readouterr().err
 
 
 def test_missing_parameters_and_topics_are_named(sample, tmp_path, capsys):
