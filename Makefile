@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 .PHONY: demo test bench sample-session clean
 
 DEPS := $(VENV)/.deps-installed
-SOURCES := $(shell find soft_tissue_sim haptic_bridge msgs_util config launch -type f \
+SOURCES := $(shell find soft_tissue_sim msgs_util haptic_bridge haptic_anatomy config launch -type f \
                  -not -path '*/__pycache__/*' 2>/dev/null)
 
 # requirements.txt includes requirements-libraries.txt (-r): a change of either reinstalls.

@@ -12,7 +12,8 @@ VERSION = ET.parse(Path(__file__).resolve().with_name('package.xml')).getroot().
 setup(
     name=PACKAGE,
     version=VERSION,
-    packages=find_packages(include=['soft_tissue_sim*', 'haptic_bridge*', 'msgs_util*']),
+    packages=find_packages(include=['soft_tissue_sim*', 'msgs_util*', 'haptic_bridge*',
+                                    'haptic_anatomy*']),
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml', 'LICENSE']),
@@ -30,11 +31,11 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'haptic-anatomy = soft_tissue_sim.cli:main',
-            'simulator = soft_tissue_sim.simulator_node:main',
+            'haptic-anatomy = haptic_anatomy.cli:main',
+            'simulator = haptic_anatomy.simulator_node:main',
             'haptic_bridge = haptic_bridge.bridge_node:main',
             'virtual_device = haptic_bridge.virtual_device:main',
-            'session_recorder = msgs_util.recorder_node:main',
+            'session_recorder = haptic_anatomy.recorder_node:main',
         ],
     },
 )

@@ -18,7 +18,7 @@ REPO = Path(__file__).resolve().parents[1]
 def timed_build(scene: Path, cache: str) -> tuple[float, dict]:
     env = dict(os.environ, HAPTIC_ANATOMY_CACHE=cache)
     start = time.perf_counter()
-    out = subprocess.run([sys.executable, '-m', 'soft_tissue_sim.cli', 'build-model', str(scene),
+    out = subprocess.run([sys.executable, '-m', 'haptic_anatomy.cli', 'build-model', str(scene),
                           '--json'], cwd=REPO, env=env, check=True, capture_output=True, text=True)
     return time.perf_counter() - start, json.loads(out.stdout)
 

@@ -29,11 +29,11 @@ import trimesh
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from soft_tissue_sim.assembly import OrganPart, assemble_model  # noqa: E402
-from soft_tissue_sim.collision import TissueCollision, ToolContact  # noqa: E402
-from soft_tissue_sim.creation import block_model, box_tetmesh  # noqa: E402
-from soft_tissue_sim.model import InterfaceInfo, Material, TissueModel  # noqa: E402
-from soft_tissue_sim.tools import CapsuleTool, MeshTool, Pose, SphereTool  # noqa: E402
+from soft_tissue_sim.building.assembly import OrganPart, assemble_model  # noqa: E402
+from soft_tissue_sim.building.creation import block_model, box_tetmesh  # noqa: E402
+from soft_tissue_sim.building.model import InterfaceInfo, Material, TissueModel  # noqa: E402
+from soft_tissue_sim.geometry.collision import TissueCollision, ToolContact  # noqa: E402
+from soft_tissue_sim.geometry.tools import CapsuleTool, MeshTool, Pose, SphereTool  # noqa: E402
 
 MATERIAL = Material(youngs_modulus=5000.0, density=1000.0, damping_ratio=0.1, bending_ratio=0.0)
 DT = 1e-3
@@ -156,7 +156,7 @@ def tissue_collision(model, organ: int, other: int, sigma: float, steps: int) ->
 
 
 def default_scene():
-    from soft_tissue_sim.builder import model_for_scene
+    from soft_tissue_sim.building.builder import model_for_scene
     return model_for_scene(REPO / 'config' / 'scenes' / 'default.yaml')
 
 

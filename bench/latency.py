@@ -30,7 +30,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from haptic_bridge.demo import run_workstation  # noqa: E402
+from haptic_anatomy.demo.demo import run_workstation  # noqa: E402
 
 TARGETS = {'p50_ms': 1.0, 'p99_ms': 3.0, 'answered_fraction': 0.95}
 

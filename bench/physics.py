@@ -29,12 +29,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from soft_tissue_sim.creation import block_model  # noqa: E402
-from soft_tissue_sim.engine import Engine  # noqa: E402
-from soft_tissue_sim.forces import gravity_forces  # noqa: E402
-from soft_tissue_sim.integrators import DEFAULT_INTEGRATOR, INTEGRATORS  # noqa: E402
-from soft_tissue_sim.model import Material, TissueModel  # noqa: E402
-from soft_tissue_sim.tools import Pose, SphereTool  # noqa: E402
+from soft_tissue_sim.building.creation import block_model  # noqa: E402
+from soft_tissue_sim.building.model import Material, TissueModel  # noqa: E402
+from soft_tissue_sim.geometry.tools import Pose, SphereTool  # noqa: E402
+from soft_tissue_sim.physics.engine import Engine  # noqa: E402
+from soft_tissue_sim.physics.forces import gravity_forces  # noqa: E402
+from soft_tissue_sim.physics.integrators import DEFAULT_INTEGRATOR, INTEGRATORS  # noqa: E402
 
 LIVER = Material(youngs_modulus=5000.0, density=1060.0, damping_ratio=0.2, bending_ratio=0.05)
 BLOCKS = {'block_1k': 0.0096, 'block_5k': 0.0059, 'block_20k': 0.0036}   # edge, m
@@ -48,7 +48,7 @@ def models() -> dict[str, TissueModel]:
     found = {}
     scene = REPO / 'config' / 'scenes' / 'default.yaml'
     try:
-        from soft_tissue_sim.builder import model_for_scene
+        from soft_tissue_sim.building.builder import model_for_scene
         found['default'] = model_for_scene(scene)
     except (ImportError, OSError, ValueError) as exc:
         print(f'default scene skipped: {exc}', file=sys.stderr)

@@ -9,7 +9,8 @@
    (did it keep up).
 2. Grading: a synthetic 10-minute session (five 1 kHz streams, 10 Hz particle frames of 5306
    points, as the recorder lays them out) graded with the default rubric: grade_s_per_10min
-   (reading and metrics, :func:`msgs_util.grade.grade_session`), report_s (JSON + HTML).
+   (reading and metrics, :func:`haptic_anatomy.grading.grade.grade_session`), report_s (JSON +
+   HTML).
 3. Re-simulation of bags/sample_session.mcap: resim_realtime_factor (seconds of session per
    second), resim_steps_per_s, resim_exact.
 
@@ -35,16 +36,16 @@ from sensor_msgs.msg import PointCloud2
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from msgs_util import grade  # noqa: E402
-from msgs_util.convert import (MarkerArrayEncoder, StampedCodec, point_cloud,  # noqa: E402
-                               pose_stamped, wrench_stamped)
+from haptic_anatomy.grading import grade  # noqa: E402
+from haptic_anatomy.resimulate import resimulate  # noqa: E402
+from msgs_util.convert import (MarkerArrayEncoder, StampedCodec, point_cloud, pose_stamped,
+                               wrench_stamped)
 from msgs_util.nodes import COMMAND_QOS, STREAM_QOS  # noqa: E402
-from msgs_util.reading import read_summary  # noqa: E402
-from msgs_util.recording import (INFINITE_DURATION, SESSION_FORMAT,  # noqa: E402
-                                 SESSION_METADATA, SessionWriter, qos_profiles_yaml)
-from msgs_util.resimulate import resimulate  # noqa: E402
-from soft_tissue_sim.creation import box_tetmesh  # noqa: E402
-from soft_tissue_sim.tetmesh import boundary_triangles  # noqa: E402
+from msgs_util.session.reading import read_summary  # noqa: E402
+from msgs_util.session.recording import (INFINITE_DURATION, SESSION_FORMAT, SESSION_METADATA,
+                                         SessionWriter, qos_profiles_yaml)
+from soft_tissue_sim.building.creation import box_tetmesh  # noqa: E402
+from soft_tissue_sim.building.tetmesh import boundary_triangles  # noqa: E402
 
 SAMPLE = REPO / 'bags' / 'sample_session.mcap'
 
@@ -196,7 +197,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         output = Path(tmp) / 'bench.mcap'
         recorder = subprocess.Popen(
-            [sys.executable, '-m', 'msgs_util.recorder_node', '--ros-args',
+            [sys.executable, '-m', 'haptic_anatomy.recorder_node', '--ros-args',
              '--params-file', str(REPO / 'config' / 'recorder.yaml'), '-p', f'output:={output}'],
             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         load = subprocess.Popen([sys.executable, __file__, '--load', str(seconds + warmup + 2)],

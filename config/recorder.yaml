@@ -25,7 +25,7 @@ session_recorder:
     compression_level: 1
     fsync: true
     history_depth: 500                  # reader history per topic between two polls
-    poll_period: 0.05                   # s (the CPU it costs: msgs_util/recorder_node.py)
+    poll_period: 0.05                   # s (the CPU it costs: haptic_anatomy/recorder_node.py)
     discovery_period: 0.05              # s: a topic that appears later loses up to this (at
                                         # 0.5 s the demo's first 152 device poses were lost);
                                         # a look costs about 5 us a missing topic

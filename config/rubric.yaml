@@ -1,4 +1,4 @@
-# Default grading rubric of `haptic-anatomy grade` (msgs_util/grade.py), for the organs of the
+# Default grading rubric of `haptic-anatomy grade` (haptic_anatomy/grading/grade.py), for the organs of the
 # default scene (config/scenes/default.yaml): liver, gallbladder, kidney.
 #
 # Schema (every field optional; SI units, named in the keys; an unknown field is an error):

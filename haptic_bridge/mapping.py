@@ -31,9 +31,9 @@ from typing import Any, Mapping
 import numpy as np
 
 from soft_tissue_sim.errors import InputError
-from soft_tissue_sim.transforms import (normalized_quaternion, quaternion_conjugate,
-                                        quaternion_from_rpy, quaternion_matrix,
-                                        quaternion_multiply)
+from soft_tissue_sim.geometry.transforms import (normalized_quaternion, quaternion_conjugate,
+                                                 quaternion_from_rpy, quaternion_matrix,
+                                                 quaternion_multiply)
 
 
 class MappingError(InputError):

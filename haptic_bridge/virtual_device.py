@@ -4,8 +4,8 @@ It publishes stylus poses at ``rate`` (1 kHz) on ``measured_cp`` (geometry_msgs/
 frame ``device_frame``, best effort, depth 1) along a built-in probing pattern (press, hold,
 release onto ``target``, :class:`ProbingPattern`) or, if the ``trajectory`` parameter names a
 TRAJ.csv file (the format of ``haptic-anatomy simulate``, read by
-:func:`soft_tissue_sim.trajectory.read_trajectory`), along that trajectory taken in the device frame
-(:class:`TrajectoryPattern`), and takes the device wrench back on ``servo_cf``
+:func:`soft_tissue_sim.headless.trajectory.read_trajectory`), along that trajectory taken in the
+device frame (:class:`TrajectoryPattern`), and takes the device wrench back on ``servo_cf``
 (geometry_msgs/WrenchStamped, device frame).
 
 With ``hand_model`` on, the stylus is not moved along the pattern directly: a hand (mass, spring
@@ -37,7 +37,7 @@ from rclpy.node import Node
 from msgs_util.convert import StampedCodec
 from msgs_util.nodes import STREAM_QOS, ParameterError, declare, declare_vector, run_node
 from soft_tissue_sim.errors import InputError
-from soft_tissue_sim.trajectory import UNITS, Trajectory, read_trajectory
+from soft_tissue_sim.headless.trajectory import UNITS, Trajectory, read_trajectory
 
 IDENTITY = np.array((0.0, 0.0, 0.0, 1.0))
 #: s between two warnings of the same kind

@@ -29,13 +29,13 @@ from typing import Any, Callable, Sequence
 import rclpy
 import rclpy.exceptions
 import rclpy.utilities
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
 from soft_tissue_sim.errors import InputError
 
@@ -52,7 +52,7 @@ STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 #: effort; a best-effort writer matches best-effort readers only. With a history of one it never
 #: blocks: a newer command replaces one not yet acknowledged. Measured (bench/latency.py): no cost
 #: toward a best-effort reader (the virtual device); a reliable one acknowledges every sample
-#: (the session recorder: about 2 % of a core more, :mod:`msgs_util.recorder_node`).
+#: (the session recorder: about 2 % of a core more, :mod:`haptic_anatomy.recorder_node`).
 COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
@@ -176,10 +176,11 @@ class _NodeArgumentParser(argparse.ArgumentParser):
 def parameters_help(params_file: str) -> str:
     """How to give parameters to the node whose parameter file is ``config/<params_file>`` of the
     package: that file's path (the source tree's, else the installed share's:
-    :func:`msgs_util.recording.share_path`), the ROS arguments, and
+    :func:`msgs_util.session.recording.share_path`), the ROS arguments, and
     ``ros2 param describe``, with the node name the file's first key gives."""
     import yaml
-    from .recording import PACKAGE, share_path       # for --help only (mcap, zstd: 44 ms)
+
+    from msgs_util.session.recording import PACKAGE, share_path
     path = share_path('config', params_file)
     try:
         node = next(iter(yaml.safe_load(path.read_text()) or {}), 'NODE')

@@ -26,8 +26,9 @@ JIT = dict(cache=True, error_model='numpy', nogil=True)
 def source_hash() -> str:
     """Hex digest (16 characters) of every Python source file of this package."""
     digest = hashlib.sha256()
-    for path in sorted(Path(__file__).parent.glob('*.py')):
-        digest.update(path.name.encode() + b'\0' + path.read_bytes())
+    root = Path(__file__).parent
+    for path in sorted(root.rglob('*.py')):
+        digest.update(path.relative_to(root).as_posix().encode() + b'\0' + path.read_bytes())
     return digest.hexdigest()[:16]
 
 

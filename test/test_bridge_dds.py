@@ -28,10 +28,9 @@ from std_srvs.srv import Trigger
 
 from haptic_bridge.bridge_node import HapticBridge
 from haptic_bridge.mapping import DeviceMapping
-from msgs_util.convert import (pose_from_msg, pose_stamped, wrench_stamped,
-                               wrench_stamped_from_msg)
+from msgs_util.convert import pose_from_msg, pose_stamped, wrench_stamped, wrench_stamped_from_msg
 from msgs_util.nodes import STREAM_QOS, ParameterError, spin_until
-from soft_tissue_sim.transforms import quaternion_from_rpy
+from soft_tissue_sim.geometry.transforms import quaternion_from_rpy
 
 REPO = Path(__file__).resolve().parents[1]
 IDENTITY = (0.0, 0.0, 0.0, 1.0)

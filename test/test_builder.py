@@ -10,10 +10,10 @@ import pytest
 import trimesh
 import yaml
 
-from soft_tissue_sim import cli
-from soft_tissue_sim.builder import model_for_scene
-from soft_tissue_sim.creation import box_tetmesh
-from soft_tissue_sim.surface import SurfaceError, load_surface
+from haptic_anatomy import cli
+from soft_tissue_sim.building.builder import model_for_scene
+from soft_tissue_sim.building.creation import box_tetmesh
+from soft_tissue_sim.building.surface import SurfaceError, load_surface
 
 MATERIAL = {'E': 5000, 'rho': 1060, 'zeta': 0.1}
 
@@ -227,7 +227,7 @@ def test_the_default_model_does_not_depend_on_the_processors_vector_maths(monkey
     """The model (and its hash) must be the same on every processor: numpy's transcendental
     functions, each moved by one unit in the last place as another processor's would be, leave
     the default scene's model bit for bit as it was (np.cbrt in the spring stiffness changed it)."""
-    from soft_tissue_sim import builder, scene
+    from soft_tissue_sim.building import builder, scene
     default = Path(__file__).resolve().parents[1] / 'config/scenes/default.yaml'
     expected = model_for_scene(default).hash
     called = set()

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from soft_tissue_sim.assembly import OrganPart, assemble_model
-from soft_tissue_sim.collision import TissueCollision, ToolContact
-from soft_tissue_sim.creation import block_model, box_tetmesh
-from soft_tissue_sim.model import Material
-from soft_tissue_sim.tools import CapsuleTool, MeshTool, Pose, SphereTool
+from soft_tissue_sim.building.assembly import OrganPart, assemble_model
+from soft_tissue_sim.building.creation import block_model, box_tetmesh
+from soft_tissue_sim.building.model import Material
+from soft_tissue_sim.geometry.collision import TissueCollision, ToolContact
+from soft_tissue_sim.geometry.tools import CapsuleTool, MeshTool, Pose, SphereTool
 
 MATERIAL = Material(youngs_modulus=5000.0, density=1000.0, damping_ratio=0.1, bending_ratio=0.0)
 SPEED = 0.5   # m/s, the fastest stroke the contact must follow

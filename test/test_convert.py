@@ -11,13 +11,13 @@ from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from msgs_util.convert import (MarkerArrayEncoder, MessageError, StampedCodec, point_cloud,
-                               point_cloud_arrays, pose_stamped_arrays, wrench_stamped_arrays,
-                               point_cloud_fields, pose_from_msg, pose_stamped, stamp_ns,
-                               time_msg, wrench, wrench_array, wrench_from_msg, wrench_stamped,
+                               point_cloud_arrays, point_cloud_fields, pose_from_msg, pose_stamped,
+                               pose_stamped_arrays, stamp_ns, time_msg, wrench, wrench_array,
+                               wrench_from_msg, wrench_stamped, wrench_stamped_arrays,
                                wrench_stamped_from_msg)
 from msgs_util.nodes import LATCHED_QOS, spin_until
-from soft_tissue_sim.creation import block_model
-from soft_tissue_sim.model import Material
+from soft_tissue_sim.building.creation import block_model
+from soft_tissue_sim.building.model import Material
 
 
 def _wire(msg):

@@ -17,12 +17,12 @@ import pytest
 import rclpy
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.context import Context
-
-from msgs_util import reading
-from msgs_util.nodes import STREAM_QOS
-from msgs_util.resimulate import resimulate
-from soft_tissue_sim.builder import model_for_scene
 from test_simulator_node import TOOL_RADIUS, write_scene
+
+from haptic_anatomy.resimulate import resimulate
+from msgs_util.nodes import STREAM_QOS
+from msgs_util.session import reading
+from soft_tissue_sim.building.builder import model_for_scene
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -65,7 +65,7 @@ def demo_domain() -> int:
 
 def demo(scene: Path, *args: str) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, '-m', 'haptic_bridge.demo', '--scene', str(scene), '--params-file',
+        [sys.executable, '-m', 'haptic_anatomy.demo.demo', '--scene', str(scene), '--params-file',
          str(scene.parent / 'params.yaml'), '--domain-id', str(demo_domain()), *args],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 

@@ -10,13 +10,14 @@ import pytest
 import trimesh
 
 import soft_tissue_sim
-from soft_tissue_sim import forces
-from soft_tissue_sim.assembly import OrganPart, assemble_model
-from soft_tissue_sim.creation import block_model, box_tetmesh
-from soft_tissue_sim.engine import RENDER_CONE_DEGREES, Engine, EngineConfigError, island_ranges
+from soft_tissue_sim.building.assembly import OrganPart, assemble_model
+from soft_tissue_sim.building.creation import block_model, box_tetmesh
+from soft_tissue_sim.building.model import InterfaceInfo, Material
 from soft_tissue_sim.errors import InputError
-from soft_tissue_sim.model import InterfaceInfo, Material
-from soft_tissue_sim.tools import CapsuleTool, MeshTool, Pose, SphereTool
+from soft_tissue_sim.geometry.tools import CapsuleTool, MeshTool, Pose, SphereTool
+from soft_tissue_sim.physics import forces
+from soft_tissue_sim.physics.engine import (RENDER_CONE_DEGREES, Engine, EngineConfigError,
+                                            island_ranges)
 
 RADIUS = 0.006
 TOP = 0.01                      # top face of the test blocks, m

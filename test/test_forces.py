@@ -4,10 +4,10 @@ import math
 import numpy as np
 import pytest
 
-from soft_tissue_sim import forces
-from soft_tissue_sim.assembly import OrganPart, assemble_model
-from soft_tissue_sim.creation import box_tetmesh
-from soft_tissue_sim.model import InterfaceInfo, Material
+from soft_tissue_sim.building.assembly import OrganPart, assemble_model
+from soft_tissue_sim.building.creation import box_tetmesh
+from soft_tissue_sim.building.model import InterfaceInfo, Material
+from soft_tissue_sim.physics import forces
 
 
 def two_blocks(beta: float = 0.3, attached: bool = False, gap: float = 0.001):
@@ -24,7 +24,7 @@ def two_blocks(beta: float = 0.3, attached: bool = False, gap: float = 0.001):
 
 def reference_forces(model, x, v):
     """MODEL.md section 3 written out spring by spring, with math.atan2 (contact-only interface
-    springs as refined in soft_tissue_sim.forces)."""
+    springs as refined in soft_tissue_sim.physics.forces)."""
     net = forces.spring_network(model)
     f = np.zeros_like(x)
     for e in range(net.n_springs):

@@ -20,13 +20,14 @@ from rclpy.serialization import serialize_message
 from scipy.integrate import quad
 from std_msgs.msg import String
 
-from msgs_util import grade, reading
+from haptic_anatomy import cli
+from haptic_anatomy.grading import grade
 from msgs_util.convert import MarkerArrayEncoder, point_cloud, pose_stamped, wrench_stamped
-from msgs_util.recording import SESSION_METADATA, SessionWriter, qos_profiles_yaml
-from soft_tissue_sim import cli
-from soft_tissue_sim.creation import box_tetmesh
+from msgs_util.session import reading
+from msgs_util.session.recording import SESSION_METADATA, SessionWriter, qos_profiles_yaml
+from soft_tissue_sim.building.creation import box_tetmesh
+from soft_tissue_sim.building.tetmesh import boundary_triangles
 from soft_tissue_sim.errors import InputError
-from soft_tissue_sim.tetmesh import boundary_triangles
 
 REPO = Path(__file__).resolve().parents[1]
 T0 = 1_700_000_000_000_000_000
@@ -524,7 +525,7 @@ def test_bad_rubrics_exit_2_naming_the_field(known, tmp_path, capsys, content, p
 
 def test_command_line_grades_the_good_file_and_refuses_the_missing_one(known, rubric_file,
                                                                        tmp_path):
-    proc = subprocess.run([sys.executable, '-m', 'soft_tissue_sim.cli', 'grade', str(known),
+    proc = subprocess.run([sys.executable, '-m', 'haptic_anatomy.cli', 'grade', str(known),
                            str(tmp_path / 'missing.mcap'), '--rubric', str(rubric_file),
                            '--out', str(tmp_path)], cwd=REPO, capture_output=True, text=True,
                           timeout=120)

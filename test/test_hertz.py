@@ -11,8 +11,8 @@ backward Euler with a long step (0.05 s) walks through quasi-static equilibria a
 goes down in 0.5 mm increments, holding 40 steps at each depth while the contact particles slide
 on the sphere to tangential equilibrium (frictionless contact).
 
-Before the contact particles slid (soft_tissue_sim/engine.py, step 2), the contact dragged the
-surface outward and tets under the sphere inverted at 0.4 R, where a spring network, which has
+Before the contact particles slid (soft_tissue_sim/physics/engine.py, step 2), the contact
+dragged the surface outward and tets under the sphere inverted at 0.4 R, where a spring network, which has
 no volume term, is near its limit of stability under compression; with the sliding some meshes
 of this size (a target of 1.4 or 1.7 mm) still invert a few dozen tets at 0.4 R, and the force
 falls below the trend. This mesh keeps every tet upright (asserted).
@@ -21,13 +21,13 @@ import gmsh
 import numpy as np
 import pytest
 
-from soft_tissue_sim import forces
-from soft_tissue_sim.assembly import OrganPart, assemble_model
-from soft_tissue_sim.engine import Engine
-from soft_tissue_sim.model import Material
-from soft_tissue_sim.springs import POISSON_RATIO, tet_edges, tet_volumes
-from soft_tissue_sim.tetmesh import compact, orient
-from soft_tissue_sim.tools import Pose, SphereTool
+from soft_tissue_sim.building.assembly import OrganPart, assemble_model
+from soft_tissue_sim.building.model import Material
+from soft_tissue_sim.building.springs import POISSON_RATIO, tet_edges, tet_volumes
+from soft_tissue_sim.building.tetmesh import compact, orient
+from soft_tissue_sim.geometry.tools import Pose, SphereTool
+from soft_tissue_sim.physics import forces
+from soft_tissue_sim.physics.engine import Engine
 
 RADIUS = 0.01
 HALF, DEPTH = 0.04, 0.04                       # block 80 x 80 x 40 mm, top face at z = 0
@@ -129,7 +129,7 @@ def test_doubling_youngs_modulus_doubles_the_force(mesh):
 
 
 def test_bending_stiffens_indentation_as_documented(mesh):
-    """soft_tissue_sim.forces states an indentation modulus of about E (1 + 4 beta)."""
+    """soft_tissue_sim.physics.forces states an indentation modulus of about E (1 + 4 beta)."""
     plain = np.array([f[2] for f, _, _ in indent(mesh, 5e3)])
     bending = np.array([f[2] for f, _, _ in indent(mesh, 5e3, beta=0.1)])
     assert np.all((1.25 < bending / plain) & (bending / plain < 1.55))      # measured 1.40-1.43

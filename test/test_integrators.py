@@ -9,12 +9,12 @@ import numba
 import numpy as np
 import pytest
 
-from soft_tissue_sim import forces
-from soft_tissue_sim.creation import block_model
-from soft_tissue_sim.engine import Engine
-from soft_tissue_sim.integrators import DEFAULT_INTEGRATOR, INTEGRATORS
-from soft_tissue_sim.model import Material
-from soft_tissue_sim.tools import Pose, SphereTool
+from soft_tissue_sim.building.creation import block_model
+from soft_tissue_sim.building.model import Material
+from soft_tissue_sim.geometry.tools import Pose, SphereTool
+from soft_tissue_sim.physics import forces
+from soft_tissue_sim.physics.engine import Engine
+from soft_tissue_sim.physics.integrators import DEFAULT_INTEGRATOR, INTEGRATORS
 
 EXTENTS = np.array([0.03, 0.03, 0.015])     # a small block: 196 particles, 5 mm edges
 EDGE = 0.005

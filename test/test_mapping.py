@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from haptic_bridge.mapping import DeviceMapping, MappingError, StampOrder
-from soft_tissue_sim.transforms import quaternion_from_rpy, quaternion_matrix
+from soft_tissue_sim.geometry.transforms import quaternion_from_rpy, quaternion_matrix
 
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
 

@@ -11,15 +11,11 @@ from pathlib import Path
 import pytest
 import rclpy
 
-from haptic_bridge.bridge_node import HapticBridge
-from haptic_bridge.bridge_node import main as bridge_main
-from haptic_bridge.virtual_device import VirtualDevice
-from haptic_bridge.virtual_device import main as virtual_device_main
+from haptic_anatomy.recorder_node import SessionRecorder, main as recorder_main
+from haptic_anatomy.simulator_node import Simulator, main as simulator_main
+from haptic_bridge.bridge_node import HapticBridge, main as bridge_main
+from haptic_bridge.virtual_device import VirtualDevice, main as virtual_device_main
 from msgs_util.nodes import undeclared_overrides
-from msgs_util.recorder_node import SessionRecorder
-from msgs_util.recorder_node import main as recorder_main
-from soft_tissue_sim.simulator_node import Simulator
-from soft_tissue_sim.simulator_node import main as simulator_main
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / 'config'

@@ -18,7 +18,8 @@ import soft_tissue_sim
 REPO = Path(__file__).resolve().parents[1]
 COLCON = Path(sys.executable).with_name('colcon')
 #: the folders of the installed code, and those of its tests
-CODE = ('soft_tissue_sim', 'haptic_bridge', 'msgs_util', 'launch')
+PACKAGES = ('soft_tissue_sim', 'msgs_util', 'haptic_bridge', 'haptic_anatomy')
+CODE = (*PACKAGES, 'launch')
 TESTS = ('test',)
 #: rosdep key of each third-party module imported: ROS 2 packages by their own name
 ROS_PACKAGES = {'rclpy', 'rcl_interfaces', 'builtin_interfaces', 'std_msgs', 'std_srvs',
@@ -59,7 +60,7 @@ def third_party_imports(folders) -> set[str]:
     """Top-level names of the modules imported by the .py files of ``folders`` that are neither
     the standard library nor this package (nor a module of those folders, e.g. a test helper)."""
     files = [p for folder in folders for p in (REPO / folder).rglob('*.py')]
-    own = {'soft_tissue_sim', 'haptic_bridge', 'msgs_util', '__future__'} | {p.stem for p in files}
+    own = {*PACKAGES, '__future__'} | {p.stem for p in files}
     names = set()
     for path in files:
         for node in ast.walk(ast.parse(path.read_text())):

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from soft_tissue_sim import scene as scene_mod
-from soft_tissue_sim.phantom import abdominal_ct
-from soft_tissue_sim.segmentation import segment
-from soft_tissue_sim.volume import VolumeError, mask_surface
+from soft_tissue_sim.building import scene as scene_mod
+from soft_tissue_sim.building.phantom import abdominal_ct
+from soft_tissue_sim.building.segmentation import segment
+from soft_tissue_sim.building.volume import VolumeError, mask_surface
 
 DEFAULT_SCENE = Path(__file__).resolve().parents[1] / 'config' / 'scenes' / 'default.yaml'
 

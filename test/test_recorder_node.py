@@ -29,13 +29,13 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import PointCloud2
 
-from msgs_util import reading, recover as recover_mod
 from msgs_util.convert import point_cloud, pose_stamped, wrench_stamped
 from msgs_util.nodes import RECORD_QOS
-from msgs_util.recording import (MODEL_ATTACHMENT, PARAMETERS_METADATA, SESSION_FORMAT,
-                                 SESSION_METADATA, WORKSTATION_TOPICS, share_directories)
-from soft_tissue_sim.builder import model_for_scene
-from soft_tissue_sim.model import from_bytes
+from msgs_util.session import reading, recover as recover_mod
+from msgs_util.session.recording import (MODEL_ATTACHMENT, PARAMETERS_METADATA, SESSION_FORMAT,
+                                         SESSION_METADATA, WORKSTATION_TOPICS, share_directories)
+from soft_tissue_sim.building.builder import model_for_scene
+from soft_tissue_sim.building.model import from_bytes
 
 REPO = Path(__file__).resolve().parents[1]
 RELIABLE = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -74,7 +74,7 @@ def private_node():
 def recorder(output: Path, *params: str, preexec_fn=None, ros_args: Sequence[str] = ()):
     """The session_recorder process writing ``output``; SIGINT (then SIGKILL) at the end.
     ``params``: 'name:=value' each; ``ros_args``: more ROS arguments (e.g. a params file)."""
-    args = [sys.executable, '-m', 'msgs_util.recorder_node', '--ros-args',
+    args = [sys.executable, '-m', 'haptic_anatomy.recorder_node', '--ros-args',
             '-p', f'output:={output}', '-p', 'discovery_period:=0.1', *ros_args]
     for param in params:
         args += ['-p', param]
@@ -259,7 +259,7 @@ def test_file_size_limit_at_the_start_stops_with_a_one_line_error(tmp_path, limi
     def limit_size():
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
-    done = subprocess.run([sys.executable, '-m', 'msgs_util.recorder_node', '--ros-args',
+    done = subprocess.run([sys.executable, '-m', 'haptic_anatomy.recorder_node', '--ros-args',
                            '-p', f'output:={output}', '-p', 'topics:=[particles]'], cwd=REPO,
                           capture_output=True, text=True, timeout=30, preexec_fn=limit_size)
     log = done.stdout + done.stderr
@@ -334,7 +334,7 @@ def test_sigterm_closes_the_file(tmp_path):
 ])
 def test_bad_parameters_are_refused_before_recording(tmp_path, params, problem, default_model):
     output = tmp_path / 'never.mcap'
-    done = subprocess.run([sys.executable, '-m', 'msgs_util.recorder_node', '--ros-args',
+    done = subprocess.run([sys.executable, '-m', 'haptic_anatomy.recorder_node', '--ros-args',
                            '-p', f'output:={output}',
                            *[a for p in params for a in ('-p', p)]], cwd=REPO,
                           capture_output=True, text=True, timeout=30)

@@ -26,12 +26,12 @@ from rosbags.rosbag2.metadata import parse_qos
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from sensor_msgs.msg import PointCloud2
 
-from msgs_util import reading, recover as recover_mod
 from msgs_util.convert import point_cloud, pose_stamped, wrench_stamped
-from msgs_util.reading import RecordingFileError
-from msgs_util.recording import (DEFINITION_SEPARATOR, SESSION_METADATA, DefinitionError,
-                                 SessionWriter, check_definition, message_definition,
-                                 qos_profiles_yaml, share_directories)
+from msgs_util.session import reading, recover as recover_mod
+from msgs_util.session.reading import RecordingFileError
+from msgs_util.session.recording import (DEFINITION_SEPARATOR, SESSION_METADATA, DefinitionError,
+                                         SessionWriter, check_definition, message_definition,
+                                         qos_profiles_yaml, share_directories)
 from soft_tissue_sim.errors import InputError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -550,7 +550,7 @@ def test_recover_refuses_to_overwrite(recorded, tmp_path):
 
 _FILL = textwrap.dedent('''
     import json, signal, sys
-    from msgs_util.recording import RecordingStopped, SessionWriter, qos_profiles_yaml
+    from msgs_util.session.recording import RecordingStopped, SessionWriter, qos_profiles_yaml
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     qos = qos_profiles_yaml([json.loads(sys.argv[2])])
     payload = bytes(range(256)) * 80  # 20 kB, the size of a small cloud
@@ -612,7 +612,7 @@ def test_the_folder_of_a_new_file_is_fsynced_once(tmp_path, fsync):
     folder, trace = tmp_path / 'sessions', tmp_path / 'trace'
     folder.mkdir()
     subprocess.run(['strace', '-f', '-e', 'trace=openat,fsync', '-o', str(trace),
-                    sys.executable, '-c', 'import sys; from msgs_util.recording import '
+                    sys.executable, '-c', 'import sys; from msgs_util.session.recording import '
                     'SessionWriter; SessionWriter(sys.argv[1], fsync=sys.argv[2] == "on").close()',
                     str(folder / 'session.mcap'), 'on' if fsync else 'off'],
                    cwd=REPO, check=True, timeout=60, capture_output=True)

@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 import rclpy
 from geometry_msgs.msg import PoseStamped, WrenchStamped
+from rcl_interfaces.msg import Log
 from rclpy.experimental import EventsExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
-from rcl_interfaces.msg import Log
 
 from msgs_util.convert import pose_stamped, wrench_stamped
-from msgs_util.recording import SessionWriter, qos_profiles_yaml
+from msgs_util.session.recording import SessionWriter, qos_profiles_yaml
 
 REPO = Path(__file__).resolve().parents[1]
 T0 = 1_700_000_000_000_000_000
@@ -35,7 +35,7 @@ N = 100  # per topic, 100 Hz: a 0.99 s recording
 
 def cli(*args: str, **kwargs) -> subprocess.Popen:
     """The CLI as the user runs it."""
-    return subprocess.Popen([sys.executable, '-m', 'soft_tissue_sim.cli', *map(str, args)],
+    return subprocess.Popen([sys.executable, '-m', 'haptic_anatomy.cli', *map(str, args)],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             **kwargs)
 

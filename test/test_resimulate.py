@@ -16,11 +16,11 @@ import pytest
 from geometry_msgs.msg import WrenchStamped
 from rclpy.serialization import deserialize_message, serialize_message
 
-from msgs_util import reading
-from msgs_util.reading import Message
-from msgs_util.recording import MODEL_ATTACHMENT, SESSION_METADATA, SessionWriter, cpu_name
-from msgs_util.resimulate import resimulate
-from soft_tissue_sim.cli import main as cli
+from haptic_anatomy.cli import main as cli
+from haptic_anatomy.resimulate import resimulate
+from msgs_util.session import reading
+from msgs_util.session.reading import Message
+from msgs_util.session.recording import MODEL_ATTACHMENT, SESSION_METADATA, SessionWriter, cpu_name
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / 'bags' / 'sample_session.mcap'
@@ -220,7 +220,7 @@ def test_a_truncated_or_foreign_file_is_refused_without_a_traceback(sample, tmp_
     foreign.write_text('not a recording\n')
     for path, text in ((truncated, 'haptic-anatomy recover'), (foreign, 'not an MCAP file'),
                        (tmp_path / 'absent.mcap', 'absent.mcap')):
-        run = subprocess.run([sys.executable, '-m', 'soft_tissue_sim.cli', 'resimulate',
+        run = subprocess.run([sys.executable, '-m', 'haptic_anatomy.cli', 'resimulate',
                               str(path)], cwd=REPO, capture_output=True, text=True, timeout=120)
         assert run.returncode == 2 and text in run.stderr and 'Traceback' not in run.stderr, \
             run.stderr

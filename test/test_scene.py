@@ -4,8 +4,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+from soft_tissue_sim.building.scene import SceneError, load
 from soft_tissue_sim.errors import number_text_hint, yaml_problem
-from soft_tissue_sim.scene import SceneError, load
 
 GOOD = {
     'name': 'test',

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from soft_tissue_sim.segmentation import ball, segment
-from soft_tissue_sim.volume import Volume, VolumeError
+from soft_tissue_sim.building.segmentation import ball, segment
+from soft_tissue_sim.building.volume import Volume, VolumeError
 
 H = 0.0015  # m, voxel size of the test volumes
 RNG_SEED = 7

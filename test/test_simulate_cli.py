@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from soft_tissue_sim import cli
-from soft_tissue_sim.trajectory import TrajectoryError, read_trajectory
+from haptic_anatomy import cli
+from soft_tissue_sim.headless.trajectory import TrajectoryError, read_trajectory
 
 
 def write(path, text):

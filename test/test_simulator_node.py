@@ -26,13 +26,12 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
-from msgs_util.convert import (point_cloud_arrays, pose_stamped, stamp_ns,
-                               wrench_stamped_from_msg)
+from haptic_anatomy.simulator_node import Simulator, default_scene
+from msgs_util.convert import point_cloud_arrays, pose_stamped, stamp_ns, wrench_stamped_from_msg
 from msgs_util.nodes import (EVENT_LOG_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS,
                              ParameterError, spin_until)
-from soft_tissue_sim.builder import model_for_scene
+from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.errors import InputError
-from soft_tissue_sim.simulator_node import Simulator, default_scene
 
 REPO = Path(__file__).resolve().parents[1]
 IDENTITY = (0.0, 0.0, 0.0, 1.0)
@@ -425,7 +424,7 @@ def test_default_scene_is_found():
 def test_simulator_process_answers_poses_serves_reset_and_stops_on_sigint(scene, tmp_path):
     log = tmp_path / 'simulator.log'
     child = subprocess.Popen(
-        [sys.executable, '-m', 'soft_tissue_sim.simulator_node', '--ros-args',
+        [sys.executable, '-m', 'haptic_anatomy.simulator_node', '--ros-args',
          '--params-file', str(REPO / 'config' / 'simulator.yaml'),
          '-p', f'scene:={scene}', '-p', f'tool_radius:={TOOL_RADIUS}'],
         cwd=REPO, stdout=log.open('w'), stderr=subprocess.STDOUT)

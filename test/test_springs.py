@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from soft_tissue_sim import springs
-from soft_tissue_sim.creation import block_model, box_tetmesh
-from soft_tissue_sim.model import Material, ModelFormatError, load
-from soft_tissue_sim.tetmesh import boundary_triangles, orient
+from soft_tissue_sim.building import springs
+from soft_tissue_sim.building.creation import block_model, box_tetmesh
+from soft_tissue_sim.building.model import Material, ModelFormatError, load
+from soft_tissue_sim.building.tetmesh import boundary_triangles, orient
 
 MATERIAL = Material(youngs_modulus=1e4, density=1000.0, damping_ratio=0.3, bending_ratio=0.1)
 

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from soft_tissue_sim import tetmesh
-from soft_tissue_sim.creation import box_tetmesh
-from soft_tissue_sim.tetmesh import TetMeshError
+from soft_tissue_sim.building import tetmesh
+from soft_tissue_sim.building.creation import box_tetmesh
+from soft_tissue_sim.building.tetmesh import TetMeshError
 
 
 def _box(center=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:

@@ -9,8 +9,8 @@ import pytest
 import trimesh
 
 from soft_tissue_sim.errors import InputError
-from soft_tissue_sim.tools import (CapsuleTool, MeshTool, Pose, SphereTool, ToolConfigError,
-                                   tool_from_config)
+from soft_tissue_sim.geometry.tools import (CapsuleTool, MeshTool, Pose, SphereTool,
+                                            ToolConfigError, tool_from_config)
 
 RNG_SEED = 7
 

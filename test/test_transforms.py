@@ -1,6 +1,6 @@
-"""Quaternions and rotations (soft_tissue_sim.transforms) against independent formulas: Rodrigues
-rotation matrices, elementary axis rotations, constant-speed interpolation; the compiled copies
-the tool kernels use agree bit for bit; the bridge's import stays free of numba, fcl, trimesh."""
+"""Quaternions and rotations (soft_tissue_sim.geometry.transforms) against independent formulas:
+Rodrigues rotation matrices, elementary axis rotations, constant-speed interpolation; the compiled
+copies the tool kernels use agree bit for bit; the bridge's import stays free of numba, fcl, trimesh."""
 from __future__ import annotations
 
 import math
@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from soft_tissue_sim.tools import Pose
-from soft_tissue_sim.transforms import (normalized_quaternion, quaternion_conjugate,
-                                        quaternion_from_rpy, quaternion_matrix,
-                                        quaternion_multiply, quaternion_slerp)
+from soft_tissue_sim.geometry.tools import Pose
+from soft_tissue_sim.geometry.transforms import (normalized_quaternion, quaternion_conjugate,
+                                                 quaternion_from_rpy, quaternion_matrix,
+                                                 quaternion_multiply, quaternion_slerp)
 
 REPO = Path(__file__).resolve().parents[1]
 

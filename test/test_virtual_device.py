@@ -14,16 +14,16 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
+from haptic_anatomy.demo.demo import node_parameters, probe_target
+from haptic_anatomy.simulator_node import default_scene
 from haptic_bridge.bridge_node import HapticBridge
-from haptic_bridge.demo import node_parameters, probe_target
 from haptic_bridge.mapping import DeviceMapping
 from haptic_bridge.virtual_device import (IDENTITY, HandModel, ProbingPattern, TrajectoryPattern,
                                           VirtualDevice, VirtualDeviceError)
 from msgs_util.convert import pose_from_msg, wrench_stamped, wrench_stamped_from_msg
 from msgs_util.nodes import STREAM_QOS, ParameterError, spin_until
-from soft_tissue_sim.builder import model_for_scene
-from soft_tissue_sim.simulator_node import default_scene
-from soft_tissue_sim.trajectory import TrajectoryError, read_trajectory
+from soft_tissue_sim.building.builder import model_for_scene
+from soft_tissue_sim.headless.trajectory import TrajectoryError, read_trajectory
 
 REPO = Path(__file__).resolve().parents[1]
 

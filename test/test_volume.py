@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from soft_tissue_sim.building.volume import (Volume, VolumeError, label_mask, load_volume,
+                                             mask_surface)
 from soft_tissue_sim.errors import InputError
-from soft_tissue_sim.volume import (Volume, VolumeError, label_mask, load_volume,
-                                    mask_surface)
 
 
 def _rotation(axis, degrees: float) -> np.ndarray:

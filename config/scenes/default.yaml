@@ -1,5 +1,5 @@
 # The built-in default scene: the upper abdomen of a supine adult from the synthetic CT phantom
-# (soft_tissue_sim/phantom.py, generated in code: no outside data), taken through the whole chain
+# (soft_tissue_sim/building/phantom.py, generated in code: no outside data), taken through the whole chain
 # of the patent: classical segmentation (HU window + seed) -> surfaces -> tets -> model.
 # Soft organs: liver, gallbladder (attached to the liver's underside), right kidney; hard tissue:
 # the skeleton (spine and ribs 9-12, joined in the phantom, so one segment). World frame RAS in

@@ -1,0 +1,1 @@
+"""The demo: the workstation's nodes as supervised processes on a scene, probed and summarised."""

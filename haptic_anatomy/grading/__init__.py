@@ -1,0 +1,1 @@
+"""Grading of recorded sessions: metrics, rubric, JSON, HTML and CSV reports."""

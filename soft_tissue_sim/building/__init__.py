@@ -1,0 +1,1 @@
+"""Model building: scene files, volumes and meshes to tets, springs and the model file."""

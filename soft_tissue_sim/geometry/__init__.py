@@ -1,0 +1,1 @@
+"""Contact geometry: poses and frames, tools, closest points, tool and tissue collision."""

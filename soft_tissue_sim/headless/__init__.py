@@ -1,0 +1,1 @@
+"""Headless runs: tool trajectories and the offline simulation command."""

@@ -1,0 +1,1 @@
+"""The mass-spring physics: force laws, integrators, contact response, the engine."""
