@@ -51,7 +51,6 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Joy
 from std_msgs.msg import String
 
-from haptic_anatomy.simulator_node import TOOL_PARAMETERS, tool_for_parameters
 from haptic_bridge.mapping import MAPPING_PARAMETERS, DeviceMapping, StampOrder, check_device_pose
 from msgs_util.convert import NS_PER_S, MessageError, StampedCodec
 from msgs_util.session import reading
@@ -59,7 +58,7 @@ from msgs_util.session.recording import cpu_name
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.building.model import TissueModel, from_bytes
 from soft_tissue_sim.errors import InputError
-from soft_tissue_sim.geometry.tools import Pose
+from soft_tissue_sim.geometry.tools import TOOL_PARAMETERS, Pose, tool_for_parameters
 from soft_tissue_sim.physics.engine import Engine
 
 #: Recorded topics re-simulation reads (matched by their last name component), and those it reads

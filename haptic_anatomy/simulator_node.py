@@ -80,7 +80,6 @@ import threading
 import time
 import traceback
 from pathlib import Path
-from typing import Any, Mapping
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -94,30 +93,21 @@ from visualization_msgs.msg import MarkerArray
 
 from msgs_util.convert import MarkerArrayEncoder, StampedCodec, point_cloud
 from msgs_util.nodes import (EVENT_LOG_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS,
-                             ParameterError, declare, run_node)
-from msgs_util.session.recording import share_path
+                             declare, run_node)
+from msgs_util.session.recording import MAX_CONTACT_GAP_S
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.errors import InputError
-from soft_tissue_sim.geometry.tools import DEFAULT_TOOL_RADIUS, Pose, Tool, tool_from_config
+from soft_tissue_sim.geometry.tools import DEFAULT_TOOL_RADIUS, Pose, tool_for_parameters
 from soft_tissue_sim.physics.engine import Engine
 from soft_tissue_sim.physics.integrators import DEFAULT_INTEGRATOR, INTEGRATORS
+from soft_tissue_sim.resources import default_scene
 
-TOOL_SHAPES = ('sphere', 'capsule', 'mesh')
-#: The parameters of the tool (:func:`tool_for_parameters`).
-TOOL_PARAMETERS = ('tool_shape', 'tool_radius', 'tool_length', 'tool_mesh', 'tool_mesh_units')
 #: s between two warnings of the same kind
 WARN_PERIOD_S = 1.0
 #: Colour of hard tissue (bone) in ``hard_tissue``.
 BONE_COLOR = (0.9, 0.88, 0.8)
-#: A wall-clock gap between two steps longer than this (a stall) counts no more contact time.
-MAX_CONTACT_GAP_S = 0.1
 #: Real-time factor below which the physics is reported as not keeping up.
 KEEP_UP_FRACTION = 0.95
-
-
-def default_scene() -> Path:
-    """The built-in default scene, ``config/scenes/default.yaml`` (see :func:`share_path`)."""
-    return share_path('config', 'scenes', 'default.yaml')
 
 
 class _Stats:
@@ -503,28 +493,6 @@ class Simulator(Node):
     def destroy_node(self) -> None:
         self.stop_physics()
         super().destroy_node()
-
-
-def tool_for_parameters(values: Mapping[str, Any], node: str = 'simulator') -> Tool:
-    """The tool of the simulator parameters :data:`TOOL_PARAMETERS` (also those a session
-    recorded: re-simulation).
-
-    Raises ParameterError for a shape that is not one of :data:`TOOL_SHAPES` or a mesh shape
-    without a mesh, InputError (from :func:`~.tools.tool_from_config`) for a bad value.
-    """
-    shape = values['tool_shape']
-    if shape not in TOOL_SHAPES:
-        raise ParameterError(f'{node}: parameter tool_shape must be one of '
-                             f'{", ".join(TOOL_SHAPES)}, got {shape!r}')
-    if shape == 'mesh' and not values['tool_mesh']:
-        raise ParameterError(f'{node}: parameter tool_mesh must name a closed mesh file when '
-                             f'tool_shape is mesh')
-    radius = values['tool_radius']
-    return tool_from_config({'sphere': {'shape': shape, 'radius': radius},
-                             'capsule': {'shape': shape, 'radius': radius,
-                                         'length': values['tool_length']},
-                             'mesh': {'shape': shape, 'path': values['tool_mesh'],
-                                      'units': values['tool_mesh_units']}}[shape], where='tool')
 
 
 def _period(rate: float) -> float:

@@ -176,11 +176,11 @@ class _NodeArgumentParser(argparse.ArgumentParser):
 def parameters_help(params_file: str) -> str:
     """How to give parameters to the node whose parameter file is ``config/<params_file>`` of the
     package: that file's path (the source tree's, else the installed share's:
-    :func:`msgs_util.session.recording.share_path`), the ROS arguments, and
+    :func:`soft_tissue_sim.resources.share_path`), the ROS arguments, and
     ``ros2 param describe``, with the node name the file's first key gives."""
     import yaml
 
-    from msgs_util.session.recording import PACKAGE, share_path
+    from soft_tissue_sim.resources import PACKAGE, share_path
     path = share_path('config', params_file)
     try:
         node = next(iter(yaml.safe_load(path.read_text()) or {}), 'NODE')

@@ -26,12 +26,14 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
-from haptic_anatomy.simulator_node import Simulator, default_scene
+from haptic_anatomy.simulator_node import Simulator
 from msgs_util.convert import point_cloud_arrays, pose_stamped, stamp_ns, wrench_stamped_from_msg
 from msgs_util.nodes import (EVENT_LOG_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS,
-                             ParameterError, spin_until)
+                             spin_until)
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.geometry.tools import ToolConfigError
+from soft_tissue_sim.resources import default_scene
 
 REPO = Path(__file__).resolve().parents[1]
 IDENTITY = (0.0, 0.0, 0.0, 1.0)
@@ -401,7 +403,7 @@ def test_bad_parameters_are_refused(scene, tmp_path):
     rclpy.init(context=context)
     try:
         for name, value, error in (('integrator', 'rk4', InputError),
-                                   ('tool_shape', 'cube', ParameterError),
+                                   ('tool_shape', 'cube', ToolConfigError),
                                    ('scene', str(tmp_path / 'missing.yaml'), InputError),
                                    ('physics_rate', 0.0,
                                     rclpy.exceptions.InvalidParameterValueException),

@@ -74,14 +74,13 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
 from haptic_anatomy.grading import grade
-from haptic_anatomy.simulator_node import default_scene
 from haptic_bridge.mapping import DeviceMapping
 from msgs_util.convert import pose_stamped_arrays, wrench_stamped_arrays
 from msgs_util.nodes import DISCOVERY_SETTLE_S, EVENT_QOS
-from msgs_util.session.recording import share_path
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.building.model import TissueModel
 from soft_tissue_sim.errors import InputError, yaml_problem
+from soft_tissue_sim.resources import default_scene, share_path
 
 #: (node name, module, parameter file in config/), in start order
 NODES = (('session_recorder', 'haptic_anatomy.recorder_node', 'recorder.yaml'),

@@ -15,7 +15,7 @@ nothing: they follow the device's clock, which repeats a stamp while the device 
 
 - **Steps.** Each ``/physics_step`` message is one physics step, with force F (the tissue on the
   tool = on the hand, scene frame). A step lasts until the next step is received, at most
-  :data:`~haptic_anatomy.simulator_node.MAX_CONTACT_GAP_S` (a longer gap is a pause or a stall
+  :data:`~msgs_util.session.recording.MAX_CONTACT_GAP_S` (a longer gap is a pause or a stall
   and counts no more); the last step lasts the simulator's ``dt``. Every time below is a sum of
   step durations. **Duration**: from the first step to the end of the last step (pauses
   included).
@@ -85,15 +85,15 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
-from haptic_anatomy.simulator_node import MAX_CONTACT_GAP_S
 from msgs_util.convert import (NS_PER_S, point_cloud_arrays, pose_stamped_arrays, stamp_ns,
                                wrench_stamped_arrays)
 from msgs_util.session.reading import (Problems, RecordingFileError, Summary, iter_messages,
                                        read_channels, read_summary, recorded_parameters,
                                        session_metadata, topic_channels)
-from msgs_util.session.recording import share_path
+from msgs_util.session.recording import MAX_CONTACT_GAP_S
 from soft_tissue_sim import __version__
 from soft_tissue_sim.errors import InputError, number_text_hint, yaml_problem
+from soft_tissue_sim.resources import share_path
 
 from .report import ReportData, render_html
 
@@ -166,7 +166,7 @@ _ORGAN_KEYS = ('safe_force_n', 'max_time_above_safe_s', 'min_contact_s')
 
 
 def default_rubric_path() -> Path:
-    """The package's ``config/rubric.yaml`` (:func:`~.recording.share_path`)."""
+    """The package's ``config/rubric.yaml`` (:func:`~soft_tissue_sim.resources.share_path`)."""
     return share_path('config', 'rubric.yaml')
 
 

@@ -40,7 +40,6 @@ import os
 import platform
 import re
 import struct
-import sys
 import time
 import zlib
 from collections import defaultdict
@@ -60,6 +59,7 @@ from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkInde
 
 from soft_tissue_sim import __version__
 from soft_tissue_sim.errors import InputError, yaml_problem
+from soft_tissue_sim.resources import share_directories
 
 MAGIC = b'\x89MCAP0\r\n'
 PROFILE = 'ros2'
@@ -75,6 +75,9 @@ SESSION_METADATA = 'haptic_anatomy_session'
 SESSION_FORMAT = '1'
 #: Metadata record of a node's parameters: this prefix + the node's name (name -> JSON value).
 PARAMETERS_METADATA = 'parameters:'
+#: s: a physics step lasts until the next one is received, at most this long; a longer wall-clock
+#: gap (a pause or a stall) counts no more contact time, in the simulator's statistics as in grades.
+MAX_CONTACT_GAP_S = 0.1
 #: Attachment of the simulated model (its .npz file), and its media type.
 MODEL_ATTACHMENT, MODEL_MEDIA_TYPE = 'model.npz', 'application/x-npz'
 #: Writer identification in the MCAP header, in the form of rosbag2's ``libmcap 1.4.0``.
@@ -127,36 +130,6 @@ def cpu_name() -> str:
         return platform.machine()
     flags = hashlib.sha256(fields.get('flags', '').encode()).hexdigest()[:8]
     return f'{fields["model name"]} ({platform.machine()}, flags {flags})'
-
-
-#: The name of this package (its share folder, its colcon install folder).
-PACKAGE = 'haptic_anatomy'
-
-
-def share_directories() -> list[Path]:
-    """Where interface packages keep ``<pkg>/msg/*.msg``: each ``$AMENT_PREFIX_PATH/share`` (a
-    sourced ROS install), then ``<sys.prefix>/share`` (the ROS wheels of this venv)."""
-    prefixes = [p for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
-    dirs = []
-    for prefix in [*prefixes, sys.prefix]:
-        share = Path(prefix) / 'share'
-        if share.is_dir() and share not in dirs:
-            dirs.append(share)
-    return dirs
-
-
-def share_path(*parts: str) -> Path:
-    """A file of the package's share folder (``config/...``, ``launch/...``).
-
-    Looked up beside the Python packages first, when they run from the source tree (the code and
-    its configuration then come from the same tree), then in ``<prefix>/share/haptic_anatomy``
-    of each install prefix (:func:`share_directories`: a colcon install on
-    ``AMENT_PREFIX_PATH``, then this venv, where ``pip install`` puts the data files). Returns the
-    first that exists, else the source-tree path (whose absence the caller reports).
-    """
-    source = Path(__file__).resolve().parents[2].joinpath(*parts)
-    installed = [share.joinpath(PACKAGE, *parts) for share in share_directories()]
-    return next((c for c in [source, *installed] if c.exists()), source)
 
 
 def _split_type_name(type_name: str) -> tuple[str, str, str]:

@@ -44,7 +44,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Mapping, Protocol
 
 import fcl
 import numba
@@ -679,3 +679,30 @@ def tool_from_config(cfg: dict, where: str = 'tool', base: str | os.PathLike | N
         if message.split(' ', 1)[0] in _FIELDS[shape]:
             raise ToolConfigError(f'{where}.{message}') from None
         raise ToolConfigError(f'{where}: {message}') from None
+
+
+#: The shapes of :func:`tool_for_parameters`, and the simulator's parameters of its tool.
+TOOL_SHAPES = ('sphere', 'capsule', 'mesh')
+TOOL_PARAMETERS = ('tool_shape', 'tool_radius', 'tool_length', 'tool_mesh', 'tool_mesh_units')
+
+
+def tool_for_parameters(values: Mapping[str, Any], node: str = 'simulator') -> Tool:
+    """The tool of the simulator parameters :data:`TOOL_PARAMETERS` (also those a session
+    recorded: re-simulation).
+
+    Raises ToolConfigError for a shape that is not one of :data:`TOOL_SHAPES`, a mesh shape
+    without a mesh or a bad value (from :func:`tool_from_config`).
+    """
+    shape = values['tool_shape']
+    if shape not in TOOL_SHAPES:
+        raise ToolConfigError(f'{node}: parameter tool_shape must be one of '
+                              f'{", ".join(TOOL_SHAPES)}, got {shape!r}')
+    if shape == 'mesh' and not values['tool_mesh']:
+        raise ToolConfigError(f'{node}: parameter tool_mesh must name a closed mesh file when '
+                              'tool_shape is mesh')
+    radius = values['tool_radius']
+    return tool_from_config({'sphere': {'shape': shape, 'radius': radius},
+                             'capsule': {'shape': shape, 'radius': radius,
+                                         'length': values['tool_length']},
+                             'mesh': {'shape': shape, 'path': values['tool_mesh'],
+                                      'units': values['tool_mesh_units']}}[shape], where='tool')
