@@ -62,3 +62,32 @@ def test_grading_and_resimulation_load_no_node_machinery():
     assert 'rclpy.node' not in loaded
     assert not {m for m in loaded if m.endswith('_node')}, sorted(m for m in loaded
                                                                   if m.endswith('_node'))
+
+
+#: At most this many lines a source module, and this many lines a module docstring: a module
+#: holds one job and says what it holds; reasoning and figures are in docs/.
+MAX_MODULE_LINES, MAX_DOCSTRING_LINES = 600, 40
+
+
+def source_files() -> list[Path]:
+    return sorted(p for package in (*LAYERS, 'launch', 'bench') for p in (REPO / package).rglob(
+        '*.py'))
+
+
+def test_modules_are_small_and_say_briefly_what_they_hold():
+    too_long = {str(p.relative_to(REPO)): n for p in source_files()
+                if (n := len(p.read_text().splitlines())) > MAX_MODULE_LINES}
+    wordy = {str(p.relative_to(REPO)): n for p in source_files()
+             if (n := len((ast.get_docstring(ast.parse(p.read_text()), clean=False) or '')
+                          .splitlines())) > MAX_DOCSTRING_LINES}
+    assert not too_long, f'modules over {MAX_MODULE_LINES} lines: {too_long}'
+    assert not wordy, f'module docstrings over {MAX_DOCSTRING_LINES} lines: {wordy}'
+
+
+def test_the_code_cites_only_what_the_repository_holds():
+    """The model's and the measurements' notes are in docs/, not in files beside the repository."""
+    names = ('MODEL' + '.md', 'MEASURED' + '.md')     # spelt so that this file does not cite them
+    files = [*source_files(), *(REPO / 'test').rglob('*.py'), *REPO.glob('*.md'),
+             *(REPO / 'docs').rglob('*.md'), *(REPO / 'config').rglob('*.yaml')]
+    cited = {str(p.relative_to(REPO)) for p in files if any(n in p.read_text() for n in names)}
+    assert not cited, f'these cite {" or ".join(names)}, which are not in the repository: {cited}'
