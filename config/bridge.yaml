@@ -3,6 +3,9 @@
 # A lab's own device: a file of its own loaded after this one (`--params-file` again, or the
 # launch file's bridge_params:=FILE) that sets what differs (README.md: "Connecting a real
 # device").
+# The node's defaults (haptic_bridge/mapping.py MAPPING_DEFAULTS, safety.py SafetyLimits) are a
+# neutral map bounded to a metre cube and a Touch's limits; this file sets the mapping for a
+# Geomagic Touch on the default scene (scale, offset, workspace differ from the defaults).
 # Frames: device = the stylus frame of measured_cp (a Geomagic Touch: x right, y up, z toward the
 # user); scene = the organs' frame of the default scene (RAS: x patient right, y anterior, z
 # superior; the patient lies supine, so anterior is up, like the device's y).

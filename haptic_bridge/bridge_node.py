@@ -67,7 +67,7 @@ from msgs_util.nodes import (COMMAND_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, ST
                              declare_vector, run_node)
 from soft_tissue_sim.errors import InputError
 
-from .mapping import DeviceMapping, StampOrder, check_device_pose
+from .mapping import MAPPING_DEFAULTS, DeviceMapping, StampOrder, check_device_pose
 from .safety import SafetyFilter, SafetyLimits
 
 #: s between two warnings of the same kind
@@ -77,6 +77,40 @@ WARN_PERIOD_S = 1.0
 SHUTDOWN_REPEATS, SHUTDOWN_GAP_S = 3, 0.01
 #: Buttons: best effort so that any publisher matches (joy_node publishes reliable), depth 10.
 BUTTON_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+#: The bridge parameters of the mapping (defaults: :data:`.mapping.MAPPING_DEFAULTS`) and of the
+#: safety filter (defaults: :class:`.safety.SafetyLimits`): name -> (description, low, high,
+#: unit); vectors (low None) are three finite numbers.
+MAPPING_SPECS: dict[str, tuple[str, float | None, float | None, str]] = {
+    'rotation_rpy': ('device -> scene rotation, fixed-axis roll pitch yaw', None, None, 'rad'),
+    'scale': ('scene metres per device metre', 1e-3, 1e3, ''),
+    'offset': ('scene position of the device origin', None, None, 'm'),
+    'workspace_min': ('workspace box, lower corner, scene frame', None, None, 'm'),
+    'workspace_max': ('workspace box, upper corner, scene frame', None, None, 'm'),
+    'force_scale': ('device force per scene force (not tied to scale)', 1e-3, 1e3, ''),
+    'max_step': ('largest tool move per device sample (pose jump limit), scene frame',
+                 1e-6, 10.0, 'm')}
+SAFETY_SPECS: dict[str, tuple[str, float, float, str]] = {
+    'peak_force': ('device peak force limit', 0.01, 100.0, 'N'),
+    'continuous_force': ('device continuous force limit (0: none)', 0.0, 100.0, 'N'),
+    'continuous_window': ('time constant of the RMS force held to continuous_force',
+                          0.1, 3600.0, 's'),
+    'max_force_rate': ('force rate limit', 0.1, 1e5, 'N/s'),
+    'peak_torque': ('device torque limit (0: no torque, 3-DoF devices)', 0.0, 10.0, 'N m'),
+    'max_torque_rate': ('torque rate limit', 1e-3, 1e4, 'N m/s'),
+    'feedback_timeout': ('simulator feedback older than this is stale', 1e-3, 1.0, 's'),
+    'pose_timeout': ('device poses older than this are stale', 1e-3, 1.0, 's'),
+    'stale_ramp_time': ('time to ramp from peak force to zero when stale', 1e-3, 1.0, 's')}
+SAFETY_DEFAULTS = SafetyLimits()
+
+
+def _declare_default(node: Node, name: str, default, description: str, low: float | None,
+                     high: float | None, unit: str):
+    """One parameter of :data:`MAPPING_SPECS` or :data:`SAFETY_SPECS`, declared on ``node``."""
+    if low is None:
+        return declare_vector(node, name, default, description, unit=unit)
+    return declare(node, name, default, description, low=low, high=high, unit=unit)
 
 
 class HapticBridge(Node):
@@ -101,49 +135,12 @@ class HapticBridge(Node):
                                     'frame id of the device poses and wrenches')
         self.scene_frame = declare(self, 'scene_frame', 'scene',
                                    'frame id of the scene (tool pose, feedback)')
-        self.mapping = DeviceMapping.from_parameters({
-            'rotation_rpy': declare_vector(self, 'rotation_rpy', (0.0, 0.0, 0.0),
-                                           'device -> scene rotation, fixed-axis roll pitch yaw',
-                                           unit='rad'),
-            'scale': declare(self, 'scale', 1.0, 'scene metres per device metre',
-                             low=1e-3, high=1e3),
-            'offset': declare_vector(self, 'offset', (0.0, 0.0, 0.0),
-                                     'scene position of the device origin', unit='m'),
-            'workspace_min': declare_vector(self, 'workspace_min', (-0.5, -0.5, -0.5),
-                                            'workspace box, lower corner, scene frame', unit='m'),
-            'workspace_max': declare_vector(self, 'workspace_max', (0.5, 0.5, 0.5),
-                                            'workspace box, upper corner, scene frame', unit='m'),
-            'force_scale': declare(self, 'force_scale', 1.0,
-                                   'device force per scene force (not tied to scale)',
-                                   low=1e-3, high=1e3),
-            'max_step': declare(self, 'max_step', 0.01,
-                                'largest tool move per device sample (pose jump limit), scene '
-                                'frame', low=1e-6, high=10.0, unit='m')})
-        self.safety = SafetyFilter(SafetyLimits(
-            peak_force=declare(self, 'peak_force', 3.3, 'device peak force limit',
-                               low=0.01, high=100.0, unit='N'),
-            continuous_force=declare(self, 'continuous_force', 0.88,
-                                     'device continuous force limit (0: none)',
-                                     low=0.0, high=100.0, unit='N'),
-            continuous_window=declare(self, 'continuous_window', 30.0,
-                                      'time constant of the RMS force held to continuous_force',
-                                      low=0.1, high=3600.0, unit='s'),
-            max_force_rate=declare(self, 'max_force_rate', 200.0, 'force rate limit',
-                                   low=0.1, high=1e5, unit='N/s'),
-            peak_torque=declare(self, 'peak_torque', 0.0,
-                                'device torque limit (0: no torque, 3-DoF devices)',
-                                low=0.0, high=10.0, unit='N m'),
-            max_torque_rate=declare(self, 'max_torque_rate', 1.0, 'torque rate limit',
-                                    low=1e-3, high=1e4, unit='N m/s'),
-            feedback_timeout=declare(self, 'feedback_timeout', 0.05,
-                                     'simulator feedback older than this is stale',
-                                     low=1e-3, high=1.0, unit='s'),
-            pose_timeout=declare(self, 'pose_timeout', 0.05,
-                                 'device poses older than this are stale',
-                                 low=1e-3, high=1.0, unit='s'),
-            stale_ramp_time=declare(self, 'stale_ramp_time', 0.02,
-                                    'time to ramp from peak force to zero when stale',
-                                    low=1e-3, high=1.0, unit='s')))
+        self.mapping = DeviceMapping.from_parameters(
+            {name: _declare_default(self, name, MAPPING_DEFAULTS[name], *spec)
+             for name, spec in MAPPING_SPECS.items()})
+        self.safety = SafetyFilter(SafetyLimits(**{
+            name: _declare_default(self, name, getattr(SAFETY_DEFAULTS, name), *spec)
+            for name, spec in SAFETY_SPECS.items()}))
         self.clutch_button = declare(self, 'clutch_button', -1,
                                      'Joy button index of the clutch (-1: no clutch)',
                                      low=-1, high=127)

@@ -45,9 +45,15 @@ class MappingError(InputError):
 UNIT_NORM_RANGE = (0.5, 2.0)
 
 
-#: The bridge parameters that define the mapping (``haptic_bridge`` node, config/bridge.yaml).
-MAPPING_PARAMETERS = ('scale', 'rotation_rpy', 'offset', 'workspace_min', 'workspace_max',
-                      'force_scale', 'max_step')
+#: The bridge parameters that define the mapping and their defaults, the one source of both
+#: (``haptic_bridge`` node): a map that only bounds the tool, to a metre cube about the scene
+#: origin, and limits its jumps. config/bridge.yaml overrides them for a Geomagic Touch on the
+#: default scene (scale 2, offset, workspace = the scene's field of view).
+MAPPING_DEFAULTS: dict[str, Any] = {
+    'scale': 1.0, 'rotation_rpy': (0.0, 0.0, 0.0), 'offset': (0.0, 0.0, 0.0),
+    'workspace_min': (-0.5, -0.5, -0.5), 'workspace_max': (0.5, 0.5, 0.5),
+    'force_scale': 1.0, 'max_step': 0.01}
+MAPPING_PARAMETERS = tuple(MAPPING_DEFAULTS)
 
 
 def check_device_pose(position: np.ndarray, quaternion: np.ndarray, frame: str,
@@ -106,7 +112,11 @@ class MappedPose:
 
 
 class DeviceMapping:
-    """The device -> scene map with workspace clamp, jump limit and clutch (module docstring)."""
+    """The device -> scene map with workspace clamp, jump limit and clutch (module docstring).
+
+    The constructor's defaults are the identity map, unbounded and without a jump limit; the
+    bridge's defaults are :data:`MAPPING_DEFAULTS` (:meth:`from_parameters`).
+    """
 
     def __init__(self, scale: float = 1.0, rotation: np.ndarray = (0.0, 0.0, 0.0, 1.0),
                  offset: np.ndarray = (0.0, 0.0, 0.0),
@@ -149,8 +159,10 @@ class DeviceMapping:
 
     @classmethod
     def from_parameters(cls, values: Mapping[str, Any]) -> DeviceMapping:
-        """The mapping of the bridge parameters :data:`MAPPING_PARAMETERS` (``rotation_rpy`` in
-        rad, fixed-axis roll pitch yaw; the others as the constructor takes them)."""
+        """The mapping of the bridge parameters :data:`MAPPING_DEFAULTS` (``rotation_rpy`` in
+        rad, fixed-axis roll pitch yaw; the others as the constructor takes them); a parameter
+        missing from ``values`` takes its default."""
+        values = {**MAPPING_DEFAULTS, **values}
         return cls(scale=values['scale'], rotation=quaternion_from_rpy(*values['rotation_rpy']),
                    offset=values['offset'], workspace_min=values['workspace_min'],
                    workspace_max=values['workspace_max'], force_scale=values['force_scale'],
