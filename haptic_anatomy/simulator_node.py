@@ -93,7 +93,7 @@ from visualization_msgs.msg import MarkerArray
 
 from msgs_util.convert import MarkerArrayEncoder, StampedCodec, point_cloud
 from msgs_util.nodes import (EVENT_LOG_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS,
-                             declare, run_node)
+                             WARN_PERIOD_S, Intake, declare, run_node)
 from msgs_util.session.recording import MAX_CONTACT_GAP_S
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.errors import InputError
@@ -102,8 +102,6 @@ from soft_tissue_sim.physics.engine import Engine
 from soft_tissue_sim.physics.integrators import DEFAULT_INTEGRATOR, INTEGRATORS
 from soft_tissue_sim.resources import default_scene
 
-#: s between two warnings of the same kind
-WARN_PERIOD_S = 1.0
 #: Colour of hard tissue (bone) in ``hard_tissue``.
 BONE_COLOR = (0.9, 0.88, 0.8)
 #: Real-time factor below which the physics is reported as not keeping up.
@@ -135,7 +133,6 @@ class Simulator(Node):
     scene_path: Path
     model_hash: str
     poses: int                      # tool poses received
-    refused_poses: int              # tool poses ignored (frame, NaN/Inf, quaternion)
 
     def __init__(self, **node_options) -> None:
         """node_options : passed to rclpy's Node (e.g. context, parameter_overrides)."""
@@ -183,7 +180,8 @@ class Simulator(Node):
 
         self._organ_of = model.particle_organ
         self._organ_names = [organ.name for organ in model.organs]
-        self.poses = self.refused_poses = 0
+        self.poses = 0
+        self._pose_intake = Intake(self, 'tool pose', 'ignored')
         self._pose: Pose | None = None           # latest accepted tool pose
         self._stamp = 0                          # ns, its stamp
         self._steps = 0                          # physics_step messages published
@@ -231,32 +229,26 @@ class Simulator(Node):
                 f'dt x physics_rate = {dt * self.physics_rate:g}: the tissue moves '
                 f'{dt * self.physics_rate:g} times as fast as real time (if the physics keeps up)')
 
+    @property
+    def refused_poses(self) -> int:
+        """Tool poses ignored (message, frame, NaN/Inf, quaternion)."""
+        return self._pose_intake.refused
+
     # --- tool poses (executor thread) ------------------------------------------------------------
 
     def _on_pose(self, data: bytes) -> None:
         self.poses += 1
-        log = self.get_logger()
-        try:
-            pose, stamp, frame = self._tool_pose.decode(data)
-        except InputError as exc:
-            self.refused_poses += 1
-            log.warning(f'tool pose of {exc}: ignored', throttle_duration_sec=WARN_PERIOD_S)
+        decoded = self._pose_intake.decode(self._tool_pose, data)
+        if decoded is None:
             return
-        position, quaternion = pose[:3], pose[3:]
-        if frame not in (self.frame_id, ''):
-            self.refused_poses += 1
-            log.warning(f'tool pose in frame {frame!r}, expected {self.frame_id!r}: ignored',
-                        throttle_duration_sec=WARN_PERIOD_S)
-            return
+        values, stamp, frame = decoded
         try:
-            pose = Pose(position, quaternion)
+            pose = Pose(values[:3], values[3:])
         except InputError as exc:
-            self.refused_poses += 1
-            log.warning(f'{exc}: ignored', throttle_duration_sec=WARN_PERIOD_S)
+            self._pose_intake.refuse(str(exc).removeprefix('tool pose '), 'values')
             return
         if not frame:
-            log.warning(f'tool pose with an empty frame id: taken as {self.frame_id!r}',
-                        throttle_duration_sec=WARN_PERIOD_S)
+            self._pose_intake.empty_frame(self.frame_id)
         with self._answer_lock:
             self._pose, self._stamp = pose, stamp
             self._answer()

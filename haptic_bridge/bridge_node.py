@@ -63,15 +63,12 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker
 
 from msgs_util.convert import StampedCodec, wrench, wrench_array
-from msgs_util.nodes import (COMMAND_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS, declare,
-                             declare_vector, run_node)
-from soft_tissue_sim.errors import InputError
+from msgs_util.nodes import (COMMAND_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS,
+                             WARN_PERIOD_S, Intake, declare, declare_vector, run_node)
 
 from .mapping import MAPPING_DEFAULTS, DeviceMapping, StampOrder, check_device_pose
 from .safety import SafetyFilter, SafetyLimits
 
-#: s between two warnings of the same kind
-WARN_PERIOD_S = 1.0
 #: How often the zero wrench is sent on shutdown, and how far apart (s): a best-effort driver may
 #: drop one.
 SHUTDOWN_REPEATS, SHUTDOWN_GAP_S = 3, 0.01
@@ -123,10 +120,8 @@ class HapticBridge(Node):
     clutch_button: int
     clutch: bool
     poses: int                      # device poses received
-    refused_poses: int              # device poses refused (NaN, frame, time, quaternion)
     clamped_poses: int              # tool poses clamped into the workspace
     jumps: int                      # tool poses slowed by the jump limit
-    refused_feedback: int           # feedback wrenches refused (message, frame, NaN, stamp)
 
     def __init__(self, **node_options) -> None:
         """node_options : passed to rclpy's Node (e.g. context, parameter_overrides)."""
@@ -161,8 +156,9 @@ class HapticBridge(Node):
                                    unit='Hz')
 
         self.clutch = False
-        self.poses = self.refused_poses = self.clamped_poses = self.jumps = 0
-        self.refused_feedback = 0
+        self.poses = self.clamped_poses = self.jumps = 0
+        self._pose_intake = Intake(self, 'device pose')
+        self._feedback_intake = Intake(self, 'feedback wrench')
         self._stamp_order = StampOrder(round(self.safety.limits.pose_timeout * 1e9))
         self._ramping = False                    # watchdog is sending the ramp to zero
 
@@ -195,18 +191,25 @@ class HapticBridge(Node):
             f'limit {self.safety.limits.peak_force} N peak, '
             f'{self.safety.limits.continuous_force} N continuous')
 
+    @property
+    def refused_poses(self) -> int:
+        """Device poses refused (message, NaN, frame, time, quaternion)."""
+        return self._pose_intake.refused
+
+    @property
+    def refused_feedback(self) -> int:
+        """Feedback wrenches refused (message, frame, NaN, stamp)."""
+        return self._feedback_intake.refused
+
     # --- device poses ----------------------------------------------------------------------------
 
     def _on_pose(self, data: bytes) -> None:
         now = time.monotonic()
         self.poses += 1
-        try:
-            pose, stamp, frame = self._device_pose.decode(data)
-        except InputError as exc:       # nothing to answer: its stamp is unknown
-            self.refused_poses += 1
-            self.get_logger().warning(f'device pose of {exc}: refused',
-                                      throttle_duration_sec=WARN_PERIOD_S)
+        decoded = self._pose_intake.decode(self._device_pose, data, check_frame=False)
+        if decoded is None:             # nothing to answer: its stamp is unknown
             return
+        pose, stamp, frame = decoded
         position = pose[:3]
         quaternion = self._accept_pose(position, pose[3:], stamp, frame, now)
         if quaternion is not None:
@@ -232,45 +235,30 @@ class HapticBridge(Node):
                      frame: str, now: float) -> np.ndarray | None:
         """Checks of one device pose: its unit quaternion, or None if refused (counted, warned);
         the caller notes an accepted pose to the safety filter."""
-        log = self.get_logger()
+        intake = self._pose_intake
         unit, problem = check_device_pose(position, quaternion, frame, self.device_frame)
         if unit is None:
-            log.warning(f'device pose {problem}: refused', throttle_duration_sec=WARN_PERIOD_S)
+            intake.refuse(problem, 'values')
         elif not self._stamp_order.accept(stamp, round(now * 1e9)):
-            log.warning(f'device pose stamp went back '
-                        f'{(self._stamp_order.last_stamp - stamp) / 1e6:.3f} ms: refused',
-                        throttle_duration_sec=WARN_PERIOD_S)
+            intake.refuse(f'stamp went back {(self._stamp_order.last_stamp - stamp) / 1e6:.3f} '
+                          f'ms', 'stamp')
         else:
             if not frame:
-                log.warning(f'device pose with an empty frame id: taken as '
-                            f'{self.device_frame!r}', throttle_duration_sec=WARN_PERIOD_S)
+                intake.empty_frame(self.device_frame)
             return unit
-        self.refused_poses += 1
         return None
 
     # --- feedback, clutch, services --------------------------------------------------------------
 
     def _on_feedback(self, data: bytes) -> None:
-        try:
-            wrench, stamp, frame = self._feedback.decode(data)
-        except InputError as exc:
-            self.refused_feedback += 1
-            self.get_logger().warning(f'feedback wrench of {exc}: refused',
-                                      throttle_duration_sec=WARN_PERIOD_S)
+        decoded = self._feedback_intake.decode(self._feedback, data)
+        if decoded is None:
             return
-        force, torque = wrench[:3], wrench[3:]
-        if frame not in (self.scene_frame, ''):
-            self.refused_feedback += 1
-            self.get_logger().warning(f'feedback wrench in frame {frame!r}, expected '
-                                      f'{self.scene_frame!r}: refused',
-                                      throttle_duration_sec=WARN_PERIOD_S)
-            return
-        force, torque = self.mapping.force_to_device(force, torque)
+        wrench, stamp, _ = decoded
+        force, torque = self.mapping.force_to_device(wrench[:3], wrench[3:])
         problem = self.safety.set_feedback(force, torque, time.monotonic(), stamp)
         if problem is not None:
-            self.refused_feedback += 1
-            self.get_logger().warning(f'feedback wrench {problem}: refused',
-                                      throttle_duration_sec=WARN_PERIOD_S)
+            self._feedback_intake.refuse(problem, 'safety')
 
     def _on_joy(self, msg: Joy) -> None:
         if self.clutch_button < len(msg.buttons):

@@ -35,13 +35,12 @@ from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.node import Node
 
 from msgs_util.convert import StampedCodec
-from msgs_util.nodes import STREAM_QOS, ParameterError, declare, declare_vector, run_node
+from msgs_util.nodes import (STREAM_QOS, WARN_PERIOD_S, Intake, ParameterError, declare,
+                             declare_vector, run_node)
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.headless.trajectory import UNITS, Trajectory, read_trajectory
 
 IDENTITY = np.array((0.0, 0.0, 0.0, 1.0))
-#: s between two warnings of the same kind
-WARN_PERIOD_S = 1.0
 #: round trips kept for the latency summary (a minute at 1 kHz)
 LATENCY_SAMPLES = 60_000
 
@@ -266,6 +265,7 @@ class VirtualDevice(Node):
                 f'4 m / (c + sqrt(c^2 + 4 m k)) = {self.hand.max_dt * 1e3:.3g} ms (raise '
                 f'hand_mass or rate, or lower hand_stiffness or hand_damping)')
         self.published = self.answered = self.resets = 0
+        self._wrench_intake = Intake(self, 'device wrench', 'ignored')
         self._force = np.zeros(3)                    # N, device frame, last valid device wrench
         self._t_force = -math.inf                    # monotonic s of its arrival
         self._sent: dict[int, None] = {}             # stamps (ns) of recent poses, oldest first
@@ -308,25 +308,21 @@ class VirtualDevice(Node):
 
     def _on_wrench(self, data: bytes) -> None:
         received = time.time_ns()
-        try:
-            wrench, stamp, frame = self._wrench.decode(data)
-        except InputError as exc:
-            self.get_logger().warning(f'device wrench of {exc}: ignored',
-                                      throttle_duration_sec=WARN_PERIOD_S)
+        decoded = self._wrench_intake.decode(self._wrench, data, check_frame=False)
+        if decoded is None:
             return
+        wrench, stamp, frame = decoded
         force = wrench[:3]
         if stamp in self._sent:
             del self._sent[stamp]
             self._latency[self.answered % LATENCY_SAMPLES] = (received - stamp) * 1e-9
             self.answered += 1
         if frame not in (self.device_frame, ''):
-            self.get_logger().warning(f'device wrench in frame {frame!r}, expected '
-                                      f'{self.device_frame!r}: ignored',
-                                      throttle_duration_sec=WARN_PERIOD_S)
+            self._wrench_intake.refuse(f'in frame {frame!r}, expected {self.device_frame!r}',
+                                       'frame')
             return
         if not np.isfinite(force).all():
-            self.get_logger().warning('device wrench with NaN/Inf: ignored',
-                                      throttle_duration_sec=WARN_PERIOD_S)
+            self._wrench_intake.refuse('with NaN/Inf')
             return
         magnitude = float(np.sqrt(force @ force))
         if magnitude > self._force_limit:

@@ -90,6 +90,59 @@ SPIN_TIMEOUT_S = 0.05
 DISCOVERY_SETTLE_S = 4.0
 
 
+#: s between two warnings of the same kind
+WARN_PERIOD_S = 1.0
+
+
+class Intake:
+    """Decode, refuse, count, warn: the messages one topic of a node brings, and why any is
+    refused (each reason warned at most once per :data:`WARN_PERIOD_S`, each refusal counted).
+
+    node : its logger warns; what : the message, as warnings name it ('device pose')
+    verb : what a refused message becomes in the warning ('refused', 'ignored')
+    """
+
+    def __init__(self, node: Node, what: str, verb: str = 'refused') -> None:
+        self.refused = 0                            # messages refused
+        self._logger = node.get_logger()
+        self._what, self._verb = what, verb
+        self._warned: dict[str, float] = {}         # kind -> monotonic s of its last warning
+
+    def decode(self, codec: Any, data: bytes,
+               check_frame: bool = True) -> tuple[Any, int, str] | None:
+        """``codec.decode(data)`` (a :class:`msgs_util.convert.StampedCodec`): (values, stamp
+        ns, frame id), or None if refused: bytes that are not a message, or (``check_frame``) a
+        frame id that is neither ``codec.frame_id`` nor empty (the caller takes an empty one as
+        ``codec.frame_id``: :meth:`empty_frame`)."""
+        try:
+            values, stamp, frame = codec.decode(data)
+        except InputError as exc:
+            self.refuse(f'of {exc}', 'message')
+            return None
+        if check_frame and frame not in (codec.frame_id, ''):
+            self.refuse(f'in frame {frame!r}, expected {codec.frame_id!r}', 'frame')
+            return None
+        return values, stamp, frame
+
+    def empty_frame(self, frame_id: str) -> None:
+        """Warn that a message with an empty frame id is taken as ``frame_id``."""
+        self.warn('empty frame', f'{self._what} with an empty frame id: taken as {frame_id!r}')
+
+    def refuse(self, problem: str, kind: str = '') -> None:
+        """Count one refused message and warn '<what> <problem>: <verb>'; ``kind`` names the
+        reason for the throttle (default: the problem itself)."""
+        self.refused += 1
+        self.warn(kind or problem, f'{self._what} {problem}: {self._verb}')
+
+    def warn(self, kind: str, text: str) -> None:
+        """Log ``text`` as a warning unless one of this ``kind`` was logged in the last
+        :data:`WARN_PERIOD_S`."""
+        now = time.monotonic()
+        if now - self._warned.get(kind, -math.inf) >= WARN_PERIOD_S:
+            self._warned[kind] = now
+            self._logger.warning(text)
+
+
 class ParameterError(InputError):
     """A node parameter that cannot be used; the message names the node and the parameter."""
 
