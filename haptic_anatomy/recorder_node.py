@@ -61,6 +61,7 @@ from rclpy.parameter import parameter_value_to_python
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.subscription import Subscription
 
+from haptic_bridge.checks import check_choice
 from msgs_util.convert import NS_PER_S
 from msgs_util.nodes import RECORD_QOS, ParameterError, declare, run_node
 from msgs_util.qos import profile_dict
@@ -155,9 +156,8 @@ class SessionRecorder(Node):
                              'for (a topic that appears later loses up to this much and the '
                              'time its subscription takes to match)', low=0.01, high=60.0,
                              unit='s')
-        if compression not in COMPRESSIONS:
-            raise ParameterError(f'{name}: parameter compression must be one of '
-                                 f'{", ".join(COMPRESSIONS)}, not {compression!r}')
+        check_choice(ParameterError, f'{name}: parameter compression', compression,
+                     COMPRESSIONS)
         self._topics = [self._resolve(t, 'topics') for t in topics]
         limits = {self._resolve(t, 'rate_limits'): hz
                   for t, hz in _parse_rate_limits(self, rate_limits).items()}

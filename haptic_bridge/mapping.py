@@ -35,6 +35,8 @@ from soft_tissue_sim.geometry.transforms import (normalized_quaternion, quaterni
                                                  quaternion_from_rpy, quaternion_matrix,
                                                  quaternion_multiply)
 
+from .checks import check_number
+
 
 class MappingError(InputError):
     """A device mapping that cannot be used (zero scale, empty workspace, bad rotation)."""
@@ -134,21 +136,15 @@ class DeviceMapping:
         rotation = normalized_quaternion(rotation, *UNIT_NORM_RANGE)
         self.workspace_min = np.asarray(workspace_min, dtype=float).reshape(3)
         self.workspace_max = np.asarray(workspace_max, dtype=float).reshape(3)
-        if not (math.isfinite(scale) and scale > 0):
-            raise MappingError(f'scale must be a positive number, got {scale}')
-        if not (math.isfinite(force_scale) and force_scale > 0):
-            raise MappingError(f'force_scale must be a positive number, got {force_scale}')
+        self.scale = check_number(MappingError, 'scale', scale)
+        self.force_scale = check_number(MappingError, 'force_scale', force_scale)
         if rotation is None:
             raise MappingError('rotation must be a finite quaternion of about unit length')
         if np.isnan(self.workspace_min).any() or np.isnan(self.workspace_max).any() or \
                 np.any(self.workspace_min > self.workspace_max):
             raise MappingError(f'workspace_min {self.workspace_min.tolist()} must not exceed '
                                f'workspace_max {self.workspace_max.tolist()}')
-        if not max_step > 0:
-            raise MappingError(f'max_step must be positive, got {max_step}')
-        self.scale = float(scale)
-        self.force_scale = float(force_scale)
-        self.max_step = float(max_step)
+        self.max_step = check_number(MappingError, 'max_step', max_step, finite=False)
         self.rotation = rotation
         self.matrix = quaternion_matrix(rotation)             # device -> scene
         self._force_matrix = self.force_scale * self.matrix.T  # scene -> device wrench

@@ -48,6 +48,8 @@ import numpy as np
 
 from soft_tissue_sim.errors import InputError
 
+from .checks import check_number
+
 _ZERO = np.zeros(3)
 
 
@@ -81,15 +83,9 @@ class SafetyLimits:
     def __post_init__(self) -> None:
         for name in ('peak_force', 'continuous_window', 'max_force_rate', 'max_torque_rate',
                      'feedback_timeout', 'pose_timeout', 'stale_ramp_time',
-                     'max_output_interval'):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise SafetyConfigError(f'safety limit {name} must be a positive number, '
-                                        f'got {value}')
-        for name in ('continuous_force', 'peak_torque'):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise SafetyConfigError(f'safety limit {name} must be >= 0, got {value}')
+                     'max_output_interval', 'continuous_force', 'peak_torque'):
+            check_number(SafetyConfigError, f'safety limit {name}', getattr(self, name),
+                         positive=name not in ('continuous_force', 'peak_torque'))
         if self.continuous_force > self.peak_force:
             raise SafetyConfigError(f'continuous_force {self.continuous_force} N exceeds '
                                     f'peak_force {self.peak_force} N')

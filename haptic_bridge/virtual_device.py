@@ -40,6 +40,8 @@ from msgs_util.nodes import (STREAM_QOS, WARN_PERIOD_S, Intake, ParameterError, 
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.headless.trajectory import UNITS, Trajectory, read_trajectory
 
+from .checks import check_number
+
 IDENTITY = np.array((0.0, 0.0, 0.0, 1.0))
 #: round trips kept for the latency summary (a minute at 1 kHz)
 LATENCY_SAMPLES = 60_000
@@ -77,12 +79,10 @@ class ProbingPattern:
         norm = math.sqrt(sum(c * c for c in self.direction))
         if not norm > 1e-9:
             raise VirtualDeviceError(f'press direction {self.direction} has no length')
-        for name in ('press_time', 'release_time'):
-            if not getattr(self, name) > 0:
-                raise VirtualDeviceError(f'{name} must be positive')
-        for name in ('approach', 'depth', 'hold_time', 'rest_time'):
-            if not getattr(self, name) >= 0:
-                raise VirtualDeviceError(f'{name} must be >= 0')
+        for name in ('press_time', 'release_time', 'approach', 'depth', 'hold_time',
+                     'rest_time'):
+            check_number(VirtualDeviceError, name, getattr(self, name),
+                         positive=name in ('press_time', 'release_time'))
         object.__setattr__(self, 'direction', tuple(c / norm for c in self.direction))
 
     @property
@@ -165,10 +165,9 @@ class HandModel:
 
     def __init__(self, mass: float, stiffness: float, damping: float,
                  position: np.ndarray) -> None:
-        if not (mass > 0 and stiffness > 0 and damping >= 0):
-            raise VirtualDeviceError(f'hand model needs mass > 0, stiffness > 0, damping >= 0, '
-                                     f'got {mass}, {stiffness}, {damping}')
-        self.mass, self.stiffness, self.damping = float(mass), float(stiffness), float(damping)
+        self.mass = check_number(VirtualDeviceError, 'hand mass', mass)
+        self.stiffness = check_number(VirtualDeviceError, 'hand stiffness', stiffness)
+        self.damping = check_number(VirtualDeviceError, 'hand damping', damping, positive=False)
         self.position = np.array(position, dtype=float)    # (3,) m, device frame
         self.velocity = np.zeros(3)                         # (3,) m/s
 
