@@ -116,8 +116,15 @@ def _parse_rate_limits(node: Node, entries: Sequence[str]) -> dict[str, float]:
 class SessionRecorder(Node):
     """The recorder node; see the module docstring. ``exit_status``: 1 once a write failed."""
 
-    def __init__(self, name: str = 'session_recorder'):
-        super().__init__(name)
+    exit_status: int                # 0, or 1 once a write failed
+    session_id: str
+    path: Path                      # the session file
+    writer: SessionWriter
+
+    def __init__(self, name: str = 'session_recorder', **node_options) -> None:
+        """name : the node's name (its I/O node is ``<name>_io``); node_options : passed to
+        rclpy's Node (e.g. context, parameter_overrides)."""
+        super().__init__(name, **node_options)
         self.exit_status = 0
         self._values: dict[str, Any] = {}
         p = self._param

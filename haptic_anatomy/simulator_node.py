@@ -129,6 +129,8 @@ class Simulator(Node):
     """The engine in a physics thread, tool pose in, feedback and tissue state out (module doc)."""
 
     engine: Engine
+    physics_rate: float             # Hz, physics steps per wall second
+    physics_nice: int               # nice value of the physics thread
     frame_id: str
     scene_path: Path
     model_hash: str
@@ -493,6 +495,7 @@ def _period(rate: float) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``simulator`` (:func:`msgs_util.nodes.run_node`)."""
     return run_node(Simulator, argv, description=__doc__.splitlines()[0],
                     params_file='simulator.yaml')
 

@@ -56,7 +56,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, Wrench, WrenchStamped
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Joy
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
@@ -73,7 +73,9 @@ from .safety import SafetyFilter, SafetyLimits
 #: drop one.
 SHUTDOWN_REPEATS, SHUTDOWN_GAP_S = 3, 0.01
 #: Buttons: best effort so that any publisher matches (joy_node publishes reliable), depth 10.
-BUTTON_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+BUTTON_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                        reliability=ReliabilityPolicy.BEST_EFFORT,
+                        durability=DurabilityPolicy.VOLATILE)
 
 
 #: The bridge parameters of the mapping (defaults: :data:`.mapping.MAPPING_DEFAULTS`) and of the
@@ -367,6 +369,7 @@ def _age(seconds: float) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``haptic_bridge`` (:func:`msgs_util.nodes.run_node`)."""
     return run_node(HapticBridge, argv, description=__doc__.splitlines()[0],
                     params_file='bridge.yaml')
 

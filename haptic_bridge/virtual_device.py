@@ -345,6 +345,7 @@ class VirtualDevice(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``virtual_device`` (:func:`msgs_util.nodes.run_node`)."""
     return run_node(VirtualDevice, argv, description=__doc__.splitlines()[0],
                     params_file='virtual_device.yaml')
 
