@@ -9,35 +9,23 @@ middleware's receive time, publish time = the source time, sequence = the publis
 number. ``rate_limits`` thin a topic (the particles) by
 dropping messages (a limit of a topic that is not recorded is ignored, with a warning).
 
-Reader history depth: ``history_depth`` (500) for a volatile topic, enough for what arrives between
-two polls at haptic rates without holding much more than that (500 clouds of 5000 points are
-already about 60 MB). A transient-local topic gets at least the depth of :data:`.nodes.RECORD_QOS`
-(1000), the largest history a workstation publisher keeps for late joiners: that backlog arrives at
-once when the recorder matches (e.g. a second of physics steps at 1 kHz), and the publishers' own
-depths cannot be read from the graph (Fast DDS reports a remote publisher's as 0).
-
-How messages are taken: the EventsExecutor of these rclpy wheels cannot deliver the message info
-(a subscription callback taking it fails with "SystemError: null argument to internal routine"),
-and the SingleThreadedExecutor that can costs about twice the CPU (MEASURED.md). So the
-subscriptions live on a second node, ``<name>_io``, that no executor spins; a timer of the recorder
-drains them every ``poll_period`` (50 ms) with ``take_message`` and writes the batch in
-receive-time order. Nothing is late for it: the times come from the middleware, not from when the
-batch is taken; the reader history (``history_depth``) holds what arrives in between. Measured
-(bench/sessions.py, 1 kHz pose + 1 kHz wrench + 60 Hz 5000-point cloud, five runs of 20 s on
-the shared 2-core machine): 5.4-6.7 % of a core with every stream best effort, as that bench
-publishes them; 6.8-10.6 % (median 7.7) with the wrench reliable, depth 1, as the bridge offers
-``servo_cf`` (the recorder then takes it reliable, and acknowledges it). An earlier measurement
-put about 2.5 % in this Python code (about 12 us a message), the rest in Fast DDS's threads.
+Reader history: ``history_depth`` (500) for a volatile topic, at least the depth of
+:data:`msgs_util.nodes.RECORD_QOS` (1000) for a transient-local one, whose backlog arrives at once.
+The subscriptions live on a second node, ``<name>_io``, that no executor spins (the EventsExecutor
+cannot deliver the message info): a timer drains them every ``poll_period`` (50 ms) with
+``take_message`` and writes the batch in receive-time order; the times come from the middleware,
+not from when the batch is taken. Reasons and CPU figures: docs/workstation.md.
 
 Each file starts with a ``haptic_anatomy_session`` metadata record (session id, scene path and
 hash, model hash, the recorder's parameters, software version, ``session_format``), the scene
 file and its model (``model.npz``, from the model cache) as attachments. The parameters of the
-nodes of ``parameter_nodes`` (the simulator and the bridge: what re-simulation needs) follow, one metadata record ``parameters:<node>`` each (name ->
-JSON value), fetched through the node's parameter services as soon as they appear.
-SIGINT/SIGTERM close the file properly; after SIGKILL or power loss everything up to the last chunk
-(``chunk_period``, 1 s) is on disk and ``haptic-anatomy recover`` completes it. A failed write (disk
-full, file-size limit), from the file's first bytes on, stops the recording with an error in the
-log, leaves a valid file (where the summary still fits) and ends the node with exit status 1.
+nodes of ``parameter_nodes`` (the simulator and the bridge: what re-simulation needs) follow, one
+metadata record ``parameters:<node>`` each (name -> JSON value), fetched through the node's
+parameter services as soon as they appear. SIGINT/SIGTERM close the file properly; after SIGKILL
+or power loss everything up to the last chunk (``chunk_period``, 1 s) is on disk and
+``haptic-anatomy recover`` completes it. A failed write (disk full, file-size limit), from the
+file's first bytes on, stops the recording with an error in the log, leaves a valid file (where
+the summary still fits) and ends the node with exit status 1.
 
 ``session_recorder --ros-args --params-file config/recorder.yaml [-p scene_path:=...]``
 """

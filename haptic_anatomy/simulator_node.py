@@ -1,75 +1,39 @@
 """The ``simulator`` node: the soft-tissue engine in real time, driven by the tool pose.
 
-The physics core (:mod:`soft_tissue_sim.physics.engine`) imports no ROS; this module is its ROS
-adapter (no module of the core imports it). It loads a scene (``model_for_scene``, cached by content
-hash), builds the :class:`~.engine.Engine` and runs it in its own thread at ``physics_rate``,
-one step of ``dt`` per period on absolute deadlines (a late step starts at once; missed periods
-are not made up: the real-time factor then drops below 1 and diagnostics say so). The physics
-starts with the first tool pose (the tissue rests until then), so that the tool's first step
-starts where it is instead of sweeping in from elsewhere through the organs. The numba kernels
-release the GIL, so the physics thread and the rclpy executor overlap; both still take the GIL
-between kernels, so nothing else in the process may keep it busy (the executor blocks between
-messages; a busy loop in the same process, e.g. a lock-step test, starves the physics thread).
+The ROS adapter of :mod:`soft_tissue_sim.physics.engine` (which imports no ROS): it loads a scene
+(``model_for_scene``, cached by content hash), builds the :class:`~.engine.Engine` and runs it in
+its own thread at ``physics_rate``, one step of ``dt`` per period, from the first tool pose on.
+Threading, scheduling and the multirate answer: docs/workstation.md, "The simulator".
 
-Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`; frame = the scene's
-``frame_id``, ``scene`` in the default scene):
+Topics (relative names; QoS from :mod:`msgs_util.nodes`; frame = the scene's ``frame_id``):
 
-- in  ``tool_pose`` (geometry_msgs/PoseStamped, scene frame, m; best effort, depth 1): the tool's
-  reference point, the displacement constraint. A pose in another frame, with NaN/Inf, a zero
-  quaternion or a position more than 1 km from the origin (:class:`~.tools.Pose`), is ignored
-  (throttled warning, counted); an empty frame id is taken as the scene frame.
-- out ``feedback_wrench`` (geometry_msgs/WrenchStamped, scene frame, N and N m; best effort): the
-  force of the tissue on the tool (= on the user's hand: pressing down into an organ gives an upward
-  force), published on every tool pose, at once, from the executor thread: the last step's linear
-  contact model (:meth:`~.engine.LinearContactModel.wrench_at`: the force within a cone around the
-  step's, its torque scaled with it, both zero once the tool withdraws) evaluated at the new pose,
-  stamped with the pose's stamp so that round trips can be matched. Nothing waits for a
-  step: the answer costs tens of microseconds whatever the scene size, and renders the force at
-  the pose rate when the physics runs slower than the poses (multirate, as SOFA's
-  LCPForceFeedback).
-- out ``physics_step`` (geometry_msgs/WrenchStamped, scene frame; reliable, a second of history:
-  a recording must hold every one): the feedback of each physics step (the force and torque of
-  :class:`~.engine.StepResult`), stamped with the stamp of the tool pose the step used. Its
-  publisher's sequence number (which a recording keeps) is the step's index since the node
-  started, counting from 1. ``haptic-anatomy resimulate`` replays a recording by it.
-- out ``simulator_events`` (std_msgs/String; reliable, transient local, the last 100): a JSON
-  object ``{"event": E, "steps": N}`` when E (``reset``, ``failure``, ``pause``, ``resume``)
-  happens after N physics steps; ``reset`` and ``failure`` put the tissue back to rest.
-- out ``particles`` (sensor_msgs/PointCloud2: x y z float32 m, organ_id uint16, contact uint8: 1
-  for the particles the tool holds) at ``particles_rate``, stamped like the step's
-  ``physics_step`` (before the first step, at rest, with the time of publication); out
-  ``organ_surfaces`` (visualization_msgs/MarkerArray: one TRIANGLE_LIST per organ, namespace =
-  organ name, the organ's colour) at ``surfaces_rate``; both from the physics thread, so each
-  shows the state of one step.
-- out ``rest_particles`` (PointCloud2 of the rest positions, same layout), ``rest_surfaces``
-  (MarkerArray of the organs at rest: marker id = organ index, namespace = organ name) and
-  ``hard_tissue`` (MarkerArray of the rigid surfaces, if any), once, reliable and transient
-  local: late subscribers get them.
-- out ``/diagnostics`` (diagnostic_msgs/DiagnosticArray) at ``diagnostics_rate``: physics rate
-  reached, step time, real-time factor, overruns, contacts, force, contact time per organ
-  (wall-clock seconds during which the tool held particles of that organ), whether the tissue
-  rests (at rest or asleep: steps then cost almost nothing, :mod:`.engine`), model hash and
-  scene path. WARN when the physics cannot keep up (the force is then rendered between steps by the
-  linear contact model), ERROR after a failed or diverged step.
+- in  ``tool_pose`` (geometry_msgs/PoseStamped, m; best effort, depth 1): the tool's reference
+  point. A pose in another frame, with NaN/Inf, a zero quaternion or more than 1 km from the
+  origin (:class:`~.tools.Pose`) is ignored (counted, warned); an empty frame id is the scene's.
+- out ``feedback_wrench`` (geometry_msgs/WrenchStamped, N and N m; best effort): the force of the
+  tissue on the tool, on every tool pose, at once, from the last step's linear contact model
+  (:meth:`~.engine.LinearContactModel.wrench_at`) at the new pose, stamped like the pose.
+- out ``physics_step`` (WrenchStamped; ``RECORD_QOS``): the feedback of each step, stamped like
+  the pose it used; its publisher's sequence number is the step's index from 1.
+- out ``simulator_events`` (std_msgs/String; ``EVENT_LOG_QOS``): ``{"event": E, "steps": N}`` for
+  E in ``reset``, ``failure``, ``pause``, ``resume``; ``reset`` and ``failure`` rest the tissue.
+- out ``particles`` (sensor_msgs/PointCloud2: x y z float32 m, organ_id uint16, contact uint8) at
+  ``particles_rate`` and ``organ_surfaces`` (visualization_msgs/MarkerArray, one TRIANGLE_LIST per
+  organ) at ``surfaces_rate``, from the physics thread; ``rest_particles``, ``rest_surfaces`` and
+  ``hard_tissue`` once, latched.
+- out ``/diagnostics`` at ``diagnostics_rate``: rate, step time, real-time factor, overruns,
+  contacts, force, contact time per organ, resting, model hash, scene path; WARN when the physics
+  cannot keep up, ERROR after a failed step.
 
-Parameters (read only; ``ros2 param describe /simulator NAME``; ``config/simulator.yaml``):
-``scene`` (empty: the package's default scene), ``integrator``, ``dt``, ``physics_rate``,
-``physics_nice`` (the physics thread's nice value: when the CPU is short, the pose answers and
-the other haptic-rate processes run first and the physics slows down), ``tool_shape``,
-``tool_radius``, ``tool_length``, ``tool_mesh``, ``tool_mesh_units``, ``particles_rate``,
-``surfaces_rate``, ``diagnostics_rate``. Set by the node for the session
-recorder: ``scene_path`` (the absolute scene file) and ``model_hash`` (the model's content hash).
+Parameters (read only; ``ros2 param describe /simulator NAME``; ``config/simulator.yaml``); set by
+the node for the recorder: ``scene_path`` (absolute) and ``model_hash``.
 
-Services (std_srvs/Trigger): ``~/reset`` (tissue back to rest, time 0; the next step starts at
-the current tool pose, and a tool inside the tissue then pushes it out again), ``~/pause`` (a step
-under way ends, then the physics stops; each tool pose is still answered, by the last step's
-linear contact model: the frozen tissue pushes as it did where the tool was, with no jump at the
-pause, and the force vanishes when the tool withdraws, so that a released stylus is not pushed
-while the physics is paused; the bridge's limits still apply), ``~/resume`` (the tool's motion
-while paused is swept in the next step, as any motion between two steps).
+Services (std_srvs/Trigger): ``~/reset`` (tissue back to rest, time 0), ``~/pause`` (a step under
+way ends, then the physics stops; poses are still answered by the frozen contact model),
+``~/resume`` (the tool's motion while paused is swept in the next step).
 
-Never crashes on bad input: refused poses change nothing; a step that raises or goes non-finite
-resets the tissue to rest (logged, counted, diagnostics ERROR) and the loop goes on.
+Never crashes on bad input: a step that raises or goes non-finite resets the tissue to rest
+(logged, counted, diagnostics ERROR) and the loop goes on.
 """
 from __future__ import annotations
 

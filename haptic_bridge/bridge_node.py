@@ -33,19 +33,10 @@ Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`):
 Services: ``~/emergency_stop`` (std_srvs/Trigger: zero wrench at once, latched) and ``~/reset``
 (std_srvs/Trigger: release it; the force comes back at the rate limit).
 
-Bad input never crashes the node and never reaches the device: a device pose with NaN/Inf, a bad
-quaternion, a frame other than ``device_frame`` or a stamp earlier than the previous pose's is
-refused (no tool pose; the reply is the filter's current output, which ramps to zero if valid poses
-stop; once poses have been stale for ``pose_timeout``, a stamp that went back is taken as a new
-timeline, e.g. a restarted driver, and feedback of the old one is refused); an empty frame id is
-taken as ``device_frame``; out-of-workspace poses are clamped and pose jumps slowed
-(:mod:`.mapping`); feedback with NaN/Inf or a magnitude beyond the float64 range, in another frame,
-or with a stamp the bridge did not cause is refused and the watchdog ramps the force to zero when
-it stays away (:mod:`.safety`). Each case logs a throttled warning.
-If device poses stop, a watchdog timer keeps publishing the ramp to zero at ``watchdog_rate``
-(100 Hz or more): the device holds each command until the next, so the zero reaches it at most
-``pose_timeout + stale_ramp_time + 1 / watchdog_rate`` after the last device pose. On shutdown
-(SIGINT, SIGTERM) a zero wrench is published before the node ends.
+Bad input never crashes the node and never reaches the device: bad device poses and feedback
+are refused, counted and warned (:mod:`.mapping`, :mod:`.safety`); a watchdog ramps the wrench to
+zero when device poses stop; on shutdown a zero wrench is sent. The chain: docs/workstation.md,
+"The safety chain".
 """
 from __future__ import annotations
 

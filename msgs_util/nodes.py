@@ -1,9 +1,9 @@
-"""What every node of the workstation shares: QoS profiles, parameters, the spin loop, main().
+"""What every node of the workstation shares: QoS profiles, parameters, the intake of messages
+(decode, refuse, count, warn), the spin loop, main().
 
-Measured with the rclpy wheels of this project (MEASURED.md): the EventsExecutor driven by
-``spin_once()`` in a loop is the fastest executor (pose -> wrench round trip p50 0.34 ms); its
-``spin()`` hangs in this build and must never be called; the SingleThreadedExecutor is about 2x
-slower and the MultiThreadedExecutor collapses. :func:`run_node` is the one main() of every node:
+Nodes are spun by an EventsExecutor through ``spin_once()`` in a loop (never its ``spin()``,
+which hangs in this build; docs/workstation.md, "Executors"). :func:`run_node` is the one main()
+of every node:
 
     def main(argv=None):
         return run_node(MyNode, argv, description='what the node does',
@@ -50,9 +50,7 @@ STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 #: ``create_subscription(type, topic, depth)``, and what ros2_control's
 #: forward_command_controller asks for) and a best-effort one, toward which it behaves as best
 #: effort; a best-effort writer matches best-effort readers only. With a history of one it never
-#: blocks: a newer command replaces one not yet acknowledged. Measured (bench/latency.py): no cost
-#: toward a best-effort reader (the virtual device); a reliable one acknowledges every sample
-#: (the session recorder: about 2 % of a core more, :mod:`haptic_anatomy.recorder_node`).
+#: blocks: a newer command replaces one not yet acknowledged (its cost: docs/workstation.md).
 COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
@@ -83,10 +81,7 @@ EVENT_LOG_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
 SPIN_TIMEOUT_S = 0.05
 
 #: s from rclpy.init after which a new process has seen the nodes and endpoints that other
-#: processes already have on its domain (localhost). Measured on this machine (Fast DDS, loaded;
-#: 290 fresh processes looking for an existing publisher, 70 for an existing node): about three
-#: quarters see them within 0.5 s, the others only at the next periodic announcement of the other
-#: participant (every 3 s): the slowest after 3.45 s.
+#: processes already have on its domain (localhost; measured: docs/workstation.md, "QoS").
 DISCOVERY_SETTLE_S = 4.0
 
 
