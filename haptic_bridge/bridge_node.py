@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -95,8 +96,8 @@ SAFETY_SPECS: dict[str, tuple[str, float, float, str]] = {
 SAFETY_DEFAULTS = SafetyLimits()
 
 
-def _declare_default(node: Node, name: str, default, description: str, low: float | None,
-                     high: float | None, unit: str):
+def _declare_spec(node: Node, name: str, default: Any, description: str, low: float | None,
+                  high: float | None, unit: str) -> Any:
     """One parameter of :data:`MAPPING_SPECS` or :data:`SAFETY_SPECS`, declared on ``node``."""
     if low is None:
         return declare_vector(node, name, default, description, unit=unit)
@@ -124,10 +125,10 @@ class HapticBridge(Node):
         self.scene_frame = declare(self, 'scene_frame', 'scene',
                                    'frame id of the scene (tool pose, feedback)')
         self.mapping = DeviceMapping.from_parameters(
-            {name: _declare_default(self, name, MAPPING_DEFAULTS[name], *spec)
+            {name: _declare_spec(self, name, MAPPING_DEFAULTS[name], *spec)
              for name, spec in MAPPING_SPECS.items()})
         self.safety = SafetyFilter(SafetyLimits(**{
-            name: _declare_default(self, name, getattr(SAFETY_DEFAULTS, name), *spec)
+            name: _declare_spec(self, name, getattr(SAFETY_DEFAULTS, name), *spec)
             for name, spec in SAFETY_SPECS.items()}))
         self.clutch_button = declare(self, 'clutch_button', -1,
                                      'Joy button index of the clutch (-1: no clutch)',
