@@ -209,24 +209,25 @@ class VirtualDevice(Node):
                                     'frame id of the published poses')
         rate = declare(self, 'rate', 1000.0, 'pose publishing and hand integration rate',
                        low=1.0, high=5000.0, unit='Hz')
+        d = ProbingPattern()                        # the defaults, one source
         self.pattern = ProbingPattern(
-            target=tuple(declare_vector(self, 'target', (0.0, 0.0, 0.0),
+            target=tuple(declare_vector(self, 'target', d.target,
                                         'point pressed onto, device frame', unit='m')),
-            direction=tuple(declare_vector(self, 'press_direction', (0.0, 0.0, -1.0),
+            direction=tuple(declare_vector(self, 'press_direction', d.direction,
                                            'press direction, device frame')),
-            approach=declare(self, 'approach', 0.02, 'rest distance before the target',
+            approach=declare(self, 'approach', d.approach, 'rest distance before the target',
                              low=0.0, high=1.0, unit='m'),
-            depth=declare(self, 'depth', 0.01, 'press depth beyond the target',
+            depth=declare(self, 'depth', d.depth, 'press depth beyond the target',
                           low=0.0, high=0.5, unit='m'),
-            press_time=declare(self, 'press_time', 1.0, 'duration of the press',
+            press_time=declare(self, 'press_time', d.press_time, 'duration of the press',
                                low=1e-3, high=600.0, unit='s'),
-            hold_time=declare(self, 'hold_time', 1.0, 'duration of the hold',
+            hold_time=declare(self, 'hold_time', d.hold_time, 'duration of the hold',
                               low=0.0, high=600.0, unit='s'),
-            release_time=declare(self, 'release_time', 1.0, 'duration of the release',
+            release_time=declare(self, 'release_time', d.release_time, 'duration of the release',
                                  low=1e-3, high=600.0, unit='s'),
-            rest_time=declare(self, 'rest_time', 0.5, 'rest between cycles',
+            rest_time=declare(self, 'rest_time', d.rest_time, 'rest between cycles',
                               low=0.0, high=600.0, unit='s'),
-            cycles=declare(self, 'cycles', 0, 'cycles to run (0: forever)', low=0,
+            cycles=declare(self, 'cycles', d.cycles, 'cycles to run (0: forever)', low=0,
                            high=1_000_000))
         trajectory = declare(self, 'trajectory', '',
                              'TRAJ.csv file of device-frame poses (t,x,y,z[,qx,qy,qz,qw]) played '
