@@ -37,6 +37,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from haptic_anatomy.grading import grade  # noqa: E402
+from haptic_anatomy.grading.output import write_reports  # noqa: E402
 from haptic_anatomy.resimulate import resimulate  # noqa: E402
 from msgs_util.convert import (MarkerArrayEncoder, StampedCodec, point_cloud, pose_stamped,
                                wrench_stamped)
@@ -173,7 +174,7 @@ def bench_grading() -> dict:
         graded_s = time.perf_counter() - start
         start = time.perf_counter()
         graded = grade.grade(path, grade.load_rubric(grade.default_rubric_path()))
-        grade.write_reports(graded, Path(tmp))
+        write_reports(graded, Path(tmp))
         total_s = time.perf_counter() - start
         size = path.stat().st_size
     return {'grade_s_per_10min': round(graded_s, 2),

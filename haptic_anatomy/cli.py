@@ -24,7 +24,7 @@ SUBCOMMANDS = {
     'replay': ('haptic_anatomy.replay', 'publish a session file on the ROS graph, as ros2 bag play'),
     'recover': ('msgs_util.session.recover', 'rewrite a cut-off or damaged session file as a complete one'),
     'resimulate': ('haptic_anatomy.resimulate', 're-run a session offline and compare its forces'),
-    'grade': ('haptic_anatomy.grading.grade', 'grade session files: JSON, HTML report, CSV'),
+    'grade': ('haptic_anatomy.grading.command', 'grade session files: JSON, HTML report, CSV'),
 }
 
 

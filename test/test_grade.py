@@ -22,6 +22,10 @@ from std_msgs.msg import String
 
 from haptic_anatomy import cli
 from haptic_anatomy.grading import grade
+from haptic_anatomy.grading.metrics import (attribute_steps, episodes, sparc, step_durations,
+                                            tool_track)
+from haptic_anatomy.grading.output import report_json
+from haptic_anatomy.grading.rubric import default_rubric_path, load_rubric
 from msgs_util.convert import MarkerArrayEncoder, point_cloud, pose_stamped, wrench_stamped
 from msgs_util.session import reading
 from msgs_util.session.recording import SESSION_METADATA, SessionWriter, qos_profiles_yaml
@@ -242,7 +246,7 @@ def test_steps_are_attributed_to_the_nearest_frame_of_their_own_run():
     in_contact[2:8] = in_contact[10:13] = in_contact[15:18] = True
     frame_t = np.array([0.03, 0.07, 0.09, 0.16])
     frame_organs = np.array([[1, 0], [0, 1], [1, 1], [1, 0]], bool)
-    organs, unresolved = grade.attribute_steps(t, in_contact, frame_t, frame_organs)
+    organs, unresolved = attribute_steps(t, in_contact, frame_t, frame_organs)
     # run 2-7: frames 0.03 (organ 0) and 0.07 (organ 1); the frame at 0.09 is out of contact
     assert organs[2:6, 0].all() and not organs[2:6, 1].any()
     assert organs[6:8, 1].all() and not organs[6:8, 0].any()
@@ -257,7 +261,7 @@ def test_a_frame_does_not_attribute_steps_across_a_gap_in_the_steps():
     # recording lost): the liver frame before the gap says nothing of the steps after it
     # (nor does a frame received in the gap, 0.4 s before the steps resume)
     t = np.concatenate([np.arange(50), 150 + np.arange(50)]) * 0.01
-    organs, unresolved = grade.attribute_steps(t, np.ones(100, bool), np.array([0.1, 1.1]),
+    organs, unresolved = attribute_steps(t, np.ones(100, bool), np.array([0.1, 1.1]),
                                                np.array([[True, False], [False, True]]))
     assert organs[:50, 0].all() and not organs[:, 1].any() and not organs[50:].any()
     assert unresolved.tolist() == list(range(50, 100))
@@ -266,13 +270,13 @@ def test_a_frame_does_not_attribute_steps_across_a_gap_in_the_steps():
 def test_a_step_held_on_two_organs_counts_for_both_and_debounce_joins_runs():
     t = np.arange(10) * 0.01
     in_contact = np.array([0, 1, 1, 0, 1, 1, 0, 0, 0, 1], bool)
-    organs, unresolved = grade.attribute_steps(t, in_contact, np.array([0.02]),
+    organs, unresolved = attribute_steps(t, in_contact, np.array([0.02]),
                                                np.array([[True, True]]))
     assert organs[1:3].all() and len(unresolved) == 3
-    w = grade.step_durations(t, 0.01)
-    joined = grade.episodes(in_contact, t, w, 0.015)  # the 10 ms gap is joined, 30 ms is not
+    w = step_durations(t, 0.01)
+    joined = episodes(in_contact, t, w, 0.015)  # the 10 ms gap is joined, 30 ms is not
     assert np.array(joined) == pytest.approx(np.array([[0.01, 0.06], [0.09, 0.10]]))
-    assert len(grade.episodes(in_contact, t, w, 0.0)) == 3
+    assert len(episodes(in_contact, t, w, 0.0)) == 3
 
 
 def test_times_are_receive_times_whatever_the_stamps_say(tmp_path, rubric_file):
@@ -305,8 +309,8 @@ def test_times_are_receive_times_whatever_the_stamps_say(tmp_path, rubric_file):
         else:   # the pause (longer than a step may last) splits the contact
             for gap in (0.12, 0.14):     # which leaves less than the debounce between them
                 t = np.concatenate([np.arange(500), 500 + gap * 1e3 + np.arange(500)]) * 1e-3
-                w = grade.step_durations(t, 1e-3)
-                assert len(grade.episodes(np.ones(1000, bool), t, w, 0.05)) == 2
+                w = step_durations(t, 1e-3)
+                assert len(episodes(np.ones(1000, bool), t, w, 0.05)) == 2
             assert report['duration_s'] == pytest.approx(1.7)
             # the step before the pause lasts 0.1 s (the longest a step may), not 1 ms
             total = sum(o['contact_time_s'] for o in report['organs'].values())
@@ -346,7 +350,7 @@ def test_sparc_of_a_gaussian_speed_profile_is_its_analytic_arc_length():
     slope = lambda f: -4 * math.pi ** 2 * sigma ** 2 * f * math.exp(  # noqa: E731
         -2 * math.pi ** 2 * sigma ** 2 * f ** 2)
     arc = quad(lambda f: math.sqrt((1 / f_c) ** 2 + slope(f) ** 2), 0, f_c)[0]
-    assert grade.sparc(speed, fs) == pytest.approx(-arc, rel=0.01)
+    assert sparc(speed, fs) == pytest.approx(-arc, rel=0.01)
 
 
 def test_tremor_makes_a_reach_less_smooth_and_jitter_does_not():
@@ -354,13 +358,13 @@ def test_tremor_makes_a_reach_less_smooth_and_jitter_does_not():
     s = t / 2.0
     reach = 0.2 * (10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5)  # minimum jerk, 20 cm in 2 s
     line = np.stack([reach, np.zeros_like(t), np.zeros_like(t)], axis=1)
-    smooth = grade.tool_track(t, line).smoothness_sparc
+    smooth = tool_track(t, line).smoothness_sparc
     tremor = line + 0.001 * np.sin(2 * np.pi * 6 * t)[:, None] * [1, 0, 0]  # 1 mm at 6 Hz
     jitter = line + np.random.default_rng(1).normal(scale=2e-5, size=line.shape)
     assert -1.6 < smooth < -1.2  # about -1.4 for minimum jerk
-    assert grade.tool_track(t, tremor).smoothness_sparc < smooth - 0.5
-    assert grade.tool_track(t, jitter).smoothness_sparc == pytest.approx(smooth, abs=0.05)
-    assert grade.tool_track(t, line).path_length_m == pytest.approx(0.2, rel=1e-3)
+    assert tool_track(t, tremor).smoothness_sparc < smooth - 0.5
+    assert tool_track(t, jitter).smoothness_sparc == pytest.approx(smooth, abs=0.05)
+    assert tool_track(t, line).path_length_m == pytest.approx(0.2, rel=1e-3)
 
 
 def test_smoothness_of_a_minimum_jerk_reach_does_not_depend_on_its_size():
@@ -368,11 +372,11 @@ def test_smoothness_of_a_minimum_jerk_reach_does_not_depend_on_its_size():
     # 5 mm/s, a 5 mm reach in 1 s scored -1.93 against -1.41 for 5 cm)
     t = np.arange(0, 1.0 + 1e-9, 1e-3)
     shape = 10 * t ** 3 - 15 * t ** 4 + 6 * t ** 5
-    whole = grade.sparc(np.gradient(shape, 1e-3)[::10], 100.0)
+    whole = sparc(np.gradient(shape, 1e-3)[::10], 100.0)
     assert whole == pytest.approx(-1.406, abs=0.002)
     for size in (0.005, 0.05, 0.2):
         line = np.stack([size * shape, np.zeros_like(t), np.zeros_like(t)], axis=1)
-        track = grade.tool_track(t, line)
+        track = tool_track(t, line)
         assert track.movements == 1 and track.smoothness_sparc == pytest.approx(whole, abs=0.01)
 
 
@@ -403,8 +407,8 @@ def test_cli_writes_identical_json_twice_self_contained_html_and_a_csv(known, ru
 
 def test_default_rubric_covers_the_default_scene(known):
     scene = yaml.safe_load((REPO / 'config/scenes/default.yaml').read_text())
-    rubric = grade.load_rubric(grade.default_rubric_path())
-    assert grade.default_rubric_path() == REPO / 'config' / 'rubric.yaml'
+    rubric = load_rubric(default_rubric_path())
+    assert default_rubric_path() == REPO / 'config' / 'rubric.yaml'
     assert set(rubric.organs) == {o['name'] for o in scene['organs']}
     assert all(rule.safe_force_n for rule in rubric.organs.values())
     report = grade.grade_session(known)
@@ -520,7 +524,7 @@ def test_bad_rubrics_exit_2_naming_the_field(known, tmp_path, capsys, content, p
     assert f'{path}: ' in err and problem in err and 'Traceback' not in err, err
     assert not list(tmp_path.glob('*.json'))
     with pytest.raises(InputError):
-        grade.load_rubric(path)
+        load_rubric(path)
 
 
 def test_command_line_grades_the_good_file_and_refuses_the_missing_one(known, rubric_file,
@@ -532,5 +536,5 @@ def test_command_line_grades_the_good_file_and_refuses_the_missing_one(known, ru
     assert proc.returncode == 2 and 'Traceback' not in proc.stderr
     assert proc.stderr.strip() == (f'haptic-anatomy grade: error: {tmp_path / "missing.mcap"}: '
                                    'no such file')
-    assert (tmp_path / 'known.json').read_bytes() == grade.report_json(
+    assert (tmp_path / 'known.json').read_bytes() == report_json(
         grade.grade_session(known, rubric_file)).encode()

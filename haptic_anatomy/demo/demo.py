@@ -73,7 +73,9 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
-from haptic_anatomy.grading import grade
+from haptic_anatomy.grading.grade import grade
+from haptic_anatomy.grading.output import write_reports
+from haptic_anatomy.grading.rubric import default_rubric_path, load_rubric
 from haptic_bridge.mapping import DeviceMapping
 from msgs_util.convert import pose_stamped_arrays, wrench_stamped_arrays
 from msgs_util.nodes import DISCOVERY_SETTLE_S, EVENT_QOS
@@ -288,8 +290,8 @@ def grade_recording(session: Path) -> dict:
     """Grade the session file with the default rubric; its reports go beside it. Returns
     {'passed', 'items', 'report', 'data'} (a failure to grade is logged and returns the reason)."""
     try:
-        graded = grade.grade(session, grade.load_rubric(grade.default_rubric_path()))
-        data, report = grade.write_reports(graded, session.parent)
+        graded = grade(session, load_rubric(default_rubric_path()))
+        data, report = write_reports(graded, session.parent)
     except InputError as exc:
         _log(f'the session could not be graded: {exc}')
         return {'error': str(exc)}
