@@ -14,7 +14,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from haptic_anatomy.demo.demo import node_parameters, probe_target
+from haptic_anatomy.demo.probe import node_parameters, probe_target
 from haptic_anatomy.simulator_node import default_scene
 from haptic_bridge.bridge_node import HapticBridge
 from haptic_bridge.mapping import DeviceMapping
