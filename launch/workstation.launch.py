@@ -7,16 +7,16 @@ with ``record:=true``, the session_recorder.
         [bridge_params:=/path/my_device.yaml]
         [record:=true] [sessions:=/path/folder]
 
-Parameters come from the package share (config/simulator.yaml, config/bridge.yaml,
-config/virtual_device.yaml, config/recorder.yaml); ``bridge_params`` is a lab's own parameter
-file of the bridge (device_frame, mapping, force limits, clutch: README.md, "Connecting a real
-device"), loaded after config/bridge.yaml, so it overrides what it sets. The recorder records the
-simulator's model hash from the simulator's parameters; the session re-simulates exactly when the
-recorder is up before the first tool pose (``haptic-anatomy resimulate`` says when it is not). A
-real driver connects by remapping its topics onto measured_cp (PoseStamped in), servo_cf
-(WrenchStamped out) or servo_cf_array (Float64MultiArray out, with the bridge's array_adapter:
-a ros2_control forward command controller), and joy (sensor_msgs/Joy in, the clutch), e.g.
-``device_pose:=/touch/measured_cp``.
+The nodes, in order, and their parameter files in the package share's config/ come from
+``haptic_anatomy.workstation_nodes.NODES``, the table the demo starts from too; ``bridge_params``
+is a lab's own parameter file of the bridge (device_frame, mapping, force limits, clutch:
+README.md, "Connecting a real device"), loaded after config/bridge.yaml, so it overrides what it
+sets. The recorder records the simulator's model hash from the simulator's parameters; the session
+re-simulates exactly when the recorder is up before the first tool pose (``haptic-anatomy
+resimulate`` says when it is not). A real driver connects by remapping its topics onto measured_cp
+(PoseStamped in), servo_cf (WrenchStamped out) or servo_cf_array (Float64MultiArray out, with the
+bridge's array_adapter: a ros2_control forward command controller), and joy (sensor_msgs/Joy in,
+the clutch), e.g. ``device_pose:=/touch/measured_cp``.
 """
 import os
 
@@ -26,6 +26,8 @@ from launch.actions import DeclareLaunchArgument
 from launch.conditions import IfCondition
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
+
+from haptic_anatomy.workstation_nodes import NODES
 
 PACKAGE = 'haptic_anatomy'
 
@@ -38,8 +40,21 @@ def generate_launch_description() -> LaunchDescription:
     device_wrench = LaunchConfiguration('device_wrench')
     device_topics = [('measured_cp', device_pose), ('servo_cf', device_wrench),
                      ('joy', LaunchConfiguration('joy'))]
-    bridge_config = os.path.join(config, 'bridge.yaml')
+    params = {name: os.path.join(config, file) for name, _, file in NODES}
     bridge_topics = [*device_topics, ('servo_cf_array', LaunchConfiguration('device_array'))]
+    # each node's own parameters (after its file in config/), remappings and condition
+    setup = {
+        'session_recorder': {'parameters': [{'scene_path': scene,
+                                             'output_dir': LaunchConfiguration('sessions')}],
+                             'remappings': device_topics,
+                             'condition': IfCondition(LaunchConfiguration('record'))},
+        'simulator': {'parameters': [{'scene': scene}]},
+        'haptic_bridge': {'parameters': [LaunchConfiguration('bridge_params')],
+                          'remappings': bridge_topics},
+        'virtual_device': {'remappings': [('measured_cp', device_pose),
+                                          ('servo_cf', device_wrench)],
+                           'condition': IfCondition(LaunchConfiguration('virtual_device'))},
+    }
     return LaunchDescription([
         DeclareLaunchArgument('scene', default_value=os.path.join(config, 'scenes', 'default.yaml'),
                               description='scene file the simulator loads'),
@@ -55,25 +70,15 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument('joy', default_value='joy',
                               description='topic of the device buttons (sensor_msgs/Joy): the '
                                           'clutch, with the bridge parameter clutch_button'),
-        DeclareLaunchArgument('bridge_params', default_value=bridge_config,
+        DeclareLaunchArgument('bridge_params', default_value=params['haptic_bridge'],
                               description='a parameter file of the bridge loaded after '
                                           'config/bridge.yaml (default: that file alone)'),
         DeclareLaunchArgument('record', default_value='false',
                               description='record the session (session_recorder)'),
         DeclareLaunchArgument('sessions', default_value='.',
                               description='folder of the session files'),
-        Node(package=PACKAGE, executable='session_recorder', name='session_recorder',
-             output='screen', parameters=[os.path.join(config, 'recorder.yaml'),
-                                          {'scene_path': scene,
-                                           'output_dir': LaunchConfiguration('sessions')}],
-             remappings=device_topics, condition=IfCondition(LaunchConfiguration('record'))),
-        Node(package=PACKAGE, executable='simulator', name='simulator', output='screen',
-             parameters=[os.path.join(config, 'simulator.yaml'), {'scene': scene}]),
-        Node(package=PACKAGE, executable='haptic_bridge', name='haptic_bridge', output='screen',
-             parameters=[bridge_config, LaunchConfiguration('bridge_params')],
-             remappings=bridge_topics),
-        Node(package=PACKAGE, executable='virtual_device', name='virtual_device',
-             output='screen', parameters=[os.path.join(config, 'virtual_device.yaml')],
-             remappings=[('measured_cp', device_pose), ('servo_cf', device_wrench)],
-             condition=IfCondition(LaunchConfiguration('virtual_device'))),
+        *(Node(package=PACKAGE, executable=name, name=name, output='screen',
+               parameters=[params[name], *setup[name].get('parameters', [])],
+               remappings=setup[name].get('remappings'), condition=setup[name].get('condition'))
+          for name, _, _ in NODES),
     ])

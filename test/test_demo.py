@@ -3,6 +3,7 @@ recording, which re-simulates exactly; a child that dies and a Ctrl-C both end t
 child stopped (and the recording closed)."""
 from __future__ import annotations
 
+import ast
 import json
 import os
 import re
@@ -20,6 +21,7 @@ from rclpy.context import Context
 from test_simulator_node import TOOL_RADIUS, write_scene
 
 from haptic_anatomy.resimulate import resimulate
+from haptic_anatomy.workstation_nodes import NODES
 from msgs_util.nodes import STREAM_QOS
 from msgs_util.session import reading
 from soft_tissue_sim.building.builder import model_for_scene
@@ -192,3 +194,17 @@ def test_a_domain_in_use_is_refused_before_any_node_starts(scene):
     assert 'nodes /other_station;' in errors[0] and '/measured_cp' in errors[0]
     assert re.search(r'--domain-id (\d+)\)$', errors[0]).group(1) != domain
 
+
+
+def test_the_demo_and_the_launch_file_start_the_nodes_of_one_table():
+    """Each node of the table is a console script of setup.py running its module, with its
+    parameter file in config/; the launch file (which cannot run here: no launch wheel) takes
+    its nodes from the table, as the demo does."""
+    setup = (REPO / 'setup.py').read_text()
+    for name, module, params in NODES:
+        assert f"'{name} = {module}:main'" in setup
+        assert (REPO / 'config' / params).is_file()
+    launch = ast.parse((REPO / 'launch' / 'workstation.launch.py').read_text())
+    imports = [(node.module, [alias.name for alias in node.names]) for node in ast.walk(launch)
+               if isinstance(node, ast.ImportFrom)]
+    assert ('haptic_anatomy.workstation_nodes', ['NODES']) in imports

@@ -60,6 +60,7 @@ from pathlib import Path
 from haptic_anatomy.grading.grade import grade
 from haptic_anatomy.grading.output import write_reports
 from haptic_anatomy.grading.rubric import default_rubric_path, load_rubric
+from haptic_anatomy.workstation_nodes import NODES
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.resources import default_scene, share_path
@@ -67,7 +68,7 @@ from soft_tissue_sim.resources import default_scene, share_path
 from .domain import DEFAULT_DOMAINS, check_domain_free
 from .monitor import INTERRUPTED, interrupt, watch
 from .probe import node_parameters, probe_settings
-from .supervisor import DEVICE, NODES, RECORDER, DemoFailed, Workstation, log
+from .supervisor import DEVICE, RECORDER, DemoFailed, Workstation, log
 
 DEFAULT_RECORD_DIR = Path('sessions')
 DEFAULT_DURATION_S = 10.0

@@ -15,11 +15,6 @@ import tempfile
 import time
 from pathlib import Path
 
-#: (node name, module, parameter file in config/), in start order
-NODES = (('session_recorder', 'haptic_anatomy.recorder_node', 'recorder.yaml'),
-         ('simulator', 'haptic_anatomy.simulator_node', 'simulator.yaml'),
-         ('haptic_bridge', 'haptic_bridge.bridge_node', 'bridge.yaml'),
-         ('virtual_device', 'haptic_bridge.virtual_device', 'virtual_device.yaml'))
 RECORDER, DEVICE = 'session_recorder', 'virtual_device'
 #: s after SIGINT: SIGTERM to a child still running, then SIGKILL (a node's clean shutdown
 #: took over 2 s on this machine under load, and the SIGTERM then cut its exit short)
@@ -51,7 +46,8 @@ class Workstation:
     """The node processes, each with its log file; :meth:`stop` always ends them.
 
     domain_id : their ROS domain
-    nodes : (name, module, parameter file name) of each node (of :data:`NODES`), in start order
+    nodes : (name, module, parameter file name) of each node (of
+        :data:`~haptic_anatomy.workstation_nodes.NODES`), in start order
     node_configs : the parameter file of each node, in order
     extra_params : parameter files loaded after them by every node
     overrides : node name -> {parameter: value}, set last (``-p name:=value``)
