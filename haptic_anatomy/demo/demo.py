@@ -3,48 +3,14 @@
     haptic-anatomy demo [--duration S] [--scene SCENE.yaml] [--params-file FILE ...]
         [--domain-id N] [--startup-timeout S] [--record DIR | --no-record] [--json]
 
-Builds (or loads from the cache) the scene's model, then starts the ``session_recorder``
-(unless ``--no-record``), ``simulator``, ``haptic_bridge`` and ``virtual_device`` nodes as child
-processes (``python -m``, the same interpreter and the same code as this command) with the
-package's parameter files (``config/recorder.yaml``, ``config/simulator.yaml``,
-``config/bridge.yaml``, ``config/virtual_device.yaml``), then ``config/demo.yaml`` (the probing
-target on the default scene), then any ``--params-file``. The virtual device starts once the
-recorder takes the simulator's steps and the tool poses, so that the session file
-(``--record DIR``, default ``sessions/``) holds every step from the first and re-simulates
-exactly; after the run the session is graded with the default rubric and the summary names the
-HTML report written beside it. It runs on its own ROS domain (``--domain-id``, default
-1 + pid % 100: the ROS 2 docs call domains 0-101 safe on Linux, whose ephemeral ports
-32768-60999 hold the ports of domains 102-214, and 0 is the domain of every unconfigured ROS
-graph) with localhost-only discovery. Before starting a node it looks at that domain for
-:data:`~msgs_util.nodes.DISCOVERY_SETTLE_S` seconds and refuses (exit 2, naming what it found)
-if another process has a node or topic there: its bridge would take that graph's device poses,
-and that graph's device would feel this demo's forces.
-
-This process is a ROS node too (:class:`Monitor`): once the loop device -> bridge -> simulator is
-closed (a feedback wrench answers a device pose), it watches ``measured_cp``, ``servo_cf``,
-``feedback_wrench`` and the simulator's ``/diagnostics`` for ``--duration`` seconds, and prints
-(text, or one JSON object with ``--json``):
-
-- the physics rate reached and the real-time factor (from the simulator's diagnostics);
-- the pose -> wrench latency: ``p50_ms``/``p99_ms`` from a device pose to the device wrench that
-  answers it (matched by stamp: the bridge answers every pose at once with its latest feedback),
-  and ``feedback_p50_ms``/``feedback_p99_ms`` from a device pose to the simulator's feedback
-  for it (through the bridge and the simulator), with the fraction of device poses answered;
-- the peak and mean force (mean over the samples in contact), of the simulator's feedback (scene
-  frame) and of the device wrench (after the bridge's limits);
-- the contact time per organ (wall-clock seconds the tool held particles of it) and the CPU use
-  of each process (from /proc/<pid>/stat).
-
-Where the virtual device presses comes from the model (:func:`probe_settings`): the ``demo``
-section of the parameter files names ``probe_organ`` (``liver`` in ``config/demo.yaml``), and the
-target is placed on its exposed face and mapped into the device frame through the bridge's
-parameters, so it follows the scene.
-
-The children are stopped with SIGINT (the bridge sends a zero wrench) and always cleaned up: on
-success, on Ctrl-C or SIGTERM (exit 130), when a child dies or the loop does not close within
-``--startup-timeout`` (exit 1, with the tail of the children's logs); a child left running after
-``STOP_TIMEOUT_S`` is killed. Children also get SIGTERM if this process dies
-(``PR_SET_PDEATHSIG``). Exit 0 when the run went through and every child stopped cleanly.
+:func:`run_workstation` builds the scene's model, checks that the ROS domain is free
+(:mod:`.domain`), places the probe on the model (:mod:`.probe`), starts the nodes
+(:mod:`.supervisor`), watches them (:mod:`.monitor`), stops them and grades the recording;
+:func:`format_summary` gives the summary as text (rates in Hz, latencies in ms, forces in N,
+times in s, CPU use in %). Exit status: 0 when the run went through and every child stopped
+cleanly, 1 when it did not (with the tail of the children's logs), 2 for bad input (a domain in
+use included), 130 on Ctrl-C or SIGTERM. How the demo runs the workstation, and why:
+``docs/demo.md``.
 """
 from __future__ import annotations
 
@@ -113,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
 def run_workstation(scene: Path | None, duration: float, params_files: list[Path],
                     domain_id: int | None, startup_timeout: float,
                     record: Path | None = None) -> dict:
-    """Run the nodes and the monitor; returns the summary (see the module docstring).
+    """Run the nodes and the monitor; returns the summary (``docs/demo.md``).
 
     record : folder of the session file (None: no recorder)
 

@@ -31,9 +31,8 @@ INTERRUPTED = threading.Event()
 
 
 def interrupt(signum, frame) -> None:
-    """SIGINT, SIGTERM: end the run at the monitor's next check (within 50 ms). Raising
-    KeyboardInterrupt here could land inside an rclpy callback, which turns it into a
-    RuntimeError."""
+    """SIGINT, SIGTERM: end the run at the monitor's next check (within 50 ms; why not at once:
+    ``docs/demo.md``)."""
     INTERRUPTED.set()
 
 
@@ -98,11 +97,8 @@ _ARRAYS = {PoseStamped: pose_stamped_arrays, WrenchStamped: wrench_stamped_array
 class Monitor(Node):
     """Watches device poses, device wrenches, feedback and the simulator's diagnostics.
 
-    The three streams are raw subscriptions of a second node that no executor spins, with a deep
-    queue, emptied by a timer (as the session recorder does): no message is lost to this
-    process's own scheduling, none is deserialised into Python objects (each poll's batch is
-    decoded with numpy), and each gets the middleware's receive time, so a late poll does not
-    count as latency.
+    The three streams are raw subscriptions of a second node that no executor spins, emptied by
+    a timer and decoded with numpy, each message with its receive time (why: ``docs/demo.md``).
     """
 
     def __init__(self, context) -> None:
@@ -195,7 +191,7 @@ class Monitor(Node):
         super().destroy_node()
 
     def summary(self, wall: float) -> dict:
-        """The figures of the recording (``wall`` s long); see the module docstring."""
+        """The figures of the recording (``wall`` s long; ``docs/demo.md``)."""
         start = self.diagnostics_start or {}
         end = self.diagnostics_end or self.diagnostics or {}
 

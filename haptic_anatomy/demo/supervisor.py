@@ -16,8 +16,7 @@ import time
 from pathlib import Path
 
 RECORDER, DEVICE = 'session_recorder', 'virtual_device'
-#: s after SIGINT: SIGTERM to a child still running, then SIGKILL (a node's clean shutdown
-#: took over 2 s on this machine under load, and the SIGTERM then cut its exit short)
+#: s after SIGINT: SIGTERM to a child still running, then SIGKILL (why: docs/demo.md)
 STOP_GRACE_S, STOP_TIMEOUT_S = 5.0, 10.0
 LOG_TAIL_LINES = 25
 _PR_SET_PDEATHSIG = 1
@@ -108,10 +107,8 @@ class Workstation:
     def stop(self) -> dict[str, int]:
         """Stop every child (the device first); returns their exit codes.
 
-        SIGINT first; SIGTERM to those still running after STOP_GRACE_S (a SIGINT that arrives
-        while a node is still importing can be swallowed by a library's catch-all import guard;
-        once a node runs, SIGTERM is its clean shutdown too, before that it ends the process);
-        SIGKILL after STOP_TIMEOUT_S.
+        SIGINT first; SIGTERM to those still running after STOP_GRACE_S; SIGKILL after
+        STOP_TIMEOUT_S (why: ``docs/demo.md``).
         """
         handlers = {sig: signal.signal(sig, signal.SIG_IGN)       # a second Ctrl-C must not
                     for sig in (signal.SIGINT, signal.SIGTERM)}    # cut the cleanup short

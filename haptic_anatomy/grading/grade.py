@@ -1,64 +1,12 @@
-"""Grading of recorded sessions: ``haptic-anatomy grade FILE... [--rubric R.yaml] [--out DIR]``.
+"""Grading of a recorded session: :func:`grade` reads a session file (:mod:`.session`),
+computes its metrics (:mod:`.metrics`), judges the rubric's items (:mod:`.rubric`) and gives the
+JSON report (a dict, which :mod:`.output` writes) with what the HTML report draws
+(:mod:`.report`); :func:`grade_session` gives the report alone. The command is :mod:`.command`.
 
-Per session file (MCAP, session format 1, as ``session_recorder`` writes it: ``/physics_step``,
-``/tool_pose``, ``/particles``, ``/rest_particles``, ``/rest_surfaces``, ``/simulator_events``,
-the simulator's parameters): the metrics below, a pass or fail per rubric item,
-``<out>/<session_id>.json`` (deterministic: the same file and rubric give byte-identical JSON;
-floats to 6 significant digits) and a self-contained ``<out>/<session_id>.html``
-(:mod:`.report`); several files also give ``<out>/sessions.csv``, one row per session.
-:func:`grade_session` gives the JSON report as a dict (``bench/sessions.py``).
-
-Definitions (SI units). Times are receive times: the log time the recorder gave each message
-(when the middleware delivered it), in s from the first physics step. Header stamps order
-nothing: they follow the device's clock, which repeats a stamp while the device sends no pose
-(the simulator steps on at the last one) and may jump back (a restarted driver).
-
-- **Steps.** Each ``/physics_step`` message is one physics step, with force F (the tissue on the
-  tool = on the hand, scene frame). A step lasts until the next step is received, at most
-  :data:`~msgs_util.session.recording.MAX_CONTACT_GAP_S` (a longer gap is a pause or a stall
-  and counts no more); the last step lasts the simulator's ``dt``. Every time below is a sum of
-  step durations. **Duration**: from the first step to the end of the last step (pauses
-  included).
-- **In contact.** A step is in contact iff its force is not exactly zero (the simulator sends
-  exactly zero out of contact). A **contact** is a run of steps in contact, split where no step
-  was received for more than ``MAX_CONTACT_GAP_S``; runs separated by less than the rubric's
-  ``contact_debounce_s`` count as one (the tool bounced).
-- **Organs in contact.** A ``/particles`` frame holds an organ in contact if any of its particles
-  has ``contact`` = 1. Particle frames come at 10 Hz, steps at 1 kHz, so each step in contact is
-  attributed to the organs of the frame nearest to it in time *within its own contact* (a run
-  split at gaps, as above: a frame of another contact, or of no contact, says nothing about
-  it): the organ set is resolved to a frame period (0.1 s), contact time to a step (1 ms). A
-  contact in which no frame shows contact (a touch shorter than a frame period) is attributed
-  to the organ of the rest particle nearest to the tool reference point at each step. Steps
-  held on two organs count for both.
-- **Forces.** Peak, mean and RMS of |F| over all steps and over the steps in contact (mean and
-  RMS weighted by step duration). **Time above safe force** of an organ: duration of its steps
-  in contact with |F| above its rubric ``safe_force_n``.
-- **Indentation** of an organ: the largest displacement from ``/rest_particles`` of any of its
-  particles with ``contact`` = 1, over all ``/particles`` frames (0 if never in contact), m.
-- **Tool path** (``/tool_pose``, scene frame): the positions are split where poses are missing
-  for more than :data:`TRACK_GAP_S`, resampled at :data:`RESAMPLE_HZ` (linear interpolation) and
-  low-passed (zero-phase 4th-order Butterworth at :data:`LOWPASS_HZ`, which removes the
-  device's 1 kHz jitter and quantisation without touching hand motion, below about 8 Hz).
-  Path length = sum of the distances between samples; mean speed = length / tracked time; max
-  speed = largest sample speed (central differences).
-- **Smoothness**: SPARC, the spectral arc length of the speed profile (Balasubramanian et al.,
-  IEEE Trans Biomed Eng 59:2126, 2012; "On the analysis of movement smoothness", J NeuroEng
-  Rehabil 12:112, 2015), with the 2015 paper's recommended parameters (cut-off 10 Hz,
-  amplitude threshold 0.05, zero padding 4). It is defined per movement, so the filtered speed
-  is cut into movements (:func:`movements`: runs above :data:`MOVEMENT_SPEED_M_S` lasting at
-  least :data:`MIN_MOVEMENT_S`, reaching out on both sides while the speed keeps falling), each
-  movement's SPARC is computed on the speed at :data:`SPARC_HZ`, and the session's smoothness
-  is their duration-weighted mean (null without a movement). 0 is smoothest; a minimum-jerk
-  reach scores about -1.4 whatever its size and speed, one with a 1 mm tremor at 6 Hz about
-  -2.2.
-  SPARC is insensitive to measurement noise (unlike jerk-based measures, which need a third
-  derivative of 1 kHz positions).
-
-Bad input (:class:`SessionError`, :class:`RubricError`, :class:`~.reading.RecordingFileError`:
-all InputErrors, exit status 2): missing, foreign, truncated or corrupt files, files without the
-topics grading needs (named), recordings of an older session format, invalid rubrics. A corrupt
-chunk in the middle costs its messages only; the report's ``warnings`` say so.
+Units are SI (forces in N, positions in m, times in s from the first physics step, by receive
+time). The definitions of the metrics (steps, contacts and their organs, forces, indentation,
+the tool path and its smoothness, SPARC: Balasubramanian et al., J NeuroEng Rehabil 12:112,
+2015) and the handling of bad input are in ``docs/grading.md``.
 """
 from __future__ import annotations
 
@@ -90,7 +38,7 @@ class Graded:
 
 
 def grade(path: str | os.PathLike, rubric: Rubric) -> Graded:
-    """Grade one session file against a rubric (the module docstring defines every metric)."""
+    """Grade one session file against a rubric (``docs/grading.md`` defines every metric)."""
     session = read_session(path)
     warnings = list(session.warnings)
     t0 = session.step_times[0]

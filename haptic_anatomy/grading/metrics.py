@@ -84,7 +84,8 @@ def episodes(flags: np.ndarray, t: np.ndarray, w: np.ndarray,
 
 def attribute_steps(t: np.ndarray, in_contact: np.ndarray, frame_t: np.ndarray,
                     frame_organs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The organs each step in contact is attributed to, by the rule of the module docstring.
+    """The organs each step in contact is attributed to: those of the particle frame nearest to
+    it within its own contact run (``docs/grading.md``).
 
     t : (n,) sorted step times, s; in_contact : (n,) bool
     frame_t : (f,) sorted particle frame times, s; frame_organs : (f, k) bool
@@ -159,10 +160,7 @@ def movements(speed: np.ndarray) -> list[tuple[int, int]]:
     """The movements of a speed profile (n,) m/s at RESAMPLE_HZ: (first, last) sample indices,
     both inclusive. A movement is found as a run above MOVEMENT_SPEED_M_S lasting at least
     MIN_MOVEMENT_S, and reaches out on both sides for as long as the speed keeps falling: to
-    rest, or to the slowest point between two movements. (Cut at the threshold, a small or slow
-    movement would lose the flanks of its speed profile, a large part of it, and score as less
-    smooth than the same movement made larger: a minimum-jerk reach of 5 mm scored -1.93 against
-    -1.41 for 5 cm.)"""
+    rest, or to the slowest point between two movements (why: ``docs/grading.md``)."""
     found = []
     first, last = runs(speed > MOVEMENT_SPEED_M_S)
     for i, j in zip(first.tolist(), last.tolist()):
@@ -177,7 +175,7 @@ def movements(speed: np.ndarray) -> list[tuple[int, int]]:
 
 
 def tool_track(t: np.ndarray, positions: np.ndarray) -> ToolTrack:
-    """Path length, speeds and smoothness of a tool track (the rules of the module docstring).
+    """Path length, speeds and smoothness of a tool track (``docs/grading.md``).
 
     t : (m,) sorted distinct pose times, s; positions : (m, 3) m, scene frame
     """
