@@ -42,9 +42,10 @@ from haptic_anatomy.resimulate import resimulate  # noqa: E402
 from msgs_util.convert import (MarkerArrayEncoder, StampedCodec, point_cloud, pose_stamped,
                                wrench_stamped)
 from msgs_util.nodes import COMMAND_QOS, STREAM_QOS  # noqa: E402
+from msgs_util.session.layout import SESSION_FORMAT, SESSION_METADATA  # noqa: E402
+from msgs_util.session.qos_yaml import INFINITE_DURATION, qos_profiles_yaml  # noqa: E402
 from msgs_util.session.reading import read_summary  # noqa: E402
-from msgs_util.session.recording import (INFINITE_DURATION, SESSION_FORMAT, SESSION_METADATA,
-                                         SessionWriter, qos_profiles_yaml)
+from msgs_util.session.recording import SessionWriter  # noqa: E402
 from soft_tissue_sim.building.creation import box_tetmesh  # noqa: E402
 from soft_tissue_sim.building.tetmesh import boundary_triangles  # noqa: E402
 

@@ -53,11 +53,12 @@ from haptic_bridge.checks import check_choice
 from msgs_util.convert import NS_PER_S
 from msgs_util.nodes import RECORD_QOS, ParameterError, declare, run_node
 from msgs_util.qos import profile_dict
-from msgs_util.session.recording import (COMPRESSIONS, MODEL_ATTACHMENT, MODEL_MEDIA_TYPE,
-                                         PARAMETERS_METADATA, SESSION_FORMAT, SESSION_METADATA,
-                                         WORKSTATION_NODES, WORKSTATION_TOPICS, DefinitionError,
-                                         RecordingStopped, SessionWriter, cpu_name, message_class,
-                                         qos_profiles_yaml)
+from msgs_util.session.definitions import DefinitionError, message_class
+from msgs_util.session.layout import (MODEL_ATTACHMENT, MODEL_MEDIA_TYPE, PARAMETERS_METADATA,
+                                      SESSION_FORMAT, SESSION_METADATA, WORKSTATION_NODES,
+                                      WORKSTATION_TOPICS, cpu_name)
+from msgs_util.session.qos_yaml import qos_profiles_yaml
+from msgs_util.session.recording import COMPRESSIONS, RecordingStopped, SessionWriter
 from soft_tissue_sim import __version__
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.building.model import TissueModel

@@ -32,7 +32,7 @@ from msgs_util.convert import NS_PER_S
 from msgs_util.nodes import DISCOVERY_SETTLE_S
 from msgs_util.qos import publisher_qos
 from msgs_util.session import reading
-from msgs_util.session.recording import DefinitionError, message_class
+from msgs_util.session.definitions import DefinitionError, message_class
 from soft_tissue_sim.errors import InputError
 
 #: s to wait once every publisher sees its subscribers: discovery is two-sided, and a subscriber

@@ -54,7 +54,7 @@ from std_msgs.msg import String
 from haptic_bridge.mapping import MAPPING_PARAMETERS, DeviceMapping, StampOrder, check_device_pose
 from msgs_util.convert import NS_PER_S, MessageError, StampedCodec
 from msgs_util.session import reading
-from msgs_util.session.recording import cpu_name
+from msgs_util.session.layout import cpu_name
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.building.model import TissueModel, from_bytes
 from soft_tissue_sim.errors import InputError

@@ -58,7 +58,7 @@ from visualization_msgs.msg import MarkerArray
 from msgs_util.convert import MarkerArrayEncoder, StampedCodec, point_cloud
 from msgs_util.nodes import (EVENT_LOG_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS,
                              WARN_PERIOD_S, Intake, declare, run_node)
-from msgs_util.session.recording import MAX_CONTACT_GAP_S
+from msgs_util.session.layout import MAX_CONTACT_GAP_S
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.geometry.tools import DEFAULT_TOOL_RADIUS, Pose, tool_for_parameters

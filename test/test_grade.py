@@ -28,7 +28,9 @@ from haptic_anatomy.grading.output import report_json
 from haptic_anatomy.grading.rubric import default_rubric_path, load_rubric
 from msgs_util.convert import MarkerArrayEncoder, point_cloud, pose_stamped, wrench_stamped
 from msgs_util.session import reading
-from msgs_util.session.recording import SESSION_METADATA, SessionWriter, qos_profiles_yaml
+from msgs_util.session.layout import SESSION_METADATA
+from msgs_util.session.qos_yaml import qos_profiles_yaml
+from msgs_util.session.recording import SessionWriter
 from soft_tissue_sim.building.creation import box_tetmesh
 from soft_tissue_sim.building.tetmesh import boundary_triangles
 from soft_tissue_sim.errors import InputError

@@ -32,10 +32,11 @@ from sensor_msgs.msg import PointCloud2
 from msgs_util.convert import point_cloud, pose_stamped, wrench_stamped
 from msgs_util.nodes import RECORD_QOS
 from msgs_util.session import reading, recover as recover_mod
-from msgs_util.session.recording import (MODEL_ATTACHMENT, PARAMETERS_METADATA, SESSION_FORMAT,
-                                         SESSION_METADATA, WORKSTATION_TOPICS, share_directories)
+from msgs_util.session.layout import (MODEL_ATTACHMENT, PARAMETERS_METADATA, SESSION_FORMAT,
+                                      SESSION_METADATA, WORKSTATION_TOPICS)
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.building.model import from_bytes
+from soft_tissue_sim.resources import share_directories
 
 REPO = Path(__file__).resolve().parents[1]
 RELIABLE = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)

@@ -28,11 +28,14 @@ from sensor_msgs.msg import PointCloud2
 
 from msgs_util.convert import point_cloud, pose_stamped, wrench_stamped
 from msgs_util.session import reading, recover as recover_mod
+from msgs_util.session.definitions import (DEFINITION_SEPARATOR, DefinitionError, check_definition,
+                                           message_definition)
+from msgs_util.session.layout import SESSION_METADATA
+from msgs_util.session.qos_yaml import qos_profiles_yaml
 from msgs_util.session.reading import RecordingFileError
-from msgs_util.session.recording import (DEFINITION_SEPARATOR, SESSION_METADATA, DefinitionError,
-                                         SessionWriter, check_definition, message_definition,
-                                         qos_profiles_yaml, share_directories)
+from msgs_util.session.recording import SessionWriter
 from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.resources import share_directories
 
 REPO = Path(__file__).resolve().parents[1]
 T0 = 1_700_000_000_000_000_000
@@ -550,7 +553,8 @@ def test_recover_refuses_to_overwrite(recorded, tmp_path):
 
 _FILL = textwrap.dedent('''
     import json, signal, sys
-    from msgs_util.session.recording import RecordingStopped, SessionWriter, qos_profiles_yaml
+    from msgs_util.session.qos_yaml import qos_profiles_yaml
+    from msgs_util.session.recording import RecordingStopped, SessionWriter
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     qos = qos_profiles_yaml([json.loads(sys.argv[2])])
     payload = bytes(range(256)) * 80  # 20 kB, the size of a small cloud

@@ -22,7 +22,8 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 
 from msgs_util.convert import pose_stamped, wrench_stamped
-from msgs_util.session.recording import SessionWriter, qos_profiles_yaml
+from msgs_util.session.qos_yaml import qos_profiles_yaml
+from msgs_util.session.recording import SessionWriter
 
 REPO = Path(__file__).resolve().parents[1]
 T0 = 1_700_000_000_000_000_000

@@ -19,8 +19,9 @@ from rclpy.serialization import deserialize_message, serialize_message
 from haptic_anatomy.cli import main as cli
 from haptic_anatomy.resimulate import resimulate
 from msgs_util.session import reading
+from msgs_util.session.layout import MODEL_ATTACHMENT, SESSION_METADATA, cpu_name
 from msgs_util.session.reading import Message
-from msgs_util.session.recording import MODEL_ATTACHMENT, SESSION_METADATA, SessionWriter, cpu_name
+from msgs_util.session.recording import SessionWriter
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / 'bags' / 'sample_session.mcap'

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import butter, sosfiltfilt
 
-from msgs_util.session.recording import MAX_CONTACT_GAP_S
+from msgs_util.session.layout import MAX_CONTACT_GAP_S
 
 #: s, tool poses further apart than this split the tool track (nothing is interpolated across)
 TRACK_GAP_S = 0.1

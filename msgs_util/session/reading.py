@@ -38,8 +38,9 @@ from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkInde
 
 from soft_tissue_sim.errors import InputError
 
-from .recording import (MAGIC, PARAMETERS_METADATA, PROFILE, SESSION_FORMAT, SESSION_METADATA,
-                        WORKSTATION_TOPICS, parse_qos_profiles, record_bytes)
+from .layout import (MAGIC, PARAMETERS_METADATA, PROFILE, SESSION_FORMAT, SESSION_METADATA,
+                     WORKSTATION_TOPICS, record_bytes)
+from .qos_yaml import parse_qos_profiles
 
 _RECORD_HEADER = struct.Struct('<BQ')
 _MESSAGE_FIELDS = struct.Struct('<HIQQ')

@@ -1,44 +1,20 @@
-"""Writing session recordings: MCAP files in the layout of rosbag2_storage_mcap (ROS 2 Jazzy).
+"""Writing session files: :class:`SessionWriter`, MCAP in rosbag2's layout (docs/sessions.md).
 
-What makes a file a rosbag2 MCAP file (``ros2 bag info/play``, Foxglove, ``rosbags`` read it):
+Schema and channel records go into the data section the moment a topic is added; messages into
+zstd- (or lz4-) compressed chunks, each closed by age (``chunk_period_s``) or size, written with
+its message indexes, its content's CRC, and fsync'ed at once; the summary and the final
+``rosbag2`` metadata record when the file is closed. Everything up to the last written chunk
+survives a crash or a power loss (``haptic-anatomy recover`` then rewrites the file). A failed
+write (full disk, file-size limit, I/O error) stops the recording with as much of the file closed
+as fits, and :class:`RecordingStopped` says what was kept. Times are int ns.
 
-- header profile ``ros2``; one schema per message type, named ``pkg/msg/Type``, encoding
-  ``ros2msg``, holding the ``.msg`` text followed by every dependency (a line of 80 ``=``,
-  ``MSG: pkg/Type``, its text; recursively, each once; :func:`message_definition` follows
-  rosbag2's ``message_definition_cache.cpp`` exactly);
-- one channel per topic, message encoding ``cdr``, metadata ``offered_qos_profiles`` (the YAML
-  rosbag2 writes, :func:`qos_profiles_yaml`) and ``topic_type_hash`` (``RIHS01_...``);
-- messages as serialised by the publisher, log time = receive time, publish time = source time;
-- zstd- (or lz4-) compressed chunks, each followed by its message indexes; a summary with schemas,
-  channels, statistics, chunk, attachment and metadata indexes and summary offsets; a ``rosbag2``
-  metadata record (``serialized_metadata``, bag metadata version 9) when the file is opened and
-  again when it is closed.
-
-Deliberate differences, all within the MCAP specification and read by every reader above: schema
-and channel records are written in the data section the moment a topic is added (rosbag2 puts them
-in the current chunk), so that they survive a crash and a corrupt chunk costs only its own messages;
-chunks carry the CRC of their content (rosbag2 writes 0) so that corruption is detected; chunks are
-closed by age (``chunk_period_s``) as well as by size, and each is written and fsync'ed at once.
-
-Crash safety (:class:`SessionWriter`): everything up to the last written chunk survives SIGKILL or
-power loss (``haptic-anatomy recover`` then rewrites the file with its summary). A failed write
-(full disk, file-size limit, I/O error) stops the recording: the partial chunk is cut off, the
-summary is written where space allows (dropping the newest chunks until it fits) and
-:class:`RecordingStopped` says what was kept.
-
-Message records are packed here with :mod:`struct` (about 1 us each, against 13 us through
-``mcap.writer.Writer``); every other record is built by the ``mcap`` library's record classes.
+Message records are packed with :mod:`struct`; every other record is built by the ``mcap``
+library's record classes.
 """
 from __future__ import annotations
 
 import errno
-import functools
-import hashlib
-import importlib
-import json
 import os
-import platform
-import re
 import struct
 import time
 import zlib
@@ -46,7 +22,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from importlib.metadata import version as _package_version
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping
 
 import lz4.frame
 import yaml
@@ -54,256 +30,25 @@ import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer,
-                          Header, McapRecord, MessageIndex, Metadata, MetadataIndex, Schema,
-                          Statistics, SummaryOffset)
+                          Header, MessageIndex, Metadata, MetadataIndex, Schema, Statistics,
+                          SummaryOffset)
 
 from soft_tissue_sim import __version__
-from soft_tissue_sim.errors import InputError, yaml_problem
-from soft_tissue_sim.resources import share_directories
 
-MAGIC = b'\x89MCAP0\r\n'
-PROFILE = 'ros2'
-SCHEMA_ENCODING = 'ros2msg'
-MESSAGE_ENCODING = 'cdr'
-#: Name of the metadata record rosbag2 reads back (key ``serialized_metadata``).
-ROSBAG2_METADATA = 'rosbag2'
-#: rosbag2 bag metadata version of Jazzy (QoS policies as strings, ``ros_distro``).
-ROSBAG2_VERSION = 9
-#: Name of this workstation's metadata record: session id, scene, model hash, parameters, version.
-SESSION_METADATA = 'haptic_anatomy_session'
-#: Its ``session_format``: what the file holds (topics, metadata), for the tools that read it.
-SESSION_FORMAT = '1'
-#: Metadata record of a node's parameters: this prefix + the node's name (name -> JSON value).
-PARAMETERS_METADATA = 'parameters:'
-#: s: a physics step lasts until the next one is received, at most this long; a longer wall-clock
-#: gap (a pause or a stall) counts no more contact time, in the simulator's statistics as in grades.
-MAX_CONTACT_GAP_S = 0.1
-#: Attachment of the simulated model (its .npz file), and its media type.
-MODEL_ATTACHMENT, MODEL_MEDIA_TYPE = 'model.npz', 'application/x-npz'
+from .definitions import message_definition
+from .layout import (MAGIC, MESSAGE_ENCODING, PROFILE, ROSBAG2_METADATA, ROSBAG2_VERSION,
+                     SCHEMA_ENCODING, record_bytes)
+from .qos_yaml import parse_qos_profiles
+
 #: Writer identification in the MCAP header, in the form of rosbag2's ``libmcap 1.4.0``.
 LIBRARY = f'haptic_anatomy {__version__}, mcap-python {_package_version("mcap")}'
 COMPRESSIONS = ('zstd', 'lz4', 'none')
-#: What the workstation records by default (relative names resolve in the recorder's namespace):
-#: device pose and wrench (CRTK names), tool pose, feedback (per pose and per physics step),
-#: simulator events, buttons, diagnostics, particles, the rest state.
-WORKSTATION_TOPICS = ('measured_cp', 'servo_cf', 'tool_pose', 'feedback_wrench', 'physics_step',
-                      'simulator_events', 'joy', '/diagnostics', 'particles', 'rest_particles',
-                      'rest_surfaces')
-#: Nodes whose parameters a session records (re-simulation needs them).
-WORKSTATION_NODES = ('simulator', 'haptic_bridge')
-#: rmw's RMW_DURATION_INFINITE as rosbag2 writes it (sec, nsec).
-INFINITE_DURATION = (9223372036, 854775807)
 
 _MESSAGE_HEADER = struct.Struct('<BQHIQQ')  # opcode, record length, channel, sequence, times
 _MESSAGE_OPCODE = int(Opcode.MESSAGE)
 _MESSAGE_FIXED = 2 + 4 + 8 + 8
 _UNKNOWN_TIME = 2 ** 63 - 1  # rosbag2's starting time of a bag without messages
 
-
-class DefinitionError(InputError):
-    """A message type whose .msg definition cannot be found or understood."""
-
-
-# --- message definitions (rosbag2_storage_mcap/src/message_definition_cache.cpp) ----------------
-
-_PACKAGE_TYPENAME = re.compile(r'^([a-zA-Z][a-zA-Z0-9_]*)/((?:msg|srv)/)?([a-zA-Z][a-zA-Z0-9_]*)$')
-_MSG_FIELD_TYPE = re.compile(r'(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+')
-_PRIMITIVE_TYPES = frozenset({'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8',
-                              'int16', 'uint16', 'int32', 'uint32', 'int64', 'uint64', 'string'})
-_MAX_DEPTH = 50
-DEFINITION_SEPARATOR = '=' * 80
-
-
-def cpu_name() -> str:
-    """The processor: model name, architecture and a hash of its feature flags (``/proc/cpuinfo``;
-    the architecture alone where that is absent). Floating-point results are reproducible bit for
-    bit on one such processor (the vector instructions used depend on the flags)."""
-    fields: dict[str, str] = {}
-    try:
-        with open('/proc/cpuinfo') as info:
-            for line in info:
-                key, _, value = line.partition(':')
-                fields.setdefault(key.strip(), value.strip())
-    except OSError:
-        pass
-    if 'model name' not in fields:
-        return platform.machine()
-    flags = hashlib.sha256(fields.get('flags', '').encode()).hexdigest()[:8]
-    return f'{fields["model name"]} ({platform.machine()}, flags {flags})'
-
-
-def _split_type_name(type_name: str) -> tuple[str, str, str]:
-    match = _PACKAGE_TYPENAME.match(type_name)
-    if match is None:
-        raise DefinitionError(f'message type {type_name!r} is not of the form pkg/msg/Type')
-    package, namespace, name = match.groups()
-    return package, (namespace or 'msg/').rstrip('/'), name
-
-
-@functools.lru_cache(maxsize=None)
-def _msg_text(type_name: str) -> str:
-    package, namespace, name = _split_type_name(type_name)
-    for share in share_directories():
-        path = share / package / namespace / f'{name}.msg'
-        if path.is_file():
-            return path.read_bytes().decode('utf-8')
-    raise DefinitionError(f'no definition of {type_name}: {package}/{namespace}/{name}.msg is in '
-                          f'none of {[str(d) for d in share_directories()]}')
-
-
-def _dependencies(text: str, package: str) -> list[str]:
-    found = set()
-    for match in _MSG_FIELD_TYPE.finditer(text):
-        name = match.group(1)
-        if name in _PRIMITIVE_TYPES:
-            continue
-        found.add(name if '/' in name else f'{package}/{name}')
-    return sorted(found)  # rosbag2 keeps them in a std::set: byte-wise order
-
-
-@functools.lru_cache(maxsize=None)
-def message_definition(type_name: str) -> str:
-    """The schema text rosbag2 stores for ``type_name`` ('geometry_msgs/msg/PoseStamped').
-
-    The type's ``.msg`` text, then each dependency not yet written (depth first, dependencies of a
-    type in byte-wise order) as a line of 80 ``=``, ``MSG: pkg/Type`` and its text. Read from the
-    installed interface packages (:func:`share_directories`); raises DefinitionError if a type's
-    ``.msg`` file is missing.
-    """
-    seen: set[str] = set()
-
-    def append(name: str, depth: int) -> str:
-        if depth <= 0:
-            raise DefinitionError(f'definition of {type_name} nests deeper than {_MAX_DEPTH}')
-        text = _msg_text(name)
-        out = [text]
-        for dependency in _dependencies(text, _split_type_name(name)[0]):
-            if dependency not in seen:
-                seen.add(dependency)
-                out.append(f'\n{DEFINITION_SEPARATOR}\nMSG: {dependency}\n')
-                out.append(append(dependency, depth - 1))
-        return ''.join(out)
-
-    return append(type_name, _MAX_DEPTH)
-
-
-#: A line of a .msg text that is not a comment: a field (type, array bound, name, default) or a
-#: constant (type, NAME=value).
-_MSG_LINE = re.compile(r'[a-zA-Z][a-zA-Z0-9_]*(?:/[a-zA-Z][a-zA-Z0-9_]*){0,2}(?:<=[0-9]+)?'
-                       r'(?:\[(?:<=)?[0-9]*\])?\s+[a-zA-Z][a-zA-Z0-9_]*(?:\s*=.*|\s+.*)?')
-
-
-def check_definition(type_name: str, text: str) -> None:
-    """Raise DefinitionError if ``text`` is not a schema of ``type_name`` as
-    :func:`message_definition` lays them out: a line that is neither a field, a constant nor a
-    comment, a section that does not start with ``MSG: pkg/Type``, or a type used without a
-    section (what one damaged byte of a recorded schema leaves)."""
-    sections = text.split(f'\n{DEFINITION_SEPARATOR}\n')
-    bodies = {type_name: sections[0]}
-    for section in sections[1:]:
-        head, _, body = section.partition('\n')
-        if not head.startswith('MSG: '):
-            raise DefinitionError(f'definition of {type_name}: a section starts with '
-                                  f"{head[:40]!r}, not 'MSG: pkg/Type'")
-        bodies[head.removeprefix('MSG: ')] = body
-    for name, body in bodies.items():
-        for number, line in enumerate(body.splitlines(), 1):
-            line = line.strip()
-            if line and not line.startswith('#') and not _MSG_LINE.fullmatch(line):
-                raise DefinitionError(f'definition of {type_name}: line {number} of {name} is '
-                                      f'neither a field nor a constant: {line[:60]!r}')
-        missing = [d for d in _dependencies(body, _split_type_name(name)[0]) if d not in bodies]
-        if missing:
-            raise DefinitionError(f'definition of {type_name}: {name} uses {", ".join(missing)}, '
-                                  'which it does not define')
-
-
-@functools.lru_cache(maxsize=None)
-def _installed_type_hashes() -> dict[str, str]:
-    """RIHS01 hash -> 'pkg/msg/Type' of each installed message type (from its ``.json`` type
-    description, whose first hash is its own)."""
-    found: dict[str, str] = {}
-    for share in share_directories():
-        for path in sorted(share.glob('*/msg/*.json')):
-            try:
-                entry = json.loads(path.read_text())['type_hashes'][0]
-                found.setdefault(entry['hash_string'], entry['type_name'])
-            except (OSError, ValueError, KeyError, IndexError, TypeError):
-                continue  # not a type description
-    return found
-
-
-def installed_type(type_hash: str) -> str | None:
-    """The installed message type ('pkg/msg/Type') of a ``topic_type_hash`` (RIHS01_...);
-    None if there is none."""
-    return _installed_type_hashes().get(type_hash)
-
-
-def message_class(type_name: str) -> type:
-    """The generated Python class of 'pkg/msg/Type'; raises DefinitionError if not installed."""
-    package, namespace, name = _split_type_name(type_name)
-    try:
-        return getattr(importlib.import_module(f'{package}.{namespace}'), name)
-    except (ImportError, AttributeError):
-        raise DefinitionError(f'message type {type_name} is not installed '
-                              f'(no Python module {package}.{namespace}.{name})') from None
-
-
-# --- QoS -----------------------------------------------------------------------------------------
-
-def qos_profiles_yaml(profiles: Sequence[Mapping[str, Any]]) -> str:
-    """``offered_qos_profiles`` text, byte for byte as rosbag2 (yaml-cpp, version 9) writes it.
-
-    profiles : dicts with history, reliability, durability, liveliness (policy names as rmw spells
-        them: 'keep_last', 'best_effort', 'transient_local', 'automatic', ...), depth (int),
-        deadline, lifespan, liveliness_lease_duration ((sec, nsec) ints) and
-        avoid_ros_namespace_conventions (bool)
-    """
-    if not profiles:
-        return '[]'
-    items = []
-    for p in profiles:
-        lines = [f"- history: {p['history']}", f"  depth: {int(p['depth'])}",
-                 f"  reliability: {p['reliability']}", f"  durability: {p['durability']}"]
-        for key in ('deadline', 'lifespan'):
-            sec, nsec = p[key]
-            lines += [f'  {key}:', f'    sec: {int(sec)}', f'    nsec: {int(nsec)}']
-        sec, nsec = p['liveliness_lease_duration']
-        lines += [f"  liveliness: {p['liveliness']}", '  liveliness_lease_duration:',
-                  f'    sec: {int(sec)}', f'    nsec: {int(nsec)}',
-                  '  avoid_ros_namespace_conventions: '
-                  + ('true' if p['avoid_ros_namespace_conventions'] else 'false')]
-        items.append('\n'.join(lines))
-    return '\n'.join(items)
-
-
-#: What every profile of an ``offered_qos_profiles`` text holds (as :func:`qos_profiles_yaml`
-#: writes it; the durations as mappings of sec and nsec).
-_QOS_KEYS = ('history', 'depth', 'reliability', 'durability', 'deadline', 'lifespan', 'liveliness',
-             'liveliness_lease_duration', 'avoid_ros_namespace_conventions')
-_QOS_DURATIONS = ('deadline', 'lifespan', 'liveliness_lease_duration')
-
-
-def parse_qos_profiles(text: str) -> list[dict]:
-    """The profiles of an ``offered_qos_profiles`` text ('' holds none); ValueError if it is not a
-    YAML list of QoS profiles (mappings of :data:`_QOS_KEYS`, durations of sec and nsec)."""
-    try:
-        profiles = yaml.safe_load(text) if text else []
-    except yaml.YAMLError as exc:
-        raise ValueError(f'offered_qos_profiles is not YAML ({yaml_problem(exc)})') from None
-    if not isinstance(profiles, list) or not all(isinstance(p, dict) for p in profiles):
-        raise ValueError('offered_qos_profiles is not a list of QoS profiles')
-    for k, profile in enumerate(profiles):
-        missing = [key for key in _QOS_KEYS if key not in profile]
-        missing += [f'{key}.{part}' for key in _QOS_DURATIONS if key in profile
-                    for part in ('sec', 'nsec')
-                    if not isinstance(profile[key], dict) or part not in profile[key]]
-        if missing:
-            raise ValueError(f'offered_qos_profiles: profile {k + 1} has no {", ".join(missing)}')
-    return profiles
-
-
-# --- the writer ----------------------------------------------------------------------------------
 
 class RecordingStopped(Exception):
     """Writing failed (disk full, file-size limit, I/O error); the file was closed as far as it
@@ -322,14 +67,6 @@ class RecordingStopped(Exception):
                          + ending)
         self.path, self.cause, self.closed = path, cause, closed
         self.messages_kept, self.messages_lost = messages_kept, messages_lost
-
-
-def record_bytes(record: McapRecord) -> bytes:
-    """The bytes of an MCAP record: opcode, length, body."""
-    builder = RecordBuilder()
-    record.write(builder)
-    return builder.end()
-
 
 @dataclass
 class _WrittenChunk:

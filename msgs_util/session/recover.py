@@ -13,7 +13,7 @@ attachments (each checked by its CRC); only the messages come from the scan then
 loses just its corrupt chunks. A file without a usable summary (a killed recorder: the usual case)
 has them from the scan, which resumes at the next record after a damaged one; there, each of these
 is reported and mended: a schema whose text is no longer a message definition
-(:func:`.recording.check_definition`) is replaced by the definition installed here, a channel whose
+(:func:`.definitions.check_definition`) is replaced by the definition installed here, a channel whose
 schema is lost gets the installed definition of the type its ``topic_type_hash`` names, and a
 channel whose ``offered_qos_profiles`` is not a YAML list of QoS profiles is written without it.
 """
@@ -28,9 +28,10 @@ from pathlib import Path
 from mcap.records import Attachment, Channel, Metadata, Schema
 
 from . import reading
+from .definitions import DefinitionError, check_definition, installed_type, message_definition
+from .layout import ROSBAG2_METADATA, SCHEMA_ENCODING
 from .reading import ChunkContent, Message, RecordingFileError, ScanEnd, Summary, Unreadable
-from .recording import (ROSBAG2_METADATA, SCHEMA_ENCODING, DefinitionError, RecordingStopped,
-                        SessionWriter, check_definition, installed_type, message_definition)
+from .recording import RecordingStopped, SessionWriter
 
 
 @dataclass
