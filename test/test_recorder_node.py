@@ -31,7 +31,7 @@ from sensor_msgs.msg import PointCloud2
 
 from msgs_util.convert import point_cloud, pose_stamped, wrench_stamped
 from msgs_util.nodes import RECORD_QOS
-from msgs_util.session import reading, recover as recover_mod
+from msgs_util.session import reading, recover as recover_mod, scan
 from msgs_util.session.layout import (MODEL_ATTACHMENT, PARAMETERS_METADATA, SESSION_FORMAT,
                                       SESSION_METADATA, WORKSTATION_TOPICS)
 from soft_tissue_sim.building.builder import model_for_scene
@@ -366,8 +366,8 @@ def test_sigkill_loses_at_most_the_last_chunk_and_recover_completes_the_file(pri
 
     with pytest.raises(reading.RecordingFileError, match='truncated'):
         reading.read_summary(output)
-    ends = [item for item in reading.scan(output) if isinstance(item, reading.ScanEnd)]
-    unreadable = [item for item in reading.scan(output) if isinstance(item, reading.Unreadable)]
+    ends = [item for item in scan.scan(output) if isinstance(item, scan.ScanEnd)]
+    unreadable = [item for item in scan.scan(output) if isinstance(item, scan.Unreadable)]
     assert not unreadable and len(ends) == 1
     report = recover_mod.recover(output)
     assert report.lost_chunks == 0

@@ -1,6 +1,6 @@
 """Recovery of a session file whose recorder was killed or whose disk was damaged.
 
-``haptic-anatomy recover FILE [-o OUT]`` reads FILE record by record (:func:`.reading.scan`), keeps
+``haptic-anatomy recover FILE [-o OUT]`` reads FILE record by record (:func:`.scan.scan`), keeps
 every chunk that decodes, skips (and reports) every one that does not, stops where the file is cut
 off, and writes what it kept to OUT (default ``FILE-stem.recovered.mcap``) as a complete recording:
 the same schemas, channels, metadata, attachments and chunk boundaries, with indexes, statistics
@@ -13,9 +13,9 @@ attachments (each checked by its CRC); only the messages come from the scan then
 loses just its corrupt chunks. A file without a usable summary (a killed recorder: the usual case)
 has them from the scan, which resumes at the next record after a damaged one; there, each of these
 is reported and mended: a schema whose text is no longer a message definition
-(:func:`.definitions.check_definition`) is replaced by the definition installed here, a channel whose
-schema is lost gets the installed definition of the type its ``topic_type_hash`` names, and a
-channel whose ``offered_qos_profiles`` is not a YAML list of QoS profiles is written without it.
+(:func:`.definitions.check_definition`) is replaced by the definition installed here, a channel
+whose schema is lost gets the installed definition of the type its ``topic_type_hash`` names, and
+a channel whose ``offered_qos_profiles`` is not a YAML list of QoS profiles is written without it.
 """
 from __future__ import annotations
 
@@ -30,8 +30,9 @@ from mcap.records import Attachment, Channel, Metadata, Schema
 from . import reading
 from .definitions import DefinitionError, check_definition, installed_type, message_definition
 from .layout import ROSBAG2_METADATA, SCHEMA_ENCODING
-from .reading import ChunkContent, Message, RecordingFileError, ScanEnd, Summary, Unreadable
+from .reading import Message, RecordingFileError, Summary
 from .recording import RecordingStopped, SessionWriter
+from .scan import ChunkContent, ScanEnd, Unreadable, scan
 
 
 @dataclass
@@ -227,7 +228,7 @@ def recover(source: str | os.PathLike, output: str | os.PathLike | None = None) 
             raise RecordingFileError(f'{output}: the recovered file must not replace the source')
         raise RecordingFileError(f'{output}: exists; choose another output with -o')
     report = RecoveryReport(source, output)
-    items = reading.scan(source)
+    items = scan(source)
     next(items)  # the header: refuses a file that is not a ROS 2 MCAP file before writing
     try:
         summary = reading.read_summary(source)
