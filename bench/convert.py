@@ -28,8 +28,7 @@ from geometry_msgs.msg import Point, PoseStamped  # noqa: E402
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
 
-from msgs_util.convert import (MarkerArrayEncoder, StampedCodec, point_cloud,  # noqa: E402
-                               pose_stamped)
+from msgs_util.convert import MarkerArrayEncoder, StampedCodec, point_cloud, time_msg  # noqa: E402
 
 POINTS = 5000
 
@@ -70,6 +69,16 @@ def main() -> None:
     codec = StampedCodec(PoseStamped, 'device')
     pose = (0.01, 0.02, 0.03, 0.0, 0.0, 0.0, 1.0)
     data = codec.encode(1_700_000_000_000_000_000, pose)
+
+    def pose_message():
+        message = PoseStamped()
+        message.header.stamp = time_msg(1_700_000_000_000_000_000)
+        message.header.frame_id = 'device'
+        p, q = message.pose.position, message.pose.orientation
+        p.x, p.y, p.z = pose[:3]
+        q.x, q.y, q.z, q.w = pose[3:]
+        return message
+
     print(json.dumps({
         'points': POINTS,
         'cloud_build_us': median_us(lambda: point_cloud(positions, organ_ids, 0, 'scene')),
@@ -81,8 +90,7 @@ def main() -> None:
         'marker_serialize_us': median_us(lambda: serialize_message(markers), 10),
         'pose_encode_us': median_us(lambda: codec.encode(1_700_000_000_000_000_000, pose), 1000),
         'pose_decode_us': median_us(lambda: codec.decode(data), 1000),
-        'pose_message_serialize_us': median_us(lambda: serialize_message(pose_stamped(
-            np.array(pose[:3]), np.array(pose[3:]), 1_700_000_000_000_000_000, 'device')), 1000),
+        'pose_message_serialize_us': median_us(lambda: serialize_message(pose_message()), 1000),
         'pose_deserialize_us': median_us(lambda: deserialize_message(data, PoseStamped), 1000),
     }))
 

@@ -39,8 +39,7 @@ sys.path.insert(0, str(REPO))
 from haptic_anatomy.grading import grade  # noqa: E402
 from haptic_anatomy.grading.output import write_reports  # noqa: E402
 from haptic_anatomy.resimulate import resimulate  # noqa: E402
-from msgs_util.convert import (MarkerArrayEncoder, StampedCodec, point_cloud, pose_stamped,
-                               wrench_stamped)
+from msgs_util.convert import MarkerArrayEncoder, StampedCodec, point_cloud, time_msg  # noqa: E402
 from msgs_util.nodes import COMMAND_QOS, STREAM_QOS  # noqa: E402
 from msgs_util.session.layout import SESSION_FORMAT, SESSION_METADATA  # noqa: E402
 from msgs_util.session.qos_yaml import INFINITE_DURATION, qos_profiles_yaml  # noqa: E402
@@ -62,15 +61,19 @@ def publish_load(seconds: float) -> None:
     rng = np.random.default_rng(0)
     particles = rng.normal(scale=0.05, size=(5000, 3))
     organs = np.arange(5000) % 4
+    pose, push = PoseStamped(), WrenchStamped()
+    pose.header.frame_id = push.header.frame_id = 'device'
+    pose.pose.position.z, pose.pose.orientation.w = 0.1, 1.0
     start = time.monotonic()
     k = 0
     while time.monotonic() - start < seconds:
         now = time.time_ns()
         t = k * 1e-3
-        poses.publish(pose_stamped(np.array([0.01 * np.sin(t), 0.0, 0.1]),
-                                   np.array([0, 0, 0, 1.0]), now, 'device'))
-        wrenches.publish(wrench_stamped(np.array([0.0, 0.0, -np.sin(t)]), np.zeros(3), now,
-                                        'device'))
+        pose.header.stamp = push.header.stamp = time_msg(now)
+        pose.pose.position.x = float(0.01 * np.sin(t))
+        push.wrench.force.z = float(-np.sin(t))
+        poses.publish(pose)
+        wrenches.publish(push)
         if k % 17 == 0:  # 58.8 Hz
             particles += rng.normal(scale=1e-4, size=particles.shape)
             clouds.publish(point_cloud(particles, organs, now, 'scene'))

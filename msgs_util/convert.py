@@ -66,23 +66,6 @@ def stamp_ns(stamp: Time) -> int:
 
 # --- poses ---------------------------------------------------------------------------------------
 
-def pose_stamped(position: np.ndarray, quaternion: np.ndarray, stamp: int,
-                 frame_id: str) -> PoseStamped:
-    """PoseStamped of a pose.
-
-    position : (3,) float, m, in ``frame_id``
-    quaternion : (4,) float, x y z w (not normalised here)
-    stamp : int, ns
-    """
-    msg = PoseStamped()
-    msg.header.stamp = time_msg(stamp)
-    msg.header.frame_id = frame_id
-    p, q = msg.pose.position, msg.pose.orientation
-    p.x, p.y, p.z = (float(v) for v in position)
-    q.x, q.y, q.z, q.w = (float(v) for v in quaternion)
-    return msg
-
-
 def pose_from_msg(msg: PoseStamped) -> tuple[np.ndarray, np.ndarray, int, str]:
     """(position (3,) m, quaternion (4,) x y z w, stamp ns, frame id) of a PoseStamped."""
     p, q = msg.pose.position, msg.pose.orientation
@@ -101,26 +84,10 @@ def wrench(force: np.ndarray, torque: np.ndarray) -> Wrench:
     return msg
 
 
-def wrench_stamped(force: np.ndarray, torque: np.ndarray, stamp: int,
-                   frame_id: str) -> WrenchStamped:
-    """WrenchStamped of force (3,) N and torque (3,) N m in ``frame_id``; stamp : int, ns."""
-    msg = WrenchStamped()
-    msg.header.stamp = time_msg(stamp)
-    msg.header.frame_id = frame_id
-    msg.wrench = wrench(force, torque)
-    return msg
-
-
 def wrench_from_msg(msg: Wrench) -> tuple[np.ndarray, np.ndarray]:
     """(force (3,) N, torque (3,) N m) of a geometry_msgs/Wrench."""
     f, t = msg.force, msg.torque
     return np.array((f.x, f.y, f.z)), np.array((t.x, t.y, t.z))
-
-
-def wrench_stamped_from_msg(msg: WrenchStamped) -> tuple[np.ndarray, np.ndarray, int, str]:
-    """(force (3,) N, torque (3,) N m, stamp ns, frame id) of a WrenchStamped."""
-    force, torque = wrench_from_msg(msg.wrench)
-    return force, torque, stamp_ns(msg.header.stamp), msg.header.frame_id
 
 
 def wrench_array(force: np.ndarray, torque: np.ndarray | None = None) -> Float64MultiArray:

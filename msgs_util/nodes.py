@@ -23,7 +23,6 @@ import math
 import signal
 import sys
 import threading
-import time
 from typing import Any, Callable, Sequence
 
 import rclpy
@@ -192,20 +191,6 @@ def undeclared_overrides(node: Node) -> dict[str, str]:
     declared = node.list_parameters([], 0).names
     return {name: next(iter(difflib.get_close_matches(name, declared, n=1)), '')
             for name in sorted(given) if not node.has_parameter(name)}
-
-
-def spin_until(executor: EventsExecutor, done: Callable[[], bool], timeout_s: float) -> bool:
-    """Spin ``executor`` with ``spin_once()`` until ``done()`` is true or ``timeout_s`` passes.
-
-    Returns done(). Never calls ``EventsExecutor.spin()`` (it hangs in this build).
-    """
-    deadline = time.monotonic() + timeout_s
-    while not done():
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            return done()
-        executor.spin_once(timeout_sec=min(SPIN_TIMEOUT_S, remaining))
-    return True
 
 
 class _NodeArgumentParser(argparse.ArgumentParser):

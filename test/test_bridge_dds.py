@@ -25,11 +25,12 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Joy
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
+from support import pose_stamped, spin_until, wrench_stamped, wrench_stamped_from_msg
 
 from haptic_bridge.bridge_node import HapticBridge
 from haptic_bridge.mapping import DeviceMapping
-from msgs_util.convert import pose_from_msg, pose_stamped, wrench_stamped, wrench_stamped_from_msg
-from msgs_util.nodes import STREAM_QOS, ParameterError, spin_until
+from msgs_util.convert import pose_from_msg
+from msgs_util.nodes import STREAM_QOS, ParameterError
 from soft_tissue_sim.geometry.transforms import quaternion_from_rpy
 
 REPO = Path(__file__).resolve().parents[1]
@@ -521,8 +522,10 @@ FAKE_SIMULATOR = r'''
 import sys
 import rclpy
 from geometry_msgs.msg import PoseStamped, WrenchStamped
-from msgs_util.convert import pose_from_msg, wrench_stamped
+from msgs_util.convert import pose_from_msg
 from msgs_util.nodes import STREAM_QOS
+sys.path.insert(0, 'test')
+from support import wrench_stamped
 rclpy.init()
 node = rclpy.create_node('fake_simulator')
 pub = node.create_publisher(WrenchStamped, 'feedback_wrench', STREAM_QOS)

@@ -8,14 +8,14 @@ from rclpy.experimental import EventsExecutor
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
+from support import pose_stamped, spin_until, wrench_stamped, wrench_stamped_from_msg
 from visualization_msgs.msg import Marker, MarkerArray
 
 from msgs_util.convert import (MarkerArrayEncoder, MessageError, StampedCodec, point_cloud,
-                               point_cloud_arrays, point_cloud_fields, pose_from_msg, pose_stamped,
+                               point_cloud_arrays, point_cloud_fields, pose_from_msg,
                                pose_stamped_arrays, stamp_ns, time_msg, wrench, wrench_array,
-                               wrench_from_msg, wrench_stamped, wrench_stamped_arrays,
-                               wrench_stamped_from_msg)
-from msgs_util.nodes import LATCHED_QOS, spin_until
+                               wrench_from_msg, wrench_stamped_arrays)
+from msgs_util.nodes import LATCHED_QOS
 from soft_tissue_sim.building.creation import block_model
 from soft_tissue_sim.building.model import Material
 

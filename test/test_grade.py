@@ -19,6 +19,7 @@ import yaml
 from rclpy.serialization import serialize_message
 from scipy.integrate import quad
 from std_msgs.msg import String
+from support import pose_stamped, wrench_stamped
 
 from haptic_anatomy import cli
 from haptic_anatomy.grading import grade
@@ -26,7 +27,7 @@ from haptic_anatomy.grading.metrics import (attribute_steps, episodes, sparc, st
                                             tool_track)
 from haptic_anatomy.grading.output import report_json
 from haptic_anatomy.grading.rubric import default_rubric_path, load_rubric
-from msgs_util.convert import MarkerArrayEncoder, point_cloud, pose_stamped, wrench_stamped
+from msgs_util.convert import MarkerArrayEncoder, point_cloud
 from msgs_util.session import reading
 from msgs_util.session.layout import SESSION_METADATA
 from msgs_util.session.qos_yaml import qos_profiles_yaml

@@ -28,8 +28,9 @@ from rclpy.serialization import deserialize_message
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import PointCloud2
+from support import pose_stamped, wrench_stamped
 
-from msgs_util.convert import point_cloud, pose_stamped, wrench_stamped
+from msgs_util.convert import point_cloud
 from msgs_util.nodes import RECORD_QOS
 from msgs_util.session import reading, recover as recover_mod, scan
 from msgs_util.session.layout import (MODEL_ATTACHMENT, PARAMETERS_METADATA, SESSION_FORMAT,

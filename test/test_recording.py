@@ -25,8 +25,9 @@ from rosbags.interfaces import Nodetype
 from rosbags.rosbag2.metadata import parse_qos
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from sensor_msgs.msg import PointCloud2
+from support import pose_stamped, wrench_stamped
 
-from msgs_util.convert import point_cloud, pose_stamped, wrench_stamped
+from msgs_util.convert import point_cloud
 from msgs_util.session import reading, recover as recover_mod
 from msgs_util.session.definitions import (DEFINITION_SEPARATOR, DefinitionError, check_definition,
                                            message_definition)

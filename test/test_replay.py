@@ -20,8 +20,8 @@ from rcl_interfaces.msg import Log
 from rclpy.experimental import EventsExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
+from support import pose_stamped, wrench_stamped
 
-from msgs_util.convert import pose_stamped, wrench_stamped
 from msgs_util.session.qos_yaml import qos_profiles_yaml
 from msgs_util.session.recording import SessionWriter
 

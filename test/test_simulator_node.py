@@ -24,12 +24,12 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
+from support import pose_stamped, spin_until, wrench_stamped_from_msg
 from visualization_msgs.msg import Marker, MarkerArray
 
 from haptic_anatomy.simulator_node import Simulator
-from msgs_util.convert import point_cloud_arrays, pose_stamped, stamp_ns, wrench_stamped_from_msg
-from msgs_util.nodes import (EVENT_LOG_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS,
-                             spin_until)
+from msgs_util.convert import point_cloud_arrays, stamp_ns
+from msgs_util.nodes import EVENT_LOG_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.geometry.tools import ToolConfigError

@@ -13,6 +13,7 @@ from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from support import spin_until, wrench_stamped, wrench_stamped_from_msg
 
 from haptic_anatomy.demo.probe import node_parameters, probe_target
 from haptic_anatomy.simulator_node import default_scene
@@ -20,8 +21,8 @@ from haptic_bridge.bridge_node import HapticBridge
 from haptic_bridge.mapping import DeviceMapping
 from haptic_bridge.virtual_device import (IDENTITY, HandModel, ProbingPattern, TrajectoryPattern,
                                           VirtualDevice, VirtualDeviceError)
-from msgs_util.convert import pose_from_msg, wrench_stamped, wrench_stamped_from_msg
-from msgs_util.nodes import STREAM_QOS, ParameterError, spin_until
+from msgs_util.convert import pose_from_msg
+from msgs_util.nodes import STREAM_QOS, ParameterError
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.headless.trajectory import TrajectoryError, read_trajectory
 
