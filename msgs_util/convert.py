@@ -6,13 +6,11 @@ messages, whose int32 seconds hold -2**31 s to 2**31 s - 1 ns: every encoder ref
 outside with :class:`MessageError`, as it refuses any value its field cannot hold); frames are
 named by the caller.
 
-Costs (``bench/convert.py``, 5000 points, this 2-core machine, noisy): a PointCloud2 about
-35 us to build and 15 us to serialise. For the organ surfaces, ``geometry_msgs/Point`` objects
-are the bottleneck: 4.2 ms to build a 5000-point marker, 1.4 ms even when the Points are cached
-and updated, plus 2.4 ms for rclpy to serialise them at publish. :class:`MarkerArrayEncoder`
-instead writes the CDR bytes of the whole MarkerArray with numpy (about 50 us, nothing left to
-serialise), which ``Publisher.publish(bytes)`` sends as they are and every ROS 2 reader (rclpy,
-RViz2, Foxglove, rosbag2) decodes as a ``visualization_msgs/MarkerArray``.
+The haptic-rate stamped messages (:class:`StampedCodec`) and the organ surfaces
+(:class:`MarkerArrayEncoder`) are written as CDR bytes with numpy and :mod:`struct`, which
+``Publisher.publish(bytes)`` sends as they are and every ROS 2 reader (rclpy, RViz2, Foxglove,
+rosbag2) decodes as the message; building message objects costs far more (measured figures in
+docs/sessions.md).
 """
 from __future__ import annotations
 
@@ -288,7 +286,7 @@ def point_cloud(positions: np.ndarray, organ_ids: np.ndarray, stamp: int, frame_
                       is_dense=bool(np.isfinite(positions.sum())))  # a sum is finite iff all are
     msg.header.stamp = time_msg(stamp)
     msg.header.frame_id = frame_id
-    msg.data = buffer.tobytes()  # bytes, not a memoryview: ~250x faster (MEASURED.md)
+    msg.data = buffer.tobytes()  # bytes, not a memoryview: ~1000x faster (docs/sessions.md)
     return msg
 
 

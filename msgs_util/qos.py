@@ -1,8 +1,8 @@
 """QoS profiles <-> the dicts of rosbag2's ``offered_qos_profiles`` metadata.
 
 The recorder writes the publishers' profiles of each topic (:func:`profile_dict`, then
-:func:`.session.qos_yaml.qos_profiles_yaml`); replay reads them back into the profile to publish with
-(:func:`publisher_qos`), as ``ros2 bag play`` does.
+:func:`.session.qos_yaml.qos_profiles_yaml`); replay reads them back into the profile to publish
+with (:func:`publisher_qos`), as ``ros2 bag play`` does (docs/sessions.md).
 """
 from __future__ import annotations
 
@@ -35,8 +35,8 @@ def _policy(kind: type[enum.Enum], value: Any, topic: str, key: str) -> enum.Enu
 def publisher_qos(topic: str, profiles: list[dict]) -> QoSProfile:
     """QoS profile to replay ``topic`` with, from its recorded offered_qos_profiles, as
     :func:`.session.reading.offered_qos` gives them (every key present:
-    :func:`.session.qos_yaml.parse_qos_profiles`). InputError naming the topic and the key for a value
-    that is no policy, or no duration (not sec and nsec, negative, or beyond int64 ns)."""
+    :func:`.session.qos_yaml.parse_qos_profiles`). InputError naming the topic and the key for a
+    value that is no policy, or no duration (not sec and nsec, negative, or beyond int64 ns)."""
     agree = bool(profiles) and all(
         {k: p[k] for k in _MATCHING} == {k: profiles[0][k] for k in _MATCHING}
         for p in profiles)
@@ -70,8 +70,8 @@ def publisher_qos(topic: str, profiles: list[dict]) -> QoSProfile:
 
 
 def profile_dict(qos: QoSProfile) -> dict[str, Any]:
-    """A QoS profile in the form :func:`.session.qos_yaml.qos_profiles_yaml` writes (rmw policy names,
-    durations as (sec, nsec))."""
+    """A QoS profile in the form :func:`.session.qos_yaml.qos_profiles_yaml` writes (rmw policy
+    names, durations as (sec, nsec))."""
     def duration(d: Duration) -> tuple[int, int]:
         return divmod(d.nanoseconds, NS_PER_S)
     return {'history': qos.history.name.lower(), 'depth': qos.depth,

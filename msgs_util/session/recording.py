@@ -90,7 +90,7 @@ class _Stats:
 
 
 class SessionWriter:
-    """One MCAP session file being written (see the module docstring for the layout).
+    """One MCAP session file being written (its layout: docs/sessions.md).
 
     path : new file (an existing one is refused); its name goes into the rosbag2 metadata
     chunk_period_s : s, a chunk is closed this long after its first message (:meth:`flush_if_due`);

@@ -6,16 +6,9 @@ off, and writes what it kept to OUT (default ``FILE-stem.recovered.mcap``) as a 
 the same schemas, channels, metadata, attachments and chunk boundaries, with indexes, statistics
 and summary. FILE itself is never modified.
 
-Where the schemas, channels, metadata and attachments come from: a complete file whose summary is
-intact (its CRC matches) has the only trustworthy copies of the schemas and channels there (their
-records in the data section have no CRC), and its indexes locate the metadata records and the
-attachments (each checked by its CRC); only the messages come from the scan then, so a complete file
-loses just its corrupt chunks. A file without a usable summary (a killed recorder: the usual case)
-has them from the scan, which resumes at the next record after a damaged one; there, each of these
-is reported and mended: a schema whose text is no longer a message definition
-(:func:`.definitions.check_definition`) is replaced by the definition installed here, a channel
-whose schema is lost gets the installed definition of the type its ``topic_type_hash`` names, and
-a channel whose ``offered_qos_profiles`` is not a YAML list of QoS profiles is written without it.
+Schemas, channels, metadata and attachments come from an intact summary where there is one, else
+from the scan; a schema, channel or QoS text that the scan finds damaged is reported and mended
+(docs/sessions.md says how and why).
 """
 from __future__ import annotations
 

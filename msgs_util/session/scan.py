@@ -72,9 +72,9 @@ def _lengths(data: np.ndarray, at: np.ndarray) -> np.ndarray:
 
 def _next_record_start(buf, after: int, size: int) -> int | None:
     """Offset of the first record after ``after`` that :func:`scan` can resume at: one of
-    _RESUME_OPCODES whose body decodes exactly (:func:`_decode_exact`), followed by the header of
-    a record of a known type, by a header cut off at the end of the file, or by the end itself.
-    None if there is none. Numpy sifts the candidates a window at a time."""
+    _RESUME_OPCODES whose body decodes exactly (:func:`.reading._decode_exact`), followed by the
+    header of a record of a known type, by a header cut off at the end of the file, or by the end
+    itself. None if there is none. Numpy sifts the candidates a window at a time."""
     data = np.frombuffer(buf, np.uint8)
     last = size - 9  # the last offset a record header fits at
     for first in range(after + 1, last + 1, _RESUME_WINDOW):
@@ -101,9 +101,9 @@ def _next_record_start(buf, after: int, size: int) -> int | None:
 def _scanned(buf, opcode: int, start: int, stop: int) -> McapRecord | Message | int | None:
     """What :func:`scan` makes of a record: a Message; for a message index, the number of its
     entries (checked by arithmetic, as :func:`.reading._indexed` does: decoding each entry cost
-    most of a scan); a chunk decoded (:func:`_chunk_content` checks its size and CRC); any other
-    record decoded exactly; None for a private one. _Damaged if it does not decode or does not
-    belong in a data section."""
+    most of a scan); a chunk decoded (:func:`.reading._chunk_content` checks its size and CRC);
+    any other record decoded exactly; None for a private one. _Damaged if it does not decode or
+    does not belong in a data section."""
     if opcode >= 0x80:
         return None
     if opcode not in _DATA_SECTION_OPCODES:
