@@ -23,6 +23,7 @@ import math
 import signal
 import sys
 import threading
+import time
 from typing import Any, Callable, Sequence
 
 import rclpy
