@@ -1,5 +1,5 @@
-# Default grading rubric of `haptic-anatomy grade` (haptic_anatomy/grading/grade.py), for the organs of the
-# default scene (config/scenes/default.yaml): liver, gallbladder, kidney.
+# Default grading rubric of `haptic-anatomy grade` (haptic_anatomy/grading/rubric.py), for the
+# organs of the default scene (config/scenes/default.yaml): liver, gallbladder, kidney.
 #
 # Schema (every field optional; SI units, named in the keys; an unknown field is an error):
 #   name                  text, shown in the reports (default: the file's name)
