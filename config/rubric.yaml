@@ -16,8 +16,9 @@
 #                             safe force for at most this in total (needs safe_force_n)
 #     min_contact_s           s >= 0: item "contact_time", the organ is a target: it is touched
 #                             for at least this in total
-#   An organ of the rubric that the session does not have counts as never touched (warned);
-#   an organ of the session that the rubric does not name has no safe force (warned).
+#   The items of an organ of the rubric that the session's scene does not have are not
+#   applicable ("n/a": neither passed nor evaluated; warned); an organ of the session that the
+#   rubric does not name has no safe force (warned).
 # A session passes if every item that could be evaluated passes (smoothness is not evaluated
 # when the tool never moved). The forces are those of the tissue on the tool (physics_step),
 # before the device's own clamps (config/bridge.yaml: peak_force 3.3 N).

@@ -233,6 +233,33 @@ def test_rubric_items_pass_and_fail_as_their_limits_say(report):
     assert (report['items_passed'], report['items_evaluated']) == (4, 6)
 
 
+def test_items_of_an_organ_the_scene_lacks_are_not_applicable(known, tmp_path, capsys):
+    # the spleen is not in the session's scene: its items neither pass nor fail nor count
+    rubric = tmp_path / 'rubric.yaml'
+    rubric.write_text(yaml.safe_dump({**RUBRIC, 'organs': {
+        **RUBRIC['organs'], 'spleen': {'safe_force_n': 1.0, 'max_time_above_safe_s': 0.5,
+                                       'min_contact_s': 1.0}}}))
+    report = grade.grade_session(known, rubric)
+    spleen = [i for i in report['items'] if i.get('organ') == 'spleen']
+    assert [(i['item'], i['value'], i['passed'], i['applicable']) for i in spleen] == [
+        ('time_above_safe_force', None, None, False), ('contact_time', None, None, False)]
+    assert all(i['applicable'] for i in report['items'] if i.get('organ') != 'spleen')
+    assert (report['items_passed'], report['items_evaluated']) == (4, 6)
+    assert any('spleen, which is not in this session' in w for w in report['warnings'])
+    assert report_json(report) == report_json(grade.grade_session(known, rubric))
+    other = write_session(tmp_path / 'other.mcap', session_id='other', n=1500)
+    out = tmp_path / 'out'
+    assert cli.main(['grade', str(known), str(other), '--rubric', str(rubric),
+                     '--out', str(out)]) == 0
+    page = (out / 'known.html').read_text()
+    assert page.count('<span class="na">n/a</span>') == 2 and '2 not applicable' in page
+    with open(out / 'sessions.csv', newline='') as f:
+        rows = list(csv.DictReader(f))
+    assert [(r['item_spleen_contact_time'], r['item_liver_time_above_safe_force'],
+             r['item_duration']) for r in rows] == [('n/a', 'fail', 'fail'),
+                                                    ('n/a', 'pass', 'pass')]
+
+
 def test_a_session_without_contact_grades_to_zero_contact(tmp_path, rubric_file):
     report = grade.grade_session(write_session(tmp_path / 'idle.mcap', n=400), rubric_file)
     assert report['contact'] == {'time_s': 0.0, 'contacts': 0}

@@ -23,7 +23,7 @@ from soft_tissue_sim import __version__
 from .metrics import attribute_steps, episodes, nearest, step_durations, tool_track, weighted
 from .output import rounded
 from .report import ReportData
-from .rubric import Rubric, default_rubric_path, load_rubric, rubric_items
+from .rubric import Rubric, default_rubric_path, evaluated, load_rubric, rubric_items
 from .session import frame_positions, read_session
 
 #: Format tag of the JSON report.
@@ -81,7 +81,7 @@ def grade(path: str | os.PathLike, rubric: Rubric) -> Graded:
             'max_indentation_m': float(indentation[o])}
     track = tool_track(tool_t, session.tool_positions)
     items = rubric_items(rubric, duration, peak, track.smoothness_sparc, organs, warnings)
-    evaluated = [i['passed'] for i in items if i['passed'] is not None]
+    verdicts = evaluated(items)
     meta = session.metadata
     report = {
         'format': REPORT_FORMAT,
@@ -92,8 +92,8 @@ def grade(path: str | os.PathLike, rubric: Rubric) -> Graded:
             'scene_sha256', 'started_at_ns')},
         'grader_version': __version__,
         'rubric': {'name': rubric.name, 'sha256': rubric.sha256},
-        'passed': all(evaluated),
-        'items_passed': sum(evaluated), 'items_evaluated': len(evaluated),
+        'passed': all(verdicts),
+        'items_passed': sum(verdicts), 'items_evaluated': len(verdicts),
         'duration_s': duration,
         'physics_steps': len(t), 'particle_frames': len(frame_t), 'dt_s': session.dt_s,
         'force': {'peak_n': peak, 'peak_time_s': float(t[peak_index]), 'mean_n': mean,

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 from soft_tissue_sim.errors import InputError
 
-from .report import render_html
+from .report import render_html, verdict
 
 if TYPE_CHECKING:
     from .grade import Graded
@@ -52,11 +52,15 @@ def _csv_row(report: dict[str, Any]) -> dict[str, Any]:
     for organ, metrics in report['organs'].items():
         for key in ('contact_time_s', 'contacts', 'time_above_safe_s', 'max_indentation_m'):
             row[f'{organ}_{key}'] = metrics[key]
+    for item in report['items']:
+        name = f'{item["organ"]}_{item["item"]}' if 'organ' in item else item['item']
+        row[f'item_{name}'] = verdict(item)
     return row
 
 
 def sessions_csv(reports: Sequence[dict[str, Any]]) -> str:
-    """CSV text, one row per report; organ columns are the union over the sessions."""
+    """CSV text, one row per report; organ and item columns (``item_[<organ>_]<item>``: pass,
+    fail, n/a or empty, not evaluated) are the union over the sessions."""
     rows = [_csv_row(r) for r in reports]
     columns = list(dict.fromkeys(key for row in rows for key in row))
     out = io.StringIO()

@@ -199,10 +199,18 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return f'<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
 
 
-def _verdict(passed: bool | None) -> str:
-    if passed is None:
-        return '<span class="na">not evaluated</span>'
-    return '<span class="pass">pass</span>' if passed else '<span class="fail">fail</span>'
+def verdict(item: dict[str, Any]) -> str | None:
+    """'pass', 'fail', 'n/a' (not applicable) or None (not evaluated) of a report's item."""
+    if not item['applicable']:
+        return 'n/a'
+    return None if item['passed'] is None else 'pass' if item['passed'] else 'fail'
+
+
+def _verdict(word: str | None) -> str:
+    """A verdict ('pass', 'fail', 'n/a' or None: not evaluated) as HTML."""
+    if word in ('pass', 'fail'):
+        return f'<span class="{word}">{word}</span>'
+    return f'<span class="na">{word or "not evaluated"}</span>'
 
 
 _STYLE = """
@@ -249,7 +257,7 @@ def render_html(report: dict[str, Any], data: ReportData) -> str:
          for name, m in report['organs'].items()])
     items = _table(('rubric item', 'value', 'limit', 'result'),
                    [(e(i['text']), _fmt(i['value']), f'{e(i["comparison"])} {_fmt(i["limit"])}',
-                     _verdict(i['passed'])) for i in report['items']]) if report['items'] \
+                     _verdict(verdict(i))) for i in report['items']]) if report['items'] \
         else '<p>The rubric has no items.</p>'
     warnings = ('<ul>' + ''.join(f'<li>{e(w)}</li>' for w in report['warnings']) + '</ul>'
                 if report['warnings'] else '<p>None.</p>')
@@ -260,13 +268,16 @@ def render_html(report: dict[str, Any], data: ReportData) -> str:
                ('Organs at the peak force', peak_picture(data))]
     plots = ''.join(f'<h2>{title}</h2><img alt="{e(title)}" src="{uri}">'
                     for title, uri in figures)
-    verdict = _verdict(report['passed'])
+    overall = _verdict('pass' if report['passed'] else 'fail')
+    not_applicable = sum(not i['applicable'] for i in report['items'])
+    counted = f'{report["items_passed"]}/{report["items_evaluated"]} rubric items' + (
+        f'; {not_applicable} not applicable' if not_applicable else '')
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8">
 <title>Session {e(report['session_id'])}</title><style>{_STYLE}</style></head>
 <body>
-<h1>Session {e(report['session_id'])}: {verdict}
-({report['items_passed']}/{report['items_evaluated']} rubric items)</h1>
+<h1>Session {e(report['session_id'])}: {overall}
+({counted})</h1>
 <p>File {e(report['source']['file'])}; software {_fmt(session['software_version'] or None)};
 model {_fmt(session['model_hash'][:12] or None)}; scene {_fmt(session['scene_attachment'] or None)};
 rubric {e(report['rubric']['name'])}; graded by haptic_anatomy {e(report['grader_version'])}.</p>

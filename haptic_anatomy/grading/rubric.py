@@ -132,15 +132,22 @@ def load_rubric(path: str | os.PathLike) -> Rubric:
 
 
 def _item(item: str, value: float | None, limit: float, at_most: bool, text: str,
-          organ: str | None = None) -> dict[str, Any]:
+          organ: str | None = None, applicable: bool = True) -> dict[str, Any]:
     """One rubric item, judged on the value as the report gives it (rounded: a sum of 300 steps
-    of 1 ms is 0.30000000000000004 s, and must pass a limit of 0.3 s)."""
-    value = rounded(value)
+    of 1 ms is 0.30000000000000004 s, and must pass a limit of 0.3 s). ``passed`` is None for
+    an item not evaluated (its value is None) and for one not applicable (about an organ the
+    session does not have)."""
+    value = rounded(value) if applicable else None
     passed = None if value is None else bool(value <= limit if at_most else value >= limit)
     entry = {'item': item} if organ is None else {'item': item, 'organ': organ}
     entry.update({'value': value, 'limit': limit, 'comparison': '<=' if at_most else '>=',
-                  'passed': passed, 'text': text})
+                  'passed': passed, 'applicable': applicable, 'text': text})
     return entry
+
+
+def evaluated(items: list[dict[str, Any]]) -> list[bool]:
+    """The verdicts of the items that count: applicable and evaluated."""
+    return [i['passed'] for i in items if i['applicable'] and i['passed'] is not None]
 
 
 def rubric_items(rubric: Rubric, duration: float, peak: float, smoothness: float | None,
@@ -148,7 +155,8 @@ def rubric_items(rubric: Rubric, duration: float, peak: float, smoothness: float
                  ) -> list[dict[str, Any]]:
     """The rubric's items judged on a session's duration (s), peak force (N), smoothness
     (SPARC, None without a movement) and organ metrics (organ -> the report's organ entry);
-    appends to ``warnings`` what could not be judged."""
+    an item about an organ not in ``organs`` is not applicable. Appends to ``warnings`` what
+    could not be judged."""
     items = []
     if rubric.max_duration_s is not None:
         items.append(_item('duration', duration, rubric.max_duration_s, True,
@@ -163,18 +171,21 @@ def rubric_items(rubric: Rubric, duration: float, peak: float, smoothness: float
             warnings.append('smoothness not evaluated: the tool made no movement')
     for organ, rule in rubric.organs.items():
         metrics = organs.get(organ)
-        if metrics is None:
-            warnings.append(f'the rubric names organ {organ}, which is not in this session')
+        present = metrics is not None
+        if not present:
+            warnings.append(f'the rubric names organ {organ}, which is not in this session '
+                            '(its items are not applicable)')
         if rule.max_time_above_safe_s is not None:
             items.append(_item(
-                'time_above_safe_force', metrics['time_above_safe_s'] if metrics else 0.0,
+                'time_above_safe_force', metrics['time_above_safe_s'] if present else None,
                 rule.max_time_above_safe_s, True,
                 f'{organ}: at most {rule.max_time_above_safe_s:g} s above '
-                f'{rule.safe_force_n:g} N', organ))
+                f'{rule.safe_force_n:g} N', organ, present))
         if rule.min_contact_s is not None:
-            items.append(_item('contact_time', metrics['contact_time_s'] if metrics else 0.0,
+            items.append(_item('contact_time', metrics['contact_time_s'] if present else None,
                                rule.min_contact_s, False,
-                               f'{organ}: at least {rule.min_contact_s:g} s in contact', organ))
+                               f'{organ}: at least {rule.min_contact_s:g} s in contact', organ,
+                               present))
     return items
 
 
