@@ -117,7 +117,8 @@ def frames(n: int = N_STEPS) -> list[tuple[int, np.ndarray, np.ndarray]]:
 
 def write_session(path: Path, *, session_id: str = 'known', n: int = N_STEPS,
                   metadata: dict | None = None, topics=None, forces: np.ndarray | None = None,
-                  stamps: np.ndarray | None = None, received: np.ndarray | None = None) -> Path:
+                  stamps: np.ndarray | None = None, received: np.ndarray | None = None,
+                  parameters: dict | None = None) -> Path:
     """The known session as the recorder writes it (real messages, serialised by rclpy).
 
     metadata : replaces the session metadata (None: the default of format 1)
@@ -125,6 +126,7 @@ def write_session(path: Path, *, session_id: str = 'known', n: int = N_STEPS,
     forces : (n, 3) N, instead of the known session's; stamps, received : (n,) int ns, the
     header stamps and receive times of step k and of the tool pose and particle frame sent with
     it (default: 1 kHz from T0, received 0.2 ms later)
+    parameters : the simulator's recorded parameters (None: dt 1 ms, physics_rate 1 kHz)
     """
     forces = step_forces(n) if forces is None else forces
     poses = tool_positions(n)
@@ -144,7 +146,8 @@ def write_session(path: Path, *, session_id: str = 'known', n: int = N_STEPS,
         writer.add_metadata(SESSION_METADATA, {'session_id': session_id, 'session_format': '1',
                                                'software_version': '0.1.0', 'model_hash': 'ab'}
                             if metadata is None else metadata)
-        writer.add_metadata('parameters:/simulator', {'dt': '0.001'})
+        writer.add_metadata('parameters:/simulator', {'dt': '0.001', 'physics_rate': '1000.0'}
+                            if parameters is None else parameters)
 
         def add(topic: str, stamp: int, msg, sequence: int = 0, log: int | None = None) -> None:
             if topic in ch:
@@ -258,6 +261,40 @@ def test_items_of_an_organ_the_scene_lacks_are_not_applicable(known, tmp_path, c
     assert [(r['item_spleen_contact_time'], r['item_liver_time_above_safe_force'],
              r['item_duration']) for r in rows] == [('n/a', 'fail', 'fail'),
                                                     ('n/a', 'pass', 'pass')]
+
+
+def test_the_physics_rate_reached_is_graded_and_a_slow_one_warned(known, report, tmp_path,
+                                                                  rubric_file):
+    assert (report['physics_rate_hz'], report['physics_target_hz'],
+            report['real_time_factor']) == (1000.0, 1000.0, 1.0)
+    assert not any('physics reached' in w for w in report['warnings'])
+    # steps received every 2 ms: half the configured rate, the tissue at half real time
+    slow = write_session(tmp_path / 'slow.mcap', session_id='slow', n=1500,
+                         received=T0 + np.arange(1500) * 2 * MS)
+    graded = grade.grade_session(slow, rubric_file)
+    assert (graded['physics_rate_hz'], graded['real_time_factor']) == (500.0, 0.5)
+    warning, = [w for w in graded['warnings'] if 'physics reached' in w]
+    assert '500 of its 1000 Hz' in warning and 'linear contact model' in warning
+    # a pause of 5 s (no step) is not slow physics
+    received = T0 + np.arange(1500) * MS
+    received[700:] += 5000 * MS
+    paused = grade.grade_session(write_session(tmp_path / 'paused.mcap', n=1500,
+                                               received=received), rubric_file)
+    assert paused['physics_rate_hz'] == pytest.approx(1499 / 1.598, rel=1e-5)
+    assert not any('physics reached' in w for w in paused['warnings'])
+    # no physics_rate recorded: the rate is given, not compared
+    bare = grade.grade_session(write_session(tmp_path / 'bare.mcap', n=1500,
+                                             parameters={'dt': '0.001'}), rubric_file)
+    assert (bare['physics_rate_hz'], bare['physics_target_hz']) == (1000.0, None)
+    assert any('no valid simulator parameter physics_rate' in w for w in bare['warnings'])
+    out = tmp_path / 'out'
+    assert cli.main(['grade', str(known), str(slow), '--rubric', str(rubric_file),
+                     '--out', str(out)]) == 0
+    assert 'physics rate reached' in (out / 'slow.html').read_text()
+    with open(out / 'sessions.csv', newline='') as f:
+        rows = list(csv.DictReader(f))
+    assert [(r['physics_rate_hz'], r['real_time_factor']) for r in rows] == [
+        ('1000.0', '1.0'), ('500.0', '0.5')]
 
 
 def test_a_session_without_contact_grades_to_zero_contact(tmp_path, rubric_file):

@@ -20,7 +20,8 @@ from scipy.spatial import cKDTree
 from msgs_util.convert import NS_PER_S
 from soft_tissue_sim import __version__
 
-from .metrics import attribute_steps, episodes, nearest, step_durations, tool_track, weighted
+from .metrics import (attribute_steps, episodes, nearest, step_durations, step_rate, tool_track,
+                      weighted)
 from .output import rounded
 from .report import ReportData
 from .rubric import Rubric, default_rubric_path, evaluated, load_rubric, rubric_items
@@ -28,6 +29,9 @@ from .session import frame_positions, read_session
 
 #: Format tag of the JSON report.
 REPORT_FORMAT = 'haptic_anatomy_grade 1'
+#: A session whose physics reached less than this fraction of the simulator's physics_rate is
+#: warned about (what it means for the student: ``docs/grading.md``, "Physics rate").
+RATE_WARNING_FRACTION = 0.9
 
 
 @dataclass
@@ -79,6 +83,13 @@ def grade(path: str | os.PathLike, rubric: Rubric) -> Graded:
             'time_above_safe_s': None if safe is None else float(w[held & (magnitude > safe)]
                                                                  .sum()),
             'max_indentation_m': float(indentation[o])}
+    rate, target = step_rate(t), session.physics_rate_hz
+    factor = None if rate is None else rate * session.dt_s
+    if rate is not None and target is not None and rate < RATE_WARNING_FRACTION * target:
+        warnings.append(f'the physics reached {rate:.0f} of its {target:g} Hz (real-time factor '
+                        f'{factor:.2f}), below {RATE_WARNING_FRACTION:g} of its rate: the force '
+                        'between physics steps came from the linear contact model and the '
+                        'tissue ran slower than real time')
     track = tool_track(tool_t, session.tool_positions)
     items = rubric_items(rubric, duration, peak, track.smoothness_sparc, organs, warnings)
     verdicts = evaluated(items)
@@ -96,6 +107,7 @@ def grade(path: str | os.PathLike, rubric: Rubric) -> Graded:
         'items_passed': sum(verdicts), 'items_evaluated': len(verdicts),
         'duration_s': duration,
         'physics_steps': len(t), 'particle_frames': len(frame_t), 'dt_s': session.dt_s,
+        'physics_rate_hz': rate, 'physics_target_hz': target, 'real_time_factor': factor,
         'force': {'peak_n': peak, 'peak_time_s': float(t[peak_index]), 'mean_n': mean,
                   'rms_n': rms, 'contact_mean_n': contact_mean, 'contact_rms_n': contact_rms},
         'contact': {'time_s': float(w[in_contact].sum()), 'contacts': len(contacts)},

@@ -1,4 +1,4 @@
-"""Metrics of a graded session, numpy-first: step durations, contact runs and their organs,
+"""Metrics of a graded session, numpy-first: step durations and rate, contact runs and their organs,
 weighted force statistics, the filtered tool track (path length, speeds) and its smoothness
 (SPARC: Balasubramanian et al., J NeuroEng Rehabil 12:112, 2015).
 
@@ -45,6 +45,14 @@ def step_durations(t: np.ndarray, dt: float) -> np.ndarray:
     if not len(t):
         return np.zeros(0)
     return np.append(np.minimum(np.diff(t), MAX_CONTACT_GAP_S), dt)
+
+
+def step_rate(t: np.ndarray) -> float | None:
+    """Hz, the physics steps per second reached: the reciprocal of the mean interval between
+    consecutive steps, each at most MAX_CONTACT_GAP_S (a pause is not slow physics); None
+    without an interval. t : (n,) sorted step times, s."""
+    total = float(np.minimum(np.diff(t), MAX_CONTACT_GAP_S).sum()) if len(t) > 1 else 0.0
+    return (len(t) - 1) / total if total > 0 else None
 
 
 def runs(flags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

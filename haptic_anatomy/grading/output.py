@@ -42,6 +42,8 @@ def _csv_row(report: dict[str, Any]) -> dict[str, Any]:
     row = {'session_id': report['session_id'], 'file': report['source']['file'],
            'passed': report['passed'], 'items_passed': report['items_passed'],
            'items_evaluated': report['items_evaluated'], 'duration_s': report['duration_s'],
+           'physics_rate_hz': report['physics_rate_hz'],
+           'real_time_factor': report['real_time_factor'],
            'peak_force_n': report['force']['peak_n'], 'mean_force_n': report['force']['mean_n'],
            'rms_force_n': report['force']['rms_n'], 'contact_time_s': report['contact']['time_s'],
            'contacts': report['contact']['contacts'],

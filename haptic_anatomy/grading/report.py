@@ -233,6 +233,10 @@ def render_html(report: dict[str, Any], data: ReportData) -> str:
         ('duration (s)', _fmt(report['duration_s'], digits=2)),
         ('physics steps / particle frames', f'{report["physics_steps"]} / '
                                             f'{report["particle_frames"]}'),
+        ('physics rate reached / configured (Hz), real-time factor',
+         f'{_fmt(report["physics_rate_hz"], digits=1)} / '
+         f'{_fmt(report["physics_target_hz"], digits=1)}, '
+         f'{_fmt(report["real_time_factor"], digits=3)}'),
         ('contact time (s)', _fmt(contact['time_s'], digits=2)),
         ('contacts', _fmt(contact['contacts'])),
         ('peak force (N), at (s)', f'{_fmt(force["peak_n"])}, {_fmt(force["peak_time_s"])}'),

@@ -58,13 +58,15 @@ class Session:
     contact), frame_indentation (f, k) m: the particle frames in receive order;
     rest_positions (p, 3) m, rest_organs (p,) organ index; organ_names, organ_colors (k, 4);
     surfaces: per organ (t, 3) int, rest particle index of each triangle corner;
-    dt_s: the simulator's step; events: event name -> count; warnings: text.
+    dt_s: the simulator's step; physics_rate_hz: its configured steps per wall second (None if
+    not recorded); events: event name -> count; warnings: text.
     """
     path: Path
     summary: Summary
     metadata: dict[str, str]
     session_id: str
     dt_s: float
+    physics_rate_hz: float | None
     step_times: np.ndarray
     step_forces: np.ndarray
     tool_times: np.ndarray
@@ -108,20 +110,35 @@ def _session_id(meta: dict[str, str], path: Path) -> str:
     return safe or 'session'
 
 
-def _step_dt(summary: Summary, times: np.ndarray, warnings: list[str]) -> float:
-    """The simulator's ``dt`` (s) from its parameters, else the median step interval."""
+def _positive(parameters: dict, name: str) -> float | None:
+    """A recorded parameter as a finite number > 0, else None."""
     try:
-        dt = float(recorded_parameters(summary, 'simulator')['dt'])
-    except (RecordingFileError, KeyError, ValueError, TypeError):
-        dt = None
-    if dt is not None and math.isfinite(dt) and dt > 0:
-        return dt
+        value = float(parameters[name])
+    except (KeyError, ValueError, TypeError):
+        return None
+    return value if math.isfinite(value) and value > 0 else None
+
+
+def _simulator_timing(summary: Summary, times: np.ndarray,
+                      warnings: list[str]) -> tuple[float, float | None]:
+    """The simulator's ``dt`` (s; else the median step interval) and ``physics_rate`` (Hz;
+    else None) from its recorded parameters, with a warning for each that is not recorded."""
+    try:
+        parameters = recorded_parameters(summary, 'simulator')
+    except RecordingFileError:
+        parameters = {}
+    dt, rate = _positive(parameters, 'dt'), _positive(parameters, 'physics_rate')
+    if rate is None:
+        warnings.append('no valid simulator parameter physics_rate in the recording: the '
+                        'physics rate reached is not compared with it')
+    if dt is not None:
+        return dt, rate
     steps = np.diff(times)
     steps = steps[steps > 0]
     dt = float(np.median(steps)) / NS_PER_S if len(steps) else 1e-3
     warnings.append(f'no valid simulator parameter dt in the recording: a step is taken as '
                     f'{dt:g} s (the median interval)')
-    return dt
+    return dt, rate
 
 
 def _surfaces(markers: MarkerArray, rest: np.ndarray, organs: int,
@@ -267,9 +284,10 @@ def read_session(path: str | os.PathLike) -> Session:
     if not frame_times:
         raise SessionError(f'{path}: no readable /particles frame: nothing to grade')
     frame_order = np.argsort(np.asarray(frame_times, np.int64), kind='stable')
+    dt, rate = _simulator_timing(summary, step_times, warnings)
     return Session(
         path=path, summary=summary, metadata=meta, session_id=_session_id(meta, path),
-        dt_s=_step_dt(summary, step_times, warnings), step_times=step_times,
+        dt_s=dt, physics_rate_hz=rate, step_times=step_times,
         step_forces=step_forces, tool_times=tool_times,
         tool_positions=tool_positions, tool_frames=pose_arrays.frame_ids,
         frame_times=np.asarray(frame_times, np.int64)[frame_order],
