@@ -472,6 +472,28 @@ def test_cli_writes_identical_json_twice_self_contained_html_and_a_csv(known, ru
     assert float(rows[1]['duration_s']) == 1.5
 
 
+def test_reports_of_files_of_one_session_do_not_overwrite_each_other(rubric_file, tmp_path):
+    # a session and its recovered copy keep the session id; files of one name in two folders
+    session = write_session(tmp_path / 'x.mcap', session_id='x', n=1500)
+    recovered = write_session(tmp_path / 'x.recovered.mcap', session_id='x', n=1000)
+    (tmp_path / 'b').mkdir()
+    elsewhere = write_session(tmp_path / 'b' / 'x.mcap', session_id='y', n=500)
+    out = tmp_path / 'out'
+    assert cli.main(['grade', str(session), str(recovered), str(elsewhere),
+                     str(tmp_path / 'b' / '..' / 'x.mcap'),     # x.mcap again: graded once
+                     '--rubric', str(rubric_file), '--out', str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        'sessions.csv', 'x-2.html', 'x-2.json', 'x.html', 'x.json', 'x.recovered.html',
+        'x.recovered.json']
+    steps = {name: json.loads((out / f'{name}.json').read_text())['physics_steps']
+             for name in ('x', 'x.recovered', 'x-2')}
+    assert steps == {'x': 1500, 'x.recovered': 1000, 'x-2': 500}
+    with open(out / 'sessions.csv', newline='') as f:
+        rows = list(csv.DictReader(f))
+    assert [(r['session_id'], r['file']) for r in rows] == [
+        ('x', 'x.mcap'), ('x', 'x.recovered.mcap'), ('y', 'x.mcap')]
+
+
 def test_default_rubric_covers_the_default_scene(known):
     scene = yaml.safe_load((REPO / 'config/scenes/default.yaml').read_text())
     rubric = load_rubric(default_rubric_path())

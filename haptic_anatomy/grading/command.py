@@ -1,5 +1,6 @@
 """``haptic-anatomy grade FILE... [--rubric R.yaml] [--out DIR]``: grade session files into
-``<out>/<session_id>.json`` and ``.html``, and ``<out>/sessions.csv`` for several files.
+``<out>/<name>.json`` and ``.html``, named after each file (its stem; ``-2``, ``-3``... for
+files of one name from several folders), and ``<out>/sessions.csv`` for several files.
 """
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from pathlib import Path
 from soft_tissue_sim.errors import InputError
 
 from .grade import grade
-from .output import sessions_csv, write_reports, write_text
+from .output import report_name, sessions_csv, write_reports, write_text
 from .rubric import default_rubric_path, load_rubric
 
 
@@ -18,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--rubric', default=None, metavar='RUBRIC.yaml',
                         help=f'rubric (default: {default_rubric_path()})')
     parser.add_argument('--out', default='.', metavar='DIR',
-                        help='directory for <session_id>.json and .html (and sessions.csv for '
+                        help='directory for <file stem>.json and .html (and sessions.csv for '
                              'several files; default: the current directory)')
 
 
@@ -31,22 +32,24 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise InputError(f'{out}: cannot create the output directory: '
                          f'{exc.strerror or exc}') from None
-    files = list(dict.fromkeys(Path(f) for f in args.files))
-    reports, failures, written = [], [], {}
-    for path in files:
+    files: dict[Path, Path] = {}     # a file named twice is graded once
+    for f in args.files:
+        files.setdefault(Path(f).resolve(), Path(f))
+    reports, failures, names = [], [], set()
+    for path in files.values():
         try:
             graded = grade(path, rubric)
         except InputError as exc:
             failures.append(str(exc))
             continue
         report = graded.report
-        session_id = report['session_id']
-        if session_id in written:
-            failures.append(f'{path}: holds session {session_id}, as {written[session_id]} '
-                            'does: not graded twice')
-            continue
-        written[session_id] = path
-        json_path, html_path = write_reports(graded, out)
+        name = stem = report_name(report)
+        copies = 1
+        while name in names:    # files of one name from several folders
+            copies += 1
+            name = f'{stem}-{copies}'
+        names.add(name)
+        json_path, html_path = write_reports(graded, out, name)
         reports.append(report)
         print(f'{path}: {"passed" if report["passed"] else "failed"} '
               f'({report["items_passed"]}/{report["items_evaluated"]} rubric items); report '

@@ -7,6 +7,7 @@ import csv
 import io
 import json
 import math
+import re
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
@@ -80,10 +81,23 @@ def write_text(path: Path, text: str) -> None:
         raise InputError(f'{path}: cannot write: {exc.strerror or exc}') from None
 
 
-def write_reports(graded: Graded, out: Path) -> tuple[Path, Path]:
-    """Write ``<out>/<session_id>.json`` and ``.html`` of a graded session; returns their paths."""
-    session_id = graded.report['session_id']
-    json_path, html_path = out / f'{session_id}.json', out / f'{session_id}.html'
+def safe_name(text: str) -> str:
+    """``text`` as a file name: characters other than letters, digits, ``._-`` replaced by
+    ``_``, no leading dot ('session' if nothing is left)."""
+    return re.sub(r'[^A-Za-z0-9._-]', '_', text).lstrip('.') or 'session'
+
+
+def report_name(report: dict[str, Any]) -> str:
+    """The name of a session's reports: the stem of its file (a session's recovered copy
+    ``x.recovered.mcap`` keeps the session id of ``x.mcap``, not its name)."""
+    return safe_name(Path(report['source']['file']).stem)
+
+
+def write_reports(graded: Graded, out: Path, name: str | None = None) -> tuple[Path, Path]:
+    """Write ``<out>/<name>.json`` and ``.html`` of a graded session (``name``: by default
+    :func:`report_name`); returns their paths."""
+    name = report_name(graded.report) if name is None else name
+    json_path, html_path = out / f'{name}.json', out / f'{name}.html'
     write_text(json_path, report_json(graded.report))
     write_text(html_path, render_html(graded.report, graded.data))
     return json_path, html_path

@@ -12,7 +12,6 @@ import dataclasses
 import json
 import math
 import os
-import re
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +29,8 @@ from msgs_util.session.reading import (Problems, RecordingFileError, Summary, it
                                        read_channels, read_summary, recorded_parameters,
                                        session_metadata, topic_channels)
 from soft_tissue_sim.errors import InputError
+
+from .output import safe_name
 
 #: Topics grading needs (matched by their last name component), and their types.
 REQUIRED_TOPICS = {'physics_step': 'geometry_msgs/msg/WrenchStamped',
@@ -106,8 +107,7 @@ def _check_session(summary: Summary) -> tuple[dict[str, str], dict[str, int]]:
 
 def _session_id(meta: dict[str, str], path: Path) -> str:
     """The session id, safe as a file name (the file's stem if the metadata has none)."""
-    safe = re.sub(r'[^A-Za-z0-9._-]', '_', meta.get('session_id') or path.stem).lstrip('.')
-    return safe or 'session'
+    return safe_name(meta.get('session_id') or path.stem)
 
 
 def _positive(parameters: dict, name: str) -> float | None:
