@@ -16,8 +16,9 @@ from soft_tissue_sim.building.model import InterfaceInfo, Material
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.geometry.tools import CapsuleTool, MeshTool, Pose, SphereTool
 from soft_tissue_sim.physics import forces
-from soft_tissue_sim.physics.engine import (RENDER_CONE_DEGREES, Engine, EngineConfigError,
-                                            island_ranges)
+from soft_tissue_sim.physics.engine import Engine, EngineConfigError
+from soft_tissue_sim.physics.islands import island_ranges
+from soft_tissue_sim.physics.rendering import RENDER_CONE_DEGREES
 
 RADIUS = 0.006
 TOP = 0.01                      # top face of the test blocks, m

@@ -101,13 +101,10 @@ for the physics to run at 1 kHz itself.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numba
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from soft_tissue_sim.building.model import TissueModel
 from soft_tissue_sim.errors import InputError
@@ -116,29 +113,12 @@ from soft_tissue_sim.geometry.proximity import vertex_normals
 from soft_tissue_sim.geometry.tools import MAX_DISTANCE_M, Pose, Tool
 from soft_tissue_sim.jit import JIT
 
-from .forces import (ForceField, SpringNetwork, elastic_energy, gravity_forces, kinetic_energy,
-                     particle_forces, spring_active, spring_jacobian, spring_network)
-from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS, ImplicitEuler, SymplecticEuler
-
-#: Sweeps per step of the frictionless sliding of the held contact particles on the tool, and the
-#: fraction of its tangential force over the summed k + c / dt of its springs that a particle
-#: moves by in one sweep (under-relaxed Jacobi: that sum exceeds the tangential stiffness of the
-#: particle alone; held neighbours moving together can overshoot by up to 1.4 times, which
-#: still converges). Measured on the Hertz indentation (test/test_hertz.py): 3 sweeps of 0.7
-#: reach tangential equilibrium within 40 quasi-static steps, none inverting a tet. Contact-only
-#: interface springs count even while inactive, which slows the sliding of their particles.
-SLIDE_SWEEPS = 3
-SLIDE_RELAXATION = 0.7
-
-#: degrees; half-angle of the cone around the last step's force within which the local linear
-#: contact model renders (:meth:`LinearContactModel.force_at`)
-RENDER_CONE_DEGREES = 45.0
-_RENDER_SLOPE = math.tan(math.radians(RENDER_CONE_DEGREES))
-
-#: m/s and s: defaults of the sleeping of the tissue (module docstring)
-SLEEP_SPEED = 1e-4
-SLEEP_TIME = 0.5
-
+from .forces import ForceField, elastic_energy, gravity_forces, kinetic_energy, spring_network
+from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS
+from .islands import (SLEEP_SPEED, SLEEP_TIME, Island, at_rest, island_ranges, mark_islands,
+                      slower_than)
+from .rendering import LinearContactModel, passive
+from .response import feedback, move_held, place_and_release, pulls_in, set_held, slide_sweeps
 
 
 class EngineConfigError(InputError):
@@ -166,366 +146,6 @@ class StepResult:
     iterations: int
 
 
-@dataclass(frozen=True, eq=False)
-class LinearContactModel:
-    """Local linear model of the feedback force around the last physics step:
-    F(x) = F0 + K (x - x0) for a tool reference point at x (scene frame, m).
-
-    position : (3,) x0, m, the tool reference point of the step
-    force : (3,) F0, N; torque : (3,) N m, held constant
-    jacobian : (3, 3) K, N/m: the passive part of dF/dx, the change of the next step's force, which
-        is evaluated before the free particles move (elastic part; the damping term follows the
-        tool's velocity and stays in F0). Moving the tool by dx moves each held contact particle c
-        by (n_c . dx) n_c (n_c the tool normal there), then the sliding sweeps of step 2 move it
-        tangentially; each motion changes the forces on the held particles through the springs'
-        stiffness matrices K_e (:func:`~.forces.spring_jacobian`), the particles out of contact
-        staying where they are. Left out: the tool's curvature (a sideways motion also turns the
-        normals, by dx / R on a sphere of radius R, and so the normal forces: about f_n / R of
-        lateral stiffness per particle, 10% of K's largest entry in test/test_engine.py's press),
-        and the damping's response to the sliding moves, which the real sweeps feel (4.5% of K's
-        largest entry at zeta = 1). K is the nearest symmetric negative semidefinite matrix to its
-        symmetric part: a conservative spring, so that rendering it is passive, like the contact
-        compliance of SOFA's LCPForceFeedback.
-    :meth:`force_at` renders F(x) projected onto the cone of forces within
-    :data:`RENDER_CONE_DEGREES` of F0 (**choice**: the resultant of a frictionless contact lies
-    among the tool normals of its contact particles, which tilt little over the short motion
-    between two physics steps). A Euclidean projection onto a convex cone is 1-Lipschitz, so
-    the rendered force is continuous in x and never stiffer than K; it never pulls the tool
-    into the tissue, and it vanishes where the tool has withdrawn from the tissue (F(x) in the
-    cone's polar cone), lateral terms of K included. K itself is passive; the projection is not
-    exactly conservative where K is anisotropic (a loop along the cone's boundary can exchange a
-    few per cent of |F| times its length), and the model is replaced at every physics step.
-    Out of contact F0 and K are zero.
-    """
-
-    position: np.ndarray
-    force: np.ndarray
-    torque: np.ndarray
-    jacobian: np.ndarray
-
-    def force_at(self, position: np.ndarray) -> np.ndarray:
-        """Feedback force (3,) N for the tool reference point at ``position`` (3,) m."""
-        return self.wrench_at(position)[:3]
-
-    def wrench_at(self, position: np.ndarray) -> np.ndarray:
-        """Feedback force and torque (6,) N, N m for the tool reference point at ``position``
-        (3,) m: the force of :meth:`force_at`, and the torque scaled by the ratio of that
-        force's size to F0's (so that it too vanishes once the tool withdraws)."""
-        out = np.empty(6)
-        _render(self.position, self.force, self.torque, self.jacobian,
-                np.asarray(position, np.float64), _RENDER_SLOPE, out)
-        return out
-
-
-@numba.njit(**JIT)
-def _render(x0, force, torque, jacobian, position, slope, out):
-    """:meth:`LinearContactModel.wrench_at` into out (6,): F = F0 + K (x - x0) projected onto
-    the cone of half-angle atan(slope) around F0, and the torque scaled by |F| / |F0| (a numba
-    kernel: the simulator answers every tool pose with it, at 1 kHz)."""
-    f = force + jacobian @ (position - x0)
-    norm = math.sqrt(force[0] * force[0] + force[1] * force[1] + force[2] * force[2])
-    if norm == 0.0:
-        out[:3] = f
-        out[3:] = 0.0
-        return
-    u = force / norm
-    along = f[0] * u[0] + f[1] * u[1] + f[2] * u[2]
-    lateral = f - along * u
-    across = math.sqrt(lateral[0] ** 2 + lateral[1] ** 2 + lateral[2] ** 2)
-    if across <= slope * along:            # inside the cone
-        out[:3] = f
-    elif slope * across <= -along:         # in its polar cone: the projection is the apex
-        out[:3] = 0.0
-    else:
-        along = (along + slope * across) / (1.0 + slope * slope)
-        out[:3] = along * u + (slope * along / across) * lateral
-    size = math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
-    out[3:] = torque * (size / norm)
-
-
-@numba.njit(**JIT)
-def _place_and_release(x, v, contacts, targets, normals, was_held, dt, first, second, k, c, kb,
-                       l0, d0, one_sided, start, middle, spring):
-    """Steps 1-3 of the module docstring for the particles the tool query returned (contacts
-    (c,) ascending, their targets and tool normals (c, 3)): a particle outside the tool (within
-    the skin) stays in contact only if it was held in the last step; the others are set onto the
-    tool surface, velocity = displacement / dt; those the tissue pulls off the tool (internal
-    force along the outward normal) are released, and go back where they were if the tool had
-    not pushed them. Returns the held contact particles (h,), the tool normals there (h, 3),
-    their complete internal forces at the new state (h, 3), N, and the released particles
-    (r,), both ascending."""
-    kept = np.empty(contacts.shape[0], np.int64)
-    pushed = np.empty(contacts.shape[0], np.bool_)
-    m = 0
-    for q in range(contacts.shape[0]):
-        i = contacts[q]
-        inward = ((targets[q, 0] - x[i, 0]) * normals[q, 0] + (targets[q, 1] - x[i, 1])
-                  * normals[q, 1] + (targets[q, 2] - x[i, 2]) * normals[q, 2]) > 0.0
-        if inward or was_held[i]:
-            kept[m] = q
-            pushed[m] = inward
-            m += 1
-    placed = np.empty(m, np.int64)
-    before = np.empty((m, 2, 3))
-    for t in range(m):
-        q = kept[t]
-        i = contacts[q]
-        placed[t] = i
-        for a in range(3):
-            before[t, 0, a] = x[i, a]
-            before[t, 1, a] = v[i, a]
-            v[i, a] = (targets[q, a] - x[i, a]) / dt
-            x[i, a] = targets[q, a]
-    f = np.empty((m, 3))
-    particle_forces(x, v, placed, first, second, k, c, kb, l0, d0, one_sided, start, middle,
-                    spring, f)
-    held = np.empty(m, np.int64)
-    held_normals = np.empty((m, 3))
-    held_forces = np.empty((m, 3))
-    released = np.empty(m, np.int64)
-    h = 0
-    r = 0
-    restored = False
-    for t in range(m):
-        q = kept[t]
-        i = placed[t]
-        if f[t, 0] * normals[q, 0] + f[t, 1] * normals[q, 1] + f[t, 2] * normals[q, 2] > 0.0:
-            released[r] = i
-            r += 1
-            if not pushed[t]:
-                restored = True
-                for a in range(3):
-                    x[i, a] = before[t, 0, a]
-                    v[i, a] = before[t, 1, a]
-        else:
-            held[h] = i
-            held_normals[h] = normals[q]
-            held_forces[h] = f[t]
-            h += 1
-    if restored:  # the released particles moved back: the forces on their neighbours changed
-        particle_forces(x, v, held[:h], first, second, k, c, kb, l0, d0, one_sided, start,
-                        middle, spring, held_forces[:h])
-    return held[:h], held_normals[:h], held_forces[:h], released[:r]
-
-
-@numba.njit(inline='always', **JIT)
-def _slide_move(fx, fy, fz, nx, ny, nz, scale):
-    """The move of one sliding sweep, m: scale (m/N) times the tangential part f - (f . n) n of
-    a force f (N) at the tool normal n."""
-    fn = fx * nx + fy * ny + fz * nz
-    return scale * (fx - fn * nx), scale * (fy - fn * ny), scale * (fz - fn * nz)
-
-
-@numba.njit(inline='always', **JIT)
-def _slide_scale(resistance):
-    """SLIDE_RELAXATION over a particle's summed k + c / dt (0 for one without springs)."""
-    return SLIDE_RELAXATION / resistance if resistance > 0.0 else 0.0
-
-
-@numba.njit(**JIT)
-def _slide_sweeps(x, v, held, normals, forces, resistance, dt, first, second, k, c, kb, l0, d0,
-                  one_sided, start, middle, spring):
-    """SLIDE_SWEEPS Jacobi sweeps of the frictionless sliding, in place: each moves every held
-    contact particle h = held[q] by :func:`_slide_move` of its internal force forces[q] (N),
-    in the tangent plane of the tool normal normals[q], its velocity gaining the move over dt,
-    then recomputes the forces. resistance (n,): the summed k + c / dt of each particle's
-    springs, N/m."""
-    for _ in range(SLIDE_SWEEPS):
-        for q in range(len(held)):
-            h = held[q]
-            mx, my, mz = _slide_move(forces[q, 0], forces[q, 1], forces[q, 2], normals[q, 0],
-                                     normals[q, 1], normals[q, 2], _slide_scale(resistance[h]))
-            x[h, 0] += mx
-            x[h, 1] += my
-            x[h, 2] += mz
-            v[h, 0] += mx / dt
-            v[h, 1] += my / dt
-            v[h, 2] += mz / dt
-        particle_forces(x, v, held, first, second, k, c, kb, l0, d0, one_sided, start, middle,
-                        spring, forces)
-
-
-@numba.njit(**JIT)
-def _move_held(x, v, held, targets, dt, first, second, k, c, kb, l0, d0, one_sided, start,
-               middle, spring, forces):
-    """Move each held contact particle held[q] to targets[q] (m), its velocity gaining the
-    displacement over dt, and recompute its internal force forces[q] (N) there."""
-    for q in range(len(held)):
-        h = held[q]
-        for a in range(3):
-            v[h, a] += (targets[q, a] - x[h, a]) / dt
-            x[h, a] = targets[q, a]
-    particle_forces(x, v, held, first, second, k, c, kb, l0, d0, one_sided, start, middle,
-                    spring, forces)
-
-
-@numba.njit(**JIT)
-def _held_force_changes(x, held, slot, moves, first, second, k, kb, l0, d0, one_sided, start,
-                        spring, out):
-    """out[c, q] = change of the internal force on held[q] (N) when the held particles move by
-    moves[c, :] (m) and every other particle stays, linearised (the springs' K_e), for each of
-    the three columns c; slot : (n,) the index q of each held particle, -1 for the others."""
-    for q in range(len(held)):
-        i = held[q]
-        for c in range(3):
-            for a in range(3):
-                out[c, q, a] = 0.0
-        for p in range(start[i], start[i + 1]):
-            e = spring[p]
-            a, b = first[e], second[e]
-            j = b if a == i else a
-            rx, ry, rz = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
-            on = spring_active(rx, ry, rz, l0[e], d0[0, e], d0[1, e], d0[2, e], one_sided[e])
-            ux, uy, uz, along, across = spring_jacobian(
-                rx, ry, rz, k[e], kb[e], l0[e], d0[0, e], d0[1, e], d0[2, e], one_sided[e], on,
-                False)
-            r = slot[j]
-            for c in range(3):
-                # w: the motion of i relative to j; the spring's force on i changes by -K_e w
-                wx = moves[c, q, 0] - (moves[c, r, 0] if r >= 0 else 0.0)
-                wy = moves[c, q, 1] - (moves[c, r, 1] if r >= 0 else 0.0)
-                wz = moves[c, q, 2] - (moves[c, r, 2] if r >= 0 else 0.0)
-                uw = (along - across) * (ux * wx + uy * wy + uz * wz)
-                out[c, q, 0] -= uw * ux + across * wx
-                out[c, q, 1] -= uw * uy + across * wy
-                out[c, q, 2] -= uw * uz + across * wz
-
-
-@numba.njit(**JIT)
-def _feedback(x, f_int, held_contacts, normals, reference, slot, first, second, k, kb, l0, d0,
-              one_sided, start, spring, resistance, force, torque, jacobian):
-    """Feedback force and torque of the held contact particles (in their ascending order) and
-    the Jacobian dF/dx of F with respect to the tool position (see :class:`LinearContactModel`),
-    at the state x of the force pass. slot : (n,) int scratch, -1 everywhere (restored)."""
-    for a in range(3):
-        force[a] = 0.0
-        torque[a] = 0.0
-    h = len(held_contacts)
-    for q in range(h):
-        i = held_contacts[q]
-        slot[i] = q
-        fx, fy, fz = f_int[i, 0], f_int[i, 1], f_int[i, 2]
-        force[0] += fx
-        force[1] += fy
-        force[2] += fz
-        rx = x[i, 0] - reference[0]
-        ry = x[i, 1] - reference[1]
-        rz = x[i, 2] - reference[2]
-        torque[0] += ry * fz - rz * fy
-        torque[1] += rz * fx - rx * fz
-        torque[2] += rx * fy - ry * fx
-    # column c: the tool moves by e_c; each held particle q follows it along its normal,
-    # (n_q . e_c) n_q, then the sliding sweeps move it by SLIDE_RELAXATION times the tangential
-    # part of its force change over its springs' summed k + c / dt (as :meth:`Engine._slide`)
-    moves = np.empty((3, h, 3))
-    changes = np.empty((3, h, 3))
-    for c in range(3):
-        for q in range(h):
-            for a in range(3):
-                moves[c, q, a] = normals[q, c] * normals[q, a]
-    args = (first, second, k, kb, l0, d0, one_sided, start, spring)
-    _held_force_changes(x, held_contacts, slot, moves, *args, changes)
-    for _ in range(SLIDE_SWEEPS):
-        for q in range(h):
-            scale = _slide_scale(resistance[held_contacts[q]])
-            for c in range(3):
-                mx, my, mz = _slide_move(changes[c, q, 0], changes[c, q, 1], changes[c, q, 2],
-                                         normals[q, 0], normals[q, 1], normals[q, 2], scale)
-                moves[c, q, 0] += mx
-                moves[c, q, 1] += my
-                moves[c, q, 2] += mz
-        _held_force_changes(x, held_contacts, slot, moves, *args, changes)
-    # dF/dx: the sum of the held particles' force changes (a spring between two of them adds
-    # the same change with opposite signs to both)
-    for c in range(3):
-        for a in range(3):
-            total = 0.0
-            for q in range(h):
-                total += changes[c, q, a]
-            jacobian[a, c] = total
-    for q in range(h):
-        slot[held_contacts[q]] = -1
-
-
-@numba.njit(**JIT)
-def _pulls_in(force, held, outward):
-    """Whether the feedback force (3,) N points into the tissue: F . sum of the outward surface
-    normals at rest of the held particles held (h,) (outward (n, 3)) is negative."""
-    nx = ny = nz = 0.0
-    for i in held:
-        nx += outward[i, 0]
-        ny += outward[i, 1]
-        nz += outward[i, 2]
-    return force[0] * nx + force[1] * ny + force[2] * nz < 0.0
-
-
-@numba.njit(**JIT)
-def _symmetric_eigen(a):
-    """Eigenvalues (3,) and eigenvectors (columns of a (3, 3) orthogonal matrix) of a symmetric
-    3x3 matrix by cyclic Jacobi rotations (Golub and Van Loan, 8.5), in place of LAPACK, whose
-    call cost 20 us a step: a few sweeps bring the off-diagonal part below rounding."""
-    a = a.copy()
-    vectors = np.eye(3)
-    scale = abs(a[0, 0]) + abs(a[1, 1]) + abs(a[2, 2]) + abs(a[0, 1]) + abs(a[0, 2]) \
-        + abs(a[1, 2])
-    for _ in range(32):
-        if abs(a[0, 1]) + abs(a[0, 2]) + abs(a[1, 2]) <= 1e-17 * scale:
-            break
-        for p, q in ((0, 1), (0, 2), (1, 2)):
-            if a[p, q] == 0.0:
-                continue
-            theta = (a[q, q] - a[p, p]) / (2.0 * a[p, q])
-            t = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
-            if theta < 0.0:
-                t = -t
-            c = 1.0 / np.sqrt(t * t + 1.0)
-            s = t * c
-            for k in range(3):  # a <- a J, then J^T a, with J the rotation in the (p, q) plane
-                akp, akq = a[k, p], a[k, q]
-                a[k, p] = c * akp - s * akq
-                a[k, q] = s * akp + c * akq
-            for k in range(3):
-                apk, aqk = a[p, k], a[q, k]
-                a[p, k] = c * apk - s * aqk
-                a[q, k] = s * apk + c * aqk
-            for k in range(3):
-                vkp, vkq = vectors[k, p], vectors[k, q]
-                vectors[k, p] = c * vkp - s * vkq
-                vectors[k, q] = s * vkp + c * vkq
-    return np.array([a[0, 0], a[1, 1], a[2, 2]]), vectors
-
-
-@numba.njit(**JIT)
-def _passive(jacobian):
-    """The nearest symmetric negative semidefinite matrix to the symmetric part of a 3x3
-    force Jacobian: a conservative spring that rendering cannot draw energy from."""
-    values, vectors = _symmetric_eigen(0.5 * (jacobian + jacobian.T))
-    clamped = np.empty((3, 3))
-    for i in range(3):  # V min(values, 0) V^T in loops: numba's @ calls BLAS, 10 us a step
-        for j in range(3):
-            total = 0.0
-            for k in range(3):
-                total += vectors[i, k] * min(values[k], 0.0) * vectors[j, k]
-            clamped[i, j] = total
-    return 0.5 * (clamped + clamped.T)
-
-
-@numba.njit(**JIT)
-def _hold(contacts, contact_forces, fixed, f_int, held, was_held):
-    """The held particles of this step: held = fixed ones and the contacts (c,); was_held (for
-    the next step) = the contacts; f_int of the contacts = their complete internal forces
-    contact_forces (c, 3), N."""
-    for i in range(len(fixed)):
-        held[i] = fixed[i]
-        was_held[i] = False
-    for q in range(len(contacts)):
-        i = contacts[q]
-        held[i] = True
-        was_held[i] = True
-        for a in range(3):
-            f_int[i, a] = contact_forces[q, a]
-
-
 @numba.njit(**JIT)
 def _diverged(x, bound):
     """Whether any coordinate of x is non-finite or beyond +-bound."""
@@ -534,73 +154,6 @@ def _diverged(x, bound):
     for q in range(len(flat)):  # no early exit: the loop vectorises
         inside &= abs(flat[q]) < bound
     return not inside
-
-
-@numba.njit(**JIT)
-def _slower_than(v, speed):
-    """Whether every particle moves slower than ``speed`` (v (n, 3) m/s; speed m/s)."""
-    limit = speed * speed
-    for i in range(v.shape[0]):
-        if not v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2] < limit:
-            return False
-    return True
-
-
-@numba.njit(**JIT)
-def _at_rest(v, f_int, weight, held):
-    """Whether every velocity is zero and the total force f_int + weight on every particle not
-    held is zero: then an integrator step (and the push-out, which finds nothing new) leaves
-    the state as it is."""
-    for i in range(v.shape[0]):
-        for a in range(3):
-            if v[i, a] != 0.0 or (f_int[i, a] + weight[i, a] != 0.0 and not held[i]):
-                return False
-    return True
-
-
-@numba.njit(**JIT)
-def _mark(island_of, particles, flags):
-    """flags[island_of[p]] = True for every particle p of ``particles``."""
-    for q in range(len(particles)):
-        flags[island_of[particles[q]]] = True
-
-
-def island_ranges(model: TissueModel) -> list[tuple[tuple[int, ...], slice]]:
-    """The organs that springs join (interface springs, and structural springs of a model that
-    has any between two organs), directly or through others, in the smallest groups whose
-    particles are contiguous ranges (organs lie in the particle array one after the other;
-    groups whose ranges interleave are merged): (organ indices, particle range) in particle
-    order. No spring joins two groups."""
-    organs = len(model.organs)
-    pairs = np.concatenate([model.springs, model.interface_pairs]).astype(np.int64)
-    ends = model.particle_organ[pairs.reshape(-1, 2)]
-    cross = ends[ends[:, 0] != ends[:, 1]]
-    graph = coo_matrix((np.ones(len(cross)), (cross[:, 0], cross[:, 1])), (organs, organs))
-    _, label = connected_components(graph, directed=False)
-    offsets = model.particle_offsets
-    groups: list[list] = []   # [lo, hi, organs]; a component's organs span first to last
-    components = (np.flatnonzero(label == c) for c in range(label.max() + 1))
-    for members in sorted(components, key=lambda m: m[0]):
-        lo, hi = int(offsets[members[0]]), int(offsets[members[-1] + 1])
-        if groups and lo < groups[-1][1]:
-            groups[-1][1] = max(groups[-1][1], hi)
-            groups[-1][2] += members.tolist()
-        else:
-            groups.append([lo, hi, members.tolist()])
-    return [(tuple(sorted(members)), slice(lo, hi)) for lo, hi, members in groups]
-
-
-@dataclass(eq=False)
-class Island:
-    """A part of the model that no spring joins to the rest (:func:`island_ranges`), simulated
-    on its own: its springs, force field and integrator over its particle range (particle
-    ``particles.start`` numbered 0). The engine skips an island at rest or asleep."""
-
-    organs: tuple[int, ...]
-    particles: slice
-    network: SpringNetwork
-    field: ForceField
-    integrator: ImplicitEuler | SymplecticEuler
 
 
 class Engine:
@@ -707,7 +260,7 @@ class Engine:
                 self.step(pose)
                 self.contact_model().wrench_at(pose.position)
         self.tool.project(far, x[:1])
-        _passive(self._jacobian)      # as in contact, whatever the warm-up's contact gave
+        passive(self._jacobian)      # as in contact, whatever the warm-up's contact gave
         self.reset()
         self.contact_model().wrench_at(far.position)   # a model of writable arrays
 
@@ -734,7 +287,7 @@ class Engine:
         contacts, targets, normals = self.contact.update(x, start, pose)
         if len(contacts):
             net = self.network
-            held_contacts, normals, contact_forces, released = _place_and_release(
+            held_contacts, normals, contact_forces, released = place_and_release(
                 x, v, contacts, targets, normals, self._was_held, dt, net.first, net.second,
                 net.stiffness, net.damping, net.bending, net.rest_length, net.rest_direction,
                 net.one_sided, net.adjacency_start, net.adjacency_middle, net.adjacency_spring)
@@ -748,8 +301,8 @@ class Engine:
         touched, pushed, resting, quiet = self._touched, self._pushed, self._resting, self._quiet
         touched[:] = False
         if len(held_contacts) or len(released):
-            _mark(self._island_of, held_contacts, touched)
-            _mark(self._island_of, released, touched)
+            mark_islands(self._island_of, held_contacts, touched)
+            mark_islands(self._island_of, released, touched)
         elif resting.all():
             # the last step left the tissue at rest or asleep and the tool touches nothing:
             # this step would leave it as it is (asleep: as it was)
@@ -760,22 +313,22 @@ class Engine:
         for _, island in awake:
             p = island.particles
             island.integrator.forces(island.field, x[p], v[p], f_int[p])
-        _hold(held_contacts, contact_forces, self.model.fixed, f_int, held, self._was_held)
+        set_held(held_contacts, contact_forces, self.model.fixed, f_int, held, self._was_held)
         for b, island in awake:   # exactly at rest before the update: a fixed point
             p = island.particles
-            resting[b] = not touched[b] and _at_rest(v[p], f_int[p], weight[p], held[p])
+            resting[b] = not touched[b] and at_rest(v[p], f_int[p], weight[p], held[p])
         force = torque = self._zero
         if len(held_contacts):
             net = self.network
-            _feedback(x, f_int, held_contacts, normals, pose.position, self._slot, net.first,
+            feedback(x, f_int, held_contacts, normals, pose.position, self._slot, net.first,
                       net.second, net.stiffness, net.bending, net.rest_length,
                       net.rest_direction, net.one_sided, net.adjacency_start,
                       net.adjacency_spring, self._slide_resistance, self._force, self._torque,
                       self._jacobian)
             force, torque = self._force.copy(), self._torque.copy()
-        if len(held_contacts) and not _pulls_in(force, held_contacts, self._outward):
+        if len(held_contacts) and not pulls_in(force, held_contacts, self._outward):
             self._model = LinearContactModel(pose.position.copy(), force, torque,
-                                             _passive(self._jacobian))
+                                             passive(self._jacobian))
         else:   # nothing held, or the tool slipped in between the surface particles (module doc)
             self._model = LinearContactModel(pose.position.copy(), self._zero, self._zero,
                                              np.zeros((3, 3)))
@@ -788,10 +341,10 @@ class Engine:
         self._diverged = bool(_diverged(x, MAX_DISTANCE_M))
         if self.tissue is not None and not self._diverged:
             if self.tissue.resolve(x, v, skip=held_contacts):
-                _mark(self._island_of, self.tissue.moved, pushed)
+                mark_islands(self._island_of, self.tissue.moved, pushed)
         for b, island in awake:
             p = island.particles
-            still = not (touched[b] or pushed[b]) and _slower_than(v[p], self.sleep_speed)
+            still = not (touched[b] or pushed[b]) and slower_than(v[p], self.sleep_speed)
             quiet[b] = quiet[b] + 1 if still else 0
             if quiet[b] >= self._sleep_steps:
                 v[p] = 0.0                                   # asleep
@@ -809,9 +362,9 @@ class Engine:
         springs = (net.first, net.second, net.stiffness, net.damping, net.bending,
                    net.rest_length, net.rest_direction, net.one_sided, net.adjacency_start,
                    net.adjacency_middle, net.adjacency_spring)
-        _slide_sweeps(x, v, held, normals, forces, self._slide_resistance, self.dt, *springs)
+        slide_sweeps(x, v, held, normals, forces, self._slide_resistance, self.dt, *springs)
         _, surface, normals = self.tool.signed_distance(pose, x[held])
-        _move_held(x, v, held, surface, self.dt, *springs, forces)
+        move_held(x, v, held, surface, self.dt, *springs, forces)
         normals = np.ascontiguousarray(normals)
         return normals
 
