@@ -22,6 +22,7 @@ import trimesh
 
 from soft_tissue_sim import __version__
 from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.units import UNITS
 
 from . import anchors, scene as scene_mod, surface, tetmesh
 from .assembly import HardSurface, OrganPart, assemble_model
@@ -65,7 +66,7 @@ def _surface_from_source(source: SourceSpec, resolution: float, name: str,
                          volumes: _Volumes) -> tuple[trimesh.Trimesh, list[str]]:
     """Closed outward surface (m) of a mesh or volume source, decimated toward ``resolution``."""
     if source.mesh is not None:
-        mesh, notes = surface.load_surface(source.mesh, source.units, scene_mod.UNITS[source.units])
+        mesh, notes = surface.load_surface(source.mesh, source.units, UNITS[source.units])
         return surface.decimate(mesh, resolution / 2.0)[0], notes
     from .volume import label_mask, mask_surface
     volume = volumes.get(source.volume)
@@ -85,7 +86,7 @@ def _organ_tets(spec, volumes: _Volumes) -> tuple[np.ndarray, np.ndarray, list[s
     source = spec.source
     if source.mesh is not None and source.mesh.suffix.lower() in tetmesh.TET_SUFFIXES:
         positions, tets = tetmesh.read(source.mesh)
-        positions = positions * scene_mod.UNITS[source.units]
+        positions = positions * UNITS[source.units]
         surface.check_mesh_size(np.ptp(positions, axis=0), str(source.mesh), source.units)
         unused = len(positions) - len(np.unique(tets))
         positions, tets = tetmesh.compact(positions, tets)

@@ -40,12 +40,10 @@ from typing import Any
 import yaml
 
 from soft_tissue_sim.errors import InputError, number_text_hint, yaml_problem
+from soft_tissue_sim.units import UNITS
 
 from .model import InterfaceInfo, Material
 from .phantom import VOXEL_SIZE_RANGE
-
-#: Length units a mesh file may state, in metres.
-UNITS = {'m': 1.0, 'cm': 0.01, 'mm': 0.001}
 
 PHANTOMS = ('abdominal_ct',)
 

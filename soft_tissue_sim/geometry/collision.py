@@ -21,8 +21,9 @@ import numpy as np
 from soft_tissue_sim.building.model import TissueModel
 from soft_tissue_sim.jit import JIT
 
+from .pose import Pose
 from .proximity import closest_on_triangle, signed_closest, surface_topology
-from .tools import Pose, Tool
+from .tools import Tool
 
 
 class ToolContact:

@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Protocol
 
@@ -51,11 +51,10 @@ import numba
 import numpy as np
 import trimesh
 
-from soft_tissue_sim.building.scene import UNITS
-from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.jit import JIT
+from soft_tissue_sim.units import UNITS
 
-from . import transforms
+from .pose import Pose, ToolConfigError, jit_quaternion_matrix, pose_at, to_local_at
 from .proximity import signed_closest_many, surface_topology
 
 #: A sub-step of a swept query moves no tool point by more than this fraction of the tool's
@@ -77,44 +76,6 @@ MAX_TOOL_SIZE_M = 0.5
 #: particles (contact is with the particles: a smaller tool slips in between them when pressed
 #: about its radius deep, :mod:`.engine`)
 DEFAULT_TOOL_RADIUS = 0.008
-#: m: no tool pose and no particle lies farther than this from the scene's origin (a larger
-#: coordinate is a mistake or a diverged run; at 1e155 m the contact model's arithmetic overflows)
-MAX_DISTANCE_M = 1e3
-
-
-class ToolConfigError(InputError):
-    """A tool description (scene ``tool`` section, tool mesh file) that cannot be used."""
-
-
-# --- poses -----------------------------------------------------------------------------------
-
-#: The transforms the kernels below call, compiled (one implementation: :mod:`.transforms`).
-_quaternion_matrix = numba.njit(**JIT)(transforms.quaternion_matrix)
-_quaternion_slerp = numba.njit(**JIT)(transforms.quaternion_slerp)
-
-
-@numba.njit(**JIT)
-def _pose_at(p0, q0, p1, q1, s):
-    """Pose a fraction s (0 to 1) of the way from (p0, q0) to (p1, q1), exact at the ends:
-    position (3,), quaternion (4,)."""
-    if s == 0.0:
-        return p0.copy(), q0.copy()
-    if s == 1.0:
-        return p1.copy(), q1.copy()
-    return (1.0 - s) * p0 + s * p1, _quaternion_slerp(q0, q1, s)
-
-
-@numba.njit(**JIT)
-def _to_local_at(points, s, p0, q0, p1, q1):
-    """points (k, 3) -> tool-frame coordinates at the poses a fraction s (k,) of the way."""
-    local = np.empty_like(points)
-    for j in range(points.shape[0]):
-        c, q = _pose_at(p0, q0, p1, q1, s[j])
-        r = _quaternion_matrix(q)
-        for a in range(3):
-            local[j, a] = ((points[j, 0] - c[0]) * r[0, a] + (points[j, 1] - c[1]) * r[1, a]
-                           + (points[j, 2] - c[2]) * r[2, a])
-    return local
 
 
 @numba.njit(**JIT)
@@ -129,51 +90,6 @@ def substep_count(p0, q0, p1, q1, bounding_radius, thickness):
     travel = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) + angle * bounding_radius
     n = math.ceil(travel / (SUBSTEP_FRACTION * thickness))
     return max(1, min(MAX_SUBSTEPS, n))
-
-
-@dataclass(frozen=True, eq=False)
-class Pose:
-    """Pose of the tool frame (its reference point) in the scene frame.
-
-    position : (3,) float, m
-    orientation : (4,) float, unit quaternion x, y, z, w (ROS order); normalised on construction
-    Non-finite values, a position farther than MAX_DISTANCE_M from the origin or a zero
-    quaternion raise :class:`ToolConfigError`.
-    """
-
-    position: np.ndarray
-    orientation: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 1.0]))
-
-    def __post_init__(self) -> None:
-        position = np.array(self.position, dtype=np.float64).reshape(3)
-        orientation = transforms.normalized_quaternion(self.orientation)
-        if orientation is None or not np.all(np.abs(position) <= MAX_DISTANCE_M):
-            raise ToolConfigError(f'tool pose is not finite, beyond {MAX_DISTANCE_M:g} m or has '
-                                  f'a zero quaternion: position {position}, orientation '
-                                  f'{self.orientation}')
-        object.__setattr__(self, 'position', position)
-        object.__setattr__(self, 'orientation', orientation)
-
-    def rotation(self) -> np.ndarray:
-        """(3, 3) float: columns are the tool frame's axes in the scene frame."""
-        return _quaternion_matrix(self.orientation)
-
-    def interpolate(self, other: Pose, s: float) -> Pose:
-        """The pose a fraction ``s`` (0 to 1) of the way to ``other``: linear in position,
-        spherical (shorter arc) in orientation; exactly ``self`` at 0 and ``other`` at 1."""
-        if s == 1.0:
-            return other
-        position, orientation = _pose_at(self.position, self.orientation, other.position,
-                                         other.orientation, float(s))
-        return Pose(position, orientation)
-
-    def to_local(self, points: np.ndarray) -> np.ndarray:
-        """Scene-frame points (k, 3) m -> tool-frame points (k, 3) m."""
-        return (np.asarray(points, dtype=np.float64) - self.position) @ self.rotation()
-
-    def to_scene(self, points: np.ndarray) -> np.ndarray:
-        """Tool-frame points (k, 3) m -> scene-frame points (k, 3) m."""
-        return np.asarray(points, dtype=np.float64) @ self.rotation().T + self.position
 
 
 # --- the tool protocol ----------------------------------------------------------------------
@@ -327,8 +243,8 @@ def _segment_sweep(positions, candidates, p0, q0, p1, q1, radius, length, boundi
     centres = np.empty((n + 1, 3))
     rotations = np.empty((n + 1, 3, 3))
     for k in range(n + 1):
-        centres[k], q = _pose_at(p0, q0, p1, q1, k / n)
-        rotations[k] = _quaternion_matrix(q)
+        centres[k], q = pose_at(p0, q0, p1, q1, k / n)
+        rotations[k] = jit_quaternion_matrix(q)
     zero = np.zeros(3)
     count = 0
     for j in range(candidates.shape[0]):
@@ -362,15 +278,15 @@ def _segment_sweep(positions, candidates, p0, q0, p1, q1, radius, length, boundi
                 lo, hi = (k - 1) / n, k / n
                 for _ in range(ENTRY_BISECTIONS):
                     mid = 0.5 * (lo + hi)
-                    c, q = _pose_at(p0, q0, p1, q1, mid)
-                    r = _quaternion_matrix(q)
+                    c, q = pose_at(p0, q0, p1, q1, mid)
+                    r = jit_quaternion_matrix(q)
                     if _segment_closest(px, py, pz, c[0], c[1], c[2], r[0, 2], r[1, 2], r[2, 2],
                                         r[0, 0], r[1, 0], r[2, 0], radius, length)[0] < 0.0:
                         hi = mid
                     else:
                         lo = mid
-                c, q = _pose_at(p0, q0, p1, q1, hi)
-                r = _quaternion_matrix(q)
+                c, q = pose_at(p0, q0, p1, q1, hi)
+                r = jit_quaternion_matrix(q)
                 d, sx, sy, sz, nx, ny, nz = _segment_closest(
                     px, py, pz, c[0], c[1], c[2], r[0, 2], r[1, 2], r[2, 2], r[0, 0], r[1, 0],
                     r[2, 0], radius, length)
@@ -594,9 +510,9 @@ class MeshTool:
         lo, hi = np.full(len(points), (k - 1) / n), np.full(len(points), k / n)
         for _ in range(ENTRY_BISECTIONS):
             mid = 0.5 * (lo + hi)
-            inside = self._signed_local(_to_local_at(points, mid, *ends), 0.0)[0] < 0.0
+            inside = self._signed_local(to_local_at(points, mid, *ends), 0.0)[0] < 0.0
             hi, lo = np.where(inside, mid, hi), np.where(inside, lo, mid)
-        _, surface, normal = self._signed_local(_to_local_at(points, hi, *ends), math.inf)
+        _, surface, normal = self._signed_local(to_local_at(points, hi, *ends), math.inf)
         rotation = pose_to.rotation()
         return surface @ rotation.T + pose_to.position, normal @ rotation.T
 

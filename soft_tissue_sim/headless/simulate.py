@@ -24,8 +24,9 @@ from soft_tissue_sim.errors import InputError, yaml_problem
 from soft_tissue_sim.geometry.tools import DEFAULT_TOOL_RADIUS, tool_from_config
 from soft_tissue_sim.physics.engine import Engine
 from soft_tissue_sim.physics.integrators import DEFAULT_INTEGRATOR, INTEGRATORS
+from soft_tissue_sim.units import UNITS
 
-from .trajectory import UNITS, read_trajectory
+from .trajectory import read_trajectory
 
 DEFAULT_TOOL = {'shape': 'sphere', 'radius': DEFAULT_TOOL_RADIUS}
 #: the most physics steps one run takes (an hour at 1 kHz; the result is held in memory)

@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from soft_tissue_sim.building.scene import UNITS
 from soft_tissue_sim.errors import InputError
-from soft_tissue_sim.geometry.tools import Pose
+from soft_tissue_sim.geometry.pose import Pose
+from soft_tissue_sim.units import UNITS
 
 REQUIRED = ('t', 'x', 'y', 'z')
 QUATERNION = ('qx', 'qy', 'qz', 'qw')

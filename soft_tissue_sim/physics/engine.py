@@ -109,8 +109,9 @@ import numpy as np
 from soft_tissue_sim.building.model import TissueModel
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.geometry.collision import TissueCollision, ToolContact
+from soft_tissue_sim.geometry.pose import MAX_DISTANCE_M, Pose
 from soft_tissue_sim.geometry.proximity import vertex_normals
-from soft_tissue_sim.geometry.tools import MAX_DISTANCE_M, Pose, Tool
+from soft_tissue_sim.geometry.tools import Tool
 from soft_tissue_sim.jit import JIT
 
 from .forces import ForceField, elastic_energy, gravity_forces, kinetic_energy, spring_network
@@ -371,7 +372,7 @@ class Engine:
     @property
     def diverged(self) -> bool:
         """Whether the last step left a particle non-finite or farther than
-        :data:`~.tools.MAX_DISTANCE_M` from the scene origin (the explicit scheme beyond its step
+        :data:`~.pose.MAX_DISTANCE_M` from the scene origin (the explicit scheme beyond its step
         limit): the tissue-tissue push-out was skipped, the state means nothing any more; reset."""
         return self._diverged
 
