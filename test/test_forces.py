@@ -1,4 +1,4 @@
-"""Forces of MODEL.md section 3 against an independent implementation and conservation laws."""
+"""Forces of the mass-spring model against an independent implementation and conservation laws."""
 import math
 
 import numpy as np
@@ -23,8 +23,8 @@ def two_blocks(beta: float = 0.3, attached: bool = False, gap: float = 0.001):
 
 
 def reference_forces(model, x, v):
-    """MODEL.md section 3 written out spring by spring, with math.atan2 (contact-only interface
-    springs as refined in soft_tissue_sim.physics.forces)."""
+    """The spring forces of the mass-spring model written out spring by spring, with math.atan2
+    (contact-only interface springs as refined in soft_tissue_sim.physics.forces)."""
     net = forces.spring_network(model)
     f = np.zeros_like(x)
     for e in range(net.n_springs):

@@ -1,4 +1,5 @@
-"""Spring constants of MODEL.md against hand-computed values, and the model file format."""
+"""Spring constants (Lloyd, Szekely and Harders 2007) against hand-computed values, and the
+model file format."""
 import numpy as np
 import pytest
 

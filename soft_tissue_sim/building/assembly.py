@@ -41,7 +41,7 @@ class HardSurface:
 def interface_pairs(surface_a: np.ndarray, positions_a: np.ndarray, surface_b: np.ndarray,
                     positions_b: np.ndarray, capture_distance: float) -> np.ndarray:
     """Pair each surface particle of the smaller organ with the nearest surface particle of the
-    other within ``capture_distance`` (MODEL.md, repulsive springs).
+    other within ``capture_distance`` (the ends of the repulsive springs).
 
     surface_a, surface_b : (k,) int, indices of surface particles of each organ
     positions_a, positions_b : (n, 3) float, m
@@ -70,7 +70,7 @@ def assemble_model(parts: list[OrganPart], interfaces: list[InterfaceInfo],
                    scene_name: str = '', source_hash: str = '',
                    notes: list[str] | None = None) -> TissueModel:
     """Build the springs, masses and surfaces of every organ and the interface springs between
-    them (MODEL.md section 3) and return the model.
+    them and return the model.
 
     gravity : (3,) float, m/s^2, scene frame
     """

@@ -1,4 +1,4 @@
-"""The mass-spring tissue model (MODEL.md sections 2-3) as plain arrays, saved as a versioned .npz.
+"""The mass-spring tissue model as plain arrays, saved as a versioned .npz.
 
 A model is what the builder produces and what the physics consumes. All organs share one particle
 array; each organ owns a contiguous range of particles, tets, springs and surface triangles
@@ -35,7 +35,7 @@ class ModelFormatError(InputError):
 
 @dataclass(frozen=True)
 class Material:
-    """Tissue material of MODEL.md section 3.
+    """Tissue material of the mass-spring model (docs/physics.md).
 
     youngs_modulus : Pa
     density : kg/m^3
@@ -61,7 +61,7 @@ class OrganInfo:
 
 @dataclass(frozen=True)
 class InterfaceInfo:
-    """A pair of organs joined by repulsive springs (MODEL.md section 3).
+    """A pair of organs joined by repulsive springs (interface springs).
 
     organs : names of the two organs; springs run from a particle of the first to one of the second
     capture_distance : m

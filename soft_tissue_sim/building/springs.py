@@ -1,4 +1,4 @@
-"""Spring constants of the mass-spring model (MODEL.md section 3) from a tetrahedral mesh.
+"""Spring constants of the mass-spring model from a tetrahedral mesh.
 
 Lloyd, Szekely and Harders (2007) give the stiffness of a tet-edge spring network that best matches
 linear elasticity; such a network can only represent Poisson's ratio 1/4.

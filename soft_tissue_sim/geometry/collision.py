@@ -1,4 +1,4 @@
-"""Collision detection of the simulation loop (MODEL.md section 5, steps 3-4).
+"""Collision detection of the simulation loop: tool against tissue, tissue against tissue.
 
 - :class:`ToolContact`: the surgical tool against the tissue. The candidates are the model's
   surface particles that are not fixed; a swept query over the tool's motion of one step returns

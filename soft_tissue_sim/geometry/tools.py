@@ -1,42 +1,18 @@
 """Surgical tool shapes held by the haptic stylus, and their geometric queries.
 
-Frames: the **tool frame** has its origin at the tool's reference point (the point whose pose the
-device reports) and its local z axis along the tool shaft, pointing from the tip back toward the
-hand. A :class:`Pose` places the tool frame in the scene frame.
+The tool frame has its origin at the reference point (whose pose the device reports), its z
+axis along the shaft toward the hand; a :class:`~.pose.Pose` places it in the scene frame.
 
 - :class:`SphereTool` (probe tip): a ball of ``radius`` centred on the reference point.
 - :class:`CapsuleTool` (probe, closed forceps): all points within ``radius`` of the segment from
-  the reference point back along +z by ``length``. The reference point is the centre of the tip
-  hemisphere, which is what a stylus user expects to steer: the tool tip itself lies at
-  ``-radius`` on the z axis.
-- :class:`MeshTool`: any closed (watertight), consistently wound triangle mesh given in the tool
-  frame, convex or not; closest triangles come from python-fcl (BVH), the inside/outside sign from
-  angle-weighted pseudo-normals (:mod:`.proximity`).
+  the reference point back along +z by ``length``; the tool tip lies at ``-radius`` on z.
+- :class:`MeshTool`: any closed, consistently wound triangle mesh in the tool frame (python-fcl,
+  angle-weighted pseudo-normals of :mod:`.proximity`).
 
-Every tool answers :meth:`Tool.signed_distance`, :meth:`Tool.project` (the agreed contact query) and
-:meth:`Tool.sweep`, the swept query of :class:`~.collision.ToolContact` over the tool's motion
-during one step, which cannot tunnel:
-
-- the motion is sub-sampled so that no tool point moves more than ``SUBSTEP_FRACTION`` of the
-  tool's thinnest dimension per sub-step (the tool cannot pass a particle between two
-  sub-steps), and only particles within ``bounding_radius`` of the reference point's path are
-  examined (the broad phase);
-- a particle touching or inside the tool at the start (a contact particle of the last step, or
-  tissue that moved into the tool since) slides on the surface without friction: at each
-  sub-step after the start at which it is inside, it is moved to the closest surface point. It
-  touches the tool at the end pose, at the closest surface point to its slid position if that is
-  within ``skin`` of the surface there, else (the tool drew back from where it slid) at the
-  closest surface point to its own position, however far the tool went: whether tissue that
-  relaxed into the tool stays, and whether tissue the tool draws back from follows it, is the
-  engine's release rule. A motion of one sub-step thus projects each such particle from its own
-  position to the closest surface point at the end pose;
-- a particle the tool meets during the motion is located where it met it (bisection within the
-  sub-step) and carried there, fixed to the tool frame, to the end pose: it ends on the face that
-  met it, the leading face, on the side the tool came from; a query at the end pose alone would
-  miss it or push it out behind the tool;
-- the result lists the particles touching the tool at the end pose.
-
-Units: metres; quaternions x, y, z, w (ROS order), rotations from :mod:`.transforms`.
+Every tool answers :meth:`Tool.signed_distance`, :meth:`Tool.project` and :meth:`Tool.sweep`,
+the swept query over one step's motion, which cannot tunnel (sub-steps of ``SUBSTEP_FRACTION``
+of the tool's thinnest dimension; docs/physics.md, swept tool queries). Units: metres;
+quaternions x, y, z, w (ROS order); points (k, 3) float, m.
 """
 from __future__ import annotations
 

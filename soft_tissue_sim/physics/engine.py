@@ -1,103 +1,24 @@
-"""The simulation loop of MODEL.md section 5: tool contact, forces, update, feedback force.
+"""The simulation loop: tool contact, forces, update, feedback force.
 
 One :meth:`Engine.step` with the tool pose of this step (scene frame):
 
-1. Tool contact (patent step 3): the swept query of :class:`~.collision.ToolContact` over the
-   tool's motion since the last step gives the surface particles the tool touches and their
-   targets on the tool surface (no tunnelling). When the motion is short (one sub-step of the
-   sweep: no tool point moves more than a quarter of the tool's thickness), the query gives a
-   particle inside the tool the closest point of the tool surface, from where it slides (step
-   2); over longer motions the sweep carries particles along with the face that met them, which
-   suits fast strokes. A particle outside the tool stays in contact only if it was held in the
-   last step: however far the tool drew back from it in the step, it is set on the closest
-   point of the tool surface, and step 3 lets it go unless the tissue still pushes it onto the
-   tool. (Dropped once the tool had moved more than the ``skin`` away, the tissue of a tool
-   drawn back faster than skin / dt shot after it into the tool and was caught again the next
-   step: the force buzzed at 500 Hz.)
-2. Displacement-driven contact (step 4): those particles are set onto the tool surface, their
-   velocity is their displacement over dt; they are held (not integrated) this step, like the
-   particles fixed to hard tissue. Held on the surface, they slide on it without friction
-   (**choice**): :data:`SLIDE_SWEEPS` Jacobi sweeps move each one along the tangential part of its
-   internal force (by :data:`SLIDE_RELAXATION` times that force over the summed k + c / dt of its
-   springs: a sliding particle's velocity gains its displacement over dt, so its damping resists
-   like a stiffness c / dt), in the tangent plane of the tool where it was placed; then one query of
-   the tool sets each back onto the closest surface point, so that the tissue under the tool finds
-   its tangential equilibrium over a few steps. Without the sliding, the closest point of a tool
-   pressing down lies radially out from the tool's centre: the contact dragged the surface outward
-   (by 1.1 mm, 49% radial strain, under a 10 mm sphere 4 mm deep, where frictionless Hertz contact
-   moves it slightly inward), compressed the tissue under the tool beyond where a spring network
-   inverts tets, and the force fell below Hertz's law (test/test_hertz.py).
-3. Release, judged at placement, before the sliding: a contact particle whose internal force
-   there points out of the tool (f . n > 0, n the outward tool normal) is being pulled off the
-   tool by the tissue: it is released and integrated freely instead (the tool pushes, it does
-   not glue); if the tool had not pushed it (it came within the skin), it goes back where it
-   was. (A particle that the sliding then leaves pulling stays held for this step and is
-   released at the next.)
-4. Forces (steps 6-7): internal forces of every spring at this state, plus gravity.
-5. Update (steps 8-9): the integrator advances every particle that is not held.
-6. Tissue against tissue (step 3 for the next step): particles of one organ that the update moved
-   into another organ are pushed back to its surface (models with several organs,
-   :class:`~.collision.TissueCollision`).
-7. Output (step 10): positions, and the feedback force on the tool, F = sum of the internal forces
-   (structural, damping, flexural, repulsive) on the held contact particles at the state of step
-   4 (claims 1, 2), in the scene frame, with its torque about the tool's reference point; F is
-   exactly zero when nothing is held. The force rendered to the user's hand
-   (:class:`LinearContactModel`) is zero (**choice**, for the user's safety) where F points into
-   the tissue: against the sum of the held particles' outward surface normals at rest. Contact
-   is between the tool and the particles, not the surface triangles between them, so a tool
-   pressed in deeper than the spacing of the surface particles resolves slips in between them
-   (a 5 mm sphere on the default scene's 8 mm liver, about 6 mm deep: it holds a single
-   particle, which slides round it and over its top), and the tissue closing over it pushes it
-   further in (0.08 N there). Rendered, that force would pull the hand into the organ; zero, the
-   organ feels as if it gave way. The tissue is simulated as before, and F (of
-   :class:`StepResult`: what the tissue does, which a recording keeps and grading reads) stays
-   the sum of the held particles' forces.
+1. the swept query of :class:`~.collision.ToolContact` gives the particles the tool touches and
+   their targets on its surface; a particle outside the tool stays in contact only if it was
+   held in the last step;
+2. those particles are set onto the tool surface (displacement-driven contact, velocity =
+   displacement / dt) and held; they slide on it without friction (:mod:`.response`);
+3. a particle the tissue pulls off the tool is released and integrated freely;
+4. internal forces of every spring, plus gravity (:mod:`.forces`);
+5. the integrator advances every particle not held (:mod:`.integrators`);
+6. particles pushed into another organ are pushed back (:class:`~.collision.TissueCollision`);
+7. output: positions, and the feedback force F on the tool, the sum of the internal forces on
+   the held contact particles, with its torque about the tool's reference point (N, N m, scene
+   frame); F is exactly zero when nothing is held. :meth:`Engine.contact_model` gives the local
+   linear model that a haptic loop renders between steps (:mod:`.rendering`).
 
-F is the force the tissue exerts on the tool, which the device applies to the user's hand:
-pressing down into an organ gives an upward F.
-
-Islands (**choice**, as rigid-body engines keep islands): the organs that interface springs
-join, directly or through others, form an island (:func:`island_ranges`; in the default scene
-the liver with the gallbladder, and the kidney), which no spring joins to the rest, so each has
-its own force pass and its own linear solve (:class:`Island`; the solver's tolerance is then
-relative to that island alone: while several islands move, their steps differ in the last digits
-from those of one solve of them all), and each rests on its own. An
-island after whose step it is exactly at rest (every velocity zero, zero total force on every
-particle not held, the tool holding none of it, nothing of it pushed out) is at a fixed point:
-until the tool touches it or the push-out moves it, the steps skip it, which leaves every bit
-of it as it is (the whole default scene before the first touch; the kidney while the liver is
-pressed, which saves 11% of such a step). After a release an island only comes close to rest:
-its lowest modes are lightly damped (the damping acts along the springs), and the default
-scene's liver still wobbles by tens of micrometres 10 s after a press. So an island also falls
-asleep (**choice**): once none of its particles has moved faster than ``sleep_speed`` for
-``sleep_time`` while the tool touched none of it and nothing of it was pushed out, its
-velocities are set to zero and it is skipped as at rest, until the tool touches it or the
-push-out moves it (organs that touch with no spring between them and push each other every
-step never rest). Over a window of half the lowest period, the speed bounds the amplitude left
-(0.1 mm/s for 0.5 s at the defaults, under 16 um for modes above 1 Hz). Measured on the default
-scene: it falls asleep 11.7 s after the release of a 6 mm press, 1.6 um from its rest shape, a
-few hundredths of a pixel of the demo's view, and each step after that costs what one at rest
-does. The decisions depend on the state alone, so they are as deterministic as the steps.
-
-The engine is deterministic: the same model, parameters and sequence of poses give bit-identical
-positions and forces on one machine, whatever numba's thread count and in any process
-(single-threaded kernels, sums in a fixed order; test/test_integrators.py). numba compiles its
-kernels once and keeps them on disk (:mod:`.jit`: a cache named by the package's source); the
-constructor runs one step off the tissue and one on it so that no compilation happens inside the
-stepping loop.
-
-Speed, measured on this 2-core machine (one thread, bench/physics.py, three runs): a step of the
-default scene (5.4k particles) in contact with the bench's probing sphere on the liver takes
-0.90-0.95 ms, the kidney's island resting (five runs; 1.01-1.08 ms with every island
-simulated; the sliding of step 2 costs 0.025 ms of it), 0.65-0.76 ms on a 5k-particle block,
-3.2-3.4 ms on a 20k-particle block; at rest 14-15 us.
-Most of it is the implicit solve (:mod:`.integrators`); the springs between two fixed
-particles, which never deform, are left out of the engine's network.
-
-Multirate rendering: :meth:`Engine.contact_model` returns the local linear model of the last
-step's contact (:class:`LinearContactModel`, like SOFA's LCPForceFeedback), which a haptic loop at
-1 kHz evaluates at the latest device position between physics steps when the scene is too large
-for the physics to run at 1 kHz itself.
+Parts that no spring joins are simulated as separate islands that rest and sleep on their own
+(:mod:`.islands`). The engine is deterministic: the same model, parameters and poses give
+bit-identical positions and forces. The reasoning and measured figures are in docs/physics.md.
 """
 from __future__ import annotations
 
@@ -169,7 +90,7 @@ class Engine:
         the tool surface counts as touching it (one the engine left exactly on the surface stays
         whatever the rounding); a particle not held before must be inside the tool to come into
         contact, one held in the last step stays in contact however far the tool moved (step 1).
-    sleep_speed : m/s, sleep_time : s, the sleeping of the tissue (module docstring);
+    sleep_speed : m/s, sleep_time : s, the sleeping of the islands (:mod:`.islands`);
         sleep_speed 0 keeps it awake
     integrator_options : passed to the integrator (``tolerance``, ``velocity_tolerance``,
         ``max_iterations`` of the implicit one)

@@ -1,71 +1,21 @@
-"""Forces of the mass-spring model (MODEL.md section 3) as numba kernels over flat arrays.
+"""Forces of the mass-spring model as numba kernels over flat arrays.
 
-Every spring (i, j) -- the structural springs of each organ and the repulsive springs between
-organs alike -- exerts on particle i the force
+Every spring (i, j) -- structural springs of each organ (Lloyd, Szekely and Harders 2007) and
+repulsive springs between organs alike -- exerts on particle i the force
 
     F = k (l - l0) d  +  c ((v_j - v_i) . d) d  -  k_b theta b
 
-(structural, damping along the spring only, flexural toward the rest direction d0) and -F on
-particle j, so that every term conserves linear momentum; the structural and damping terms are
-central and also conserve angular momentum, the flexural term by design does not (it anchors the
-orientation to the rest pose). With s = |d x d0| = sin(theta) and b = (d0 - (d . d0) d) / s, the
-flexural term is computed as -k_b (theta / s) (d0 - (d . d0) d), which is smooth as theta -> 0
-and exactly zero at theta = 0 (MODEL.md's guard: zero where s < 1e-12). theta / s comes from an
-inlined polynomial instead of ``math.atan2``, a scalar library call that keeps the loop from
-vectorising (MEASURED.md): up to 90 degrees a polynomial in 1 - cos(theta) with no division and
-no square root (:func:`_theta_over_sine`; the force pass is bound by those: see the figures
-below), beyond it one in tan(theta / 4) from cos(theta / 2) = |d + d0| / 2
-(:func:`_angle_over_sine`), both with relative errors below 1e-10. The vectorised passes
-evaluate the first only, flag the springs turned by more than 90 degrees, and compute those
-again with the second (rare: a mesh distorted that far).
+(structural, damping along the spring, flexural toward the rest direction d0; b the unit
+vector that turns d toward d0) and -F on particle j. A contact-only interface spring acts only
+while compressed along its rest direction d0, s = (x_j - x_i) . d0 < l0, and then along d0:
+F = k (s - l0) d0 + c ((v_j - v_i) . d0) d0 - k_b theta b. Gravity m_i g is the one external
+force. theta / sin(theta) comes from inlined polynomials (relative error below 1e-10) so that
+the per-spring pass vectorises.
 
-Effective material. A Lloyd spring network represents Poisson's ratio 1/4 only, and its Young's
-modulus depends on the mesh: measured in uniaxial compression, 0.87 E (and nu 0.09) on the
-regular Kuhn grid of ``creation.block_model``, whose cubes are all split along the same
-diagonal (it is anisotropic: pressing straight down gives a sideways force too), 1.25 E on the
-mirrored Kuhn grid; sphere indentation of a gmsh Delaunay mesh follows Hertz with E to within
-+6%..+17% at 0.1-0.4 R (test/test_hertz.py). The flexural springs stiffen the tissue: measured in
-that indentation, beta = 0.05 raises the force 1.23-1.24x, beta = 0.1 1.40-1.44x, beta = 1
-3.7x over beta = 0, so a material with bending on has an indentation modulus of about
-E (1 + 4 beta) for beta up to 0.1 (the default scene's beta = 0.05: 1.2 E), 3.7 E at beta = 1.
-
-A repulsive (interface) spring that is ``attached`` acts as above, both ways. One that is
-contact-only acts only while compressed, and **(choice, refining MODEL.md)** its structural and
-damping terms act along its rest direction d0 -- the contact normal of the two organs at rest --
-with the compression measured along it, s = (x_j - x_i) . d0 < l0:
-
-    F = k (s - l0) d0  +  c ((v_j - v_i) . d0) d0  -  k_b theta b
-
-A compressed spring that pushed along its current direction d would be laterally unstable (its
-geometric stiffness k (1 - l0 / l) across d is negative): measured on a gallbladder-like block
-resting on a liver-like block, it slid off sideways within 40 ms, and particles that crossed over
-(s < 0, l > l0) were released into the other organ. Along d0 the spring only ever pushes the
-organs apart, keeps pushing until a particle is back on its own side, and lets them slide
-(frictionless) over each other. While s >= l0 all three of its terms are zero (a contact that is
-not touching transmits neither damping nor bending force, otherwise the organs would be glued
-together). A contact-only spring of zero rest length (organs meshed touching) has no d0 and never
-acts; the tissue-against-tissue push-out of :mod:`.collision` covers such interfaces.
-
-Gravity m_i g is the one external force.
-
-The kernels run on one thread in a fixed order, in passes over flat contiguous arrays
-(MEASURED.md): the relative positions (and velocities) of every spring's ends, gathered into
-(3, S) arrays; the per-spring arithmetic, vectorised by LLVM (``error_model='numpy'``; a fused
-gather-and-compute loop, or more separate output rows than here, stops the vectorisation: "too
-many memory checks", 2.5-4x slower); and a pass over the springs row by row
-(:func:`gather_springs`: the springs sorted by their first, lower particle, each row's sum kept
-in registers and each spring's part subtracted at its second particle; 40% faster than a CSR
-gather of both ends). Every sum is taken in the same order on every run, so results are
-bit-identical (no scatter with atomics, no parallel reduction), also from one process to another:
-the kernels do not fuse a * b + c into one multiply-add (``fastmath={'contract'}`` made the force
-pass 15% faster, but numba's cached code then differs from freshly compiled code in the last
-bit, and a session recorded by one would not re-simulate exactly in the other); a spring's
-length has one expression (:func:`_length`), which also gives the rest lengths, so that the
-forces are exactly zero at the rest state. Measured on the default scene (5.4k particles, 30.0k
-springs in the engine), one thread, best of 500: 0.25-0.29 ms for the whole pass with damping
-(the explicit scheme), 0.18-0.20 ms for the per-spring pass of the implicit one
-(:meth:`ForceField.spring_system`; 0.22-0.24 ms with the square root and division of
-:func:`_angle_over_sine` on every spring, the same day).
+The kernels run on one thread in a fixed order, without multiply-add fusion: results are
+bit-identical from run to run and from process to process. Positions (n, 3) m, velocities
+(n, 3) m/s, forces (n, 3) N; per-spring arrays (S,) or (3, S). The reasoning, the effective
+material of the network and the measured figures are in docs/physics.md.
 """
 from __future__ import annotations
 
@@ -479,7 +429,7 @@ class ForceField:
 
     After :meth:`compute`, ``vectors`` (3, S) holds r = x_j - x_i of every spring, m, and
     ``per_spring`` (5, S) in rows 0-2 its force on its first particle, N; ``turned`` (S,) marks
-    the springs turned by more than 90 degrees (module docstring). After
+    the springs turned by more than 90 degrees (docs/physics.md). After
     :meth:`spring_system`, ``per_spring`` rows 0-2 hold that force without its damping term,
     rows 3-4 the coefficients a, b of the spring's dt C_e + dt^2 K_e = a u u^T + b I, N s/m,
     and ``vectors`` its unit u (see :func:`_spring_forces_and_system`).

@@ -1,94 +1,27 @@
-"""Time integrators of the simulation loop (MODEL.md section 5, steps 8-9).
+"""Time integrators: advance the particles that are not held by one step dt.
 
-Each integrator advances the particles that are not held (held: fixed to hard tissue, or contact
-particles that the tool has already set on its surface, patent step 4) by one step dt, from the
-forces that the engine computed at the current state (patent steps 6-7).
+Held particles are those fixed to hard tissue and the contact particles the tool has set on its
+surface; the engine computes the forces at the current state first.
 
-``explicit`` -- the patent's literal scheme: positions, then velocities::
+``explicit`` -- semi-implicit (symplectic) Euler, positions then velocities::
 
     x(t + dt) = x + dt v + dt^2 f / m,      v(t + dt) = (x(t + dt) - x) / dt
 
-which is the semi-implicit (symplectic) Euler method, v' = v + dt f / m, x' = x + dt v'. It
-conserves a modified energy (its energy error stays bounded, of order dt) but is only
-conditionally stable: dt must stay below about 2 / omega_max of the mesh (MODEL.md: 0.83 ms at
-E = 10 kPa and 0.26 ms at E = 100 kPa on a 5k-particle liver mesh); per-spring damping lowers the
-limit further.
+conditionally stable (dt below about 2 / omega_max of the mesh).
 
 ``implicit`` (the default) -- backward Euler linearised once per step, solved for the new
-velocity by the constraint-filtered conjugate gradient of Baraff and Witkin (1998), matrix-free::
+velocity by the constraint-filtered, diagonally preconditioned conjugate gradient of Baraff and
+Witkin (1998), matrix-free::
 
     (M + dt C + dt^2 K) v' = M v + dt f_el,   x' = x + dt v'
 
-f_el is the internal force without its damping term plus gravity (the engine's force pass leaves
-damping out for this integrator: it is implicit in C), K the spring stiffness in its positive
-semidefinite approximation (:func:`~.forces.spring_jacobian`), C the damping along the springs.
-Held particles are filtered out of the solve (their rows and columns are zero; the damping drag
-of the particles the tool moves on their free neighbours goes to the right-hand side). CG starts
-from v' = v, is preconditioned with the diagonal of the matrix at this state (per coordinate),
-and stops when the preconditioned residual falls below ``tolerance`` times that of the
-right-hand side seen from the centre of mass of the free particles (M (v - v_cm) + dt f_el:
-the momentum of a body's own fall or drift would loosen the test, and beyond about 1 m/s stop the
-solve before its first iteration; so a free block falls at g and a drifting one relaxes as at
-rest), or the mass-weighted velocity correction below ``velocity_tolerance``, or after
-``max_iterations``. Backward Euler is unconditionally stable and only dissipates: the stability
-matrix of test/test_integrators.py runs it at dt = 1 ms for E from 1 kPa to 1 MPa and zeta from
-0 to 1 with a moving tool (the stiffest cells reach the iteration cap and stay stable), and with
-the solve converged its energy decreases monotonically in free motion (at the default tolerance
-a critically damped block gained up to 5e-10 of its energy in 50 of 300 steps). Implicit Euler
-damps high frequencies numerically: free vibrations die out faster than zeta alone would make
-them.
+f_el the internal force without damping plus gravity, K the positive semidefinite spring
+stiffness (:func:`~.forces.spring_jacobian`), C the damping along the springs; held particles
+are filtered out of the solve. Unconditionally stable, it only dissipates.
 
-A step makes three kinds of pass over the springs, all single-threaded in a fixed order (no
-multiply-add fusion, no reassociation: see :mod:`.forces`):
-
-1. :meth:`ImplicitEuler.forces` -- the per-spring pass of :meth:`~.forces.ForceField.
-   spring_system` (vectorised: each spring's force and the coefficients a, b, u of its
-   dt C_e + dt^2 K_e = a u u^T + b I), then one pass over the rows of the springs
-   (:func:`_gather_and_product`) that gathers the forces on the particles, applies the matrix
-   to v for the initial residual and sums its diagonal (inverted as each row ends);
-2. one matrix-vector product per CG iteration (:func:`_product`, one pass over the rows).
-
-Measured on this 2-core machine, one thread, best of repeated runs (the figures vary by 10-30%
-with the load of the machine): on the default scene (5.4k particles, 30.0k springs in the
-engine) the per-spring pass takes 0.18-0.20 ms, the gather with the initial product 0.21 ms, a
-CG product 0.12 ms (0.09 ms on a 5k-particle block with 29.8k springs); a solve costs about
-0.1 ms plus 0.145 ms an iteration, and a step in contact with the bench's probing sphere
-1.02-1.10 ms in all with every island of :mod:`.engine` simulated (bench/physics.py: 2.5 CG
-iterations a step, the contact particles sliding on the tool), 0.90-0.95 ms with the kidney's
-resting.
-
-Why this default, measured on this machine (one thread, numba; 5k-particle blocks and the
-default scene):
-
-- Implicit Euler as above. Soft tissue at dt = 1 ms is well conditioned (dt^2 k / m is small):
-  1.5 iterations on average at the default tolerance on a 5 kPa block with a probing tool,
-  2.2 on the default scene in contact; stiff materials take more, never blow up. Chosen.
-- XPBD (Macklin et al. 2016), prototyped with the same numba settings: one Gauss-Seidel sweep of
-  the distance constraints costs 0.59 ms on 40.7k springs (14.6 ns per constraint: the sweep is
-  sequential, it cannot vectorise) and one of the flexural constraints 0.79 ms, so 1.4 ms per
-  iteration, more than a whole implicit step; and a stiff material needs many iterations,
-  otherwise it comes out softer than its E and biases the feedback force, whose spring forces
-  (MODEL.md) XPBD does not compute (its forces are Lagrange multipliers). Rejected.
-- Liu et al. 2013 (local/global, prefactored global matrix): MEASURED.md reports 17 ms per step
-  at 5k particles (SuperLU, 5 iterations), and its constant matrix would have to be refactorised
-  whenever the set of held contact particles or of compressed contact-only springs changes,
-  every few steps while the tool moves. Rejected.
-- Preconditioners, on the solves of the default scene in contact: the diagonal at rest (rotation
-  invariant) took 2.43 iterations a step, the diagonal at the step's state 2.15 for 0.035 ms of
-  summing; replayed in scipy on the same systems, the 3x3 diagonal blocks at the step's state
-  would take 1.56 iterations, but six sums per spring instead of three and a 3x3 product per
-  particle and iteration cost about what they save (estimated from the diagonal's cost), and
-  symmetric Gauss-Seidel would take one iteration, but each application is two sequential
-  sweeps over the springs, dearer than the two products it saves. A 3x3 block-Jacobi
-  preconditioner from the rest state doubled the iterations on the default scene sagging under
-  gravity (the blocks rotate with the tissue).
-- CG starts: an explicit predictor v + dt f / m made the stiff interface springs overshoot (30
-  iterations instead of 5); extrapolating the velocity, 2 v - v_previous, took 6.6 iterations a
-  step instead of 2.2 in contact. Both rejected.
-- Layout: single-precision coefficients (measured 20% faster per iteration when the solve
-  streamed them through three passes) are slower in the fused one-pass product (conversions)
-  and so is a separate array for u; a reverse Cuthill-McKee order of the particles made no
-  measurable difference (the particle arrays fit in L2).
+Units SI: positions (n, 3) m, velocities (n, 3) m/s, forces (n, 3) N, masses (n,) kg, dt s. The
+choice of scheme, the alternatives measured (XPBD, Macklin et al. 2016; projective dynamics,
+Liu et al. 2013) and the timings are in docs/physics.md.
 """
 from __future__ import annotations
 

@@ -197,7 +197,7 @@ def feedback(x, f_int, held_contacts, normals, reference, slot, first, second, k
         torque[2] += rx * fy - ry * fx
     # column c: the tool moves by e_c; each held particle q follows it along its normal,
     # (n_q . e_c) n_q, then the sliding sweeps move it by SLIDE_RELAXATION times the tangential
-    # part of its force change over its springs' summed k + c / dt (as :meth:`.engine.Engine._slide`)
+    # part of its force change over its springs' summed k + c / dt (as Engine._slide)
     moves = np.empty((3, h, 3))
     changes = np.empty((3, h, 3))
     for c in range(3):
