@@ -1,14 +1,17 @@
 """Integrators: energy behaviour of the explicit scheme, dissipation, the stability matrix, and
-results that do not depend on numba's thread count or on the process."""
+results that do not depend on numba's thread count (no parallel kernel) or on the process."""
+import importlib
 import os
+import pkgutil
 import subprocess
 import sys
 from pathlib import Path
 
-import numba
 import numpy as np
 import pytest
+from numba.core.dispatcher import Dispatcher
 
+import soft_tissue_sim
 from soft_tissue_sim.building.creation import block_model
 from soft_tissue_sim.building.model import Material
 from soft_tissue_sim.geometry.tools import Pose, SphereTool
@@ -163,17 +166,17 @@ def probing_run(integrator: str, steps: int = 500) -> np.ndarray:
     return np.concatenate([engine.positions, engine.velocities, forces_])
 
 
-@pytest.mark.parametrize('integrator', sorted(INTEGRATORS))
-def test_results_do_not_depend_on_the_numba_thread_count(integrator):
-    threads = numba.get_num_threads()
-    runs = []
-    try:
-        for count in sorted({1, min(2, numba.config.NUMBA_NUM_THREADS)}):
-            numba.set_num_threads(count)
-            runs.append(probing_run(integrator))
-    finally:
-        numba.set_num_threads(threads)
-    assert all(np.array_equal(run, runs[0]) for run in runs)
+def test_no_kernel_is_parallel():
+    """Results do not depend on numba's thread count because no kernel runs on several threads:
+    every numba kernel of the package is compiled without ``parallel`` (sums in a fixed order)."""
+    kernels = {}
+    for info in pkgutil.walk_packages(soft_tissue_sim.__path__, 'soft_tissue_sim.'):
+        module = importlib.import_module(info.name)
+        for name, value in vars(module).items():
+            if isinstance(value, Dispatcher) and value.__module__ == info.name:
+                kernels[f'{info.name}.{name}'] = value
+    assert 'soft_tissue_sim.physics.forces.gather_springs' in kernels
+    assert [name for name, kernel in kernels.items() if kernel.targetoptions.get('parallel')] == []
 
 
 def test_other_processes_reproduce_a_run_bit_for_bit_compiled_afresh_or_from_the_cache(tmp_path):
