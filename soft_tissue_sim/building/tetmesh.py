@@ -29,12 +29,9 @@ _GMSH_LOCK = threading.Lock()
 _TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
 
 #: Most tetrahedra :func:`tetrahedralize` may make of one organ, as estimated before meshing by
-#: :func:`expected_tets`; gmsh makes 0.75-0.85 of the estimate (the default scene's organs, and
-#: its liver at 4 mm: 189k estimated, 144k tets, 27k particles, 5 s of gmsh). At the limit an
-#: organ has about 160k tets, 30k particles and 200k springs, whose single-thread physics step
-#: takes some 7 ms here (3.2-3.4 ms at 20k particles, docs/physics.md), seven times the 1 ms
-#: budget that the default scene (5402 particles in all) meets: a finer organ cannot be simulated on this
-#: machine, and the limit keeps a mistaken resolution or voxel size from running gmsh unbounded.
+#: :func:`expected_tets`: a finer organ could not be simulated within the 1 ms step, and the
+#: limit keeps a mistaken resolution or voxel size from running gmsh unbounded
+#: (docs/model-building.md).
 MAX_ORGAN_TETS = 200_000
 
 
