@@ -171,10 +171,7 @@ def test_springs_turned_beyond_90_degrees_get_the_exact_flexural_force():
     assert np.allclose(elastic, static, rtol=1e-9, atol=1e-9 * np.abs(static).max())
     some = np.arange(0, model.n_particles, 7)
     single = np.zeros((len(some), 3))
-    forces.particle_forces(x, v, some, net.first, net.second, net.stiffness, net.damping,
-                           net.bending, net.rest_length, net.rest_direction, net.one_sided,
-                           net.adjacency_start, net.adjacency_middle, net.adjacency_spring,
-                           single)
+    forces.particle_forces(x, v, some, net.arrays, single)
     assert np.allclose(single, expected[some], rtol=1e-9, atol=1e-9 * scale)
 
 

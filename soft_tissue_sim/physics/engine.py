@@ -121,6 +121,7 @@ class Engine:
         self.tool = tool
         self.dt = float(dt)
         self.network = spring_network(model, rigid=model.fixed)
+        self._springs = self.network.arrays
         self.islands = []
         for organs, particles in island_ranges(model):
             network = spring_network(model, rigid=model.fixed, particles=particles)
@@ -208,11 +209,8 @@ class Engine:
         start = self._pose if self._pose is not None else pose
         contacts, targets, normals = self.contact.update(x, start, pose)
         if len(contacts):
-            net = self.network
             held_contacts, normals, contact_forces, released = place_and_release(
-                x, v, contacts, targets, normals, self._was_held, dt, net.first, net.second,
-                net.stiffness, net.damping, net.bending, net.rest_length, net.rest_direction,
-                net.one_sided, net.adjacency_start, net.adjacency_middle, net.adjacency_spring)
+                x, v, contacts, targets, normals, self._was_held, dt, self._springs)
             if len(held_contacts):
                 normals = self._slide(pose, held_contacts, normals, contact_forces)
         else:
@@ -241,12 +239,8 @@ class Engine:
             resting[b] = not touched[b] and at_rest(v[p], f_int[p], weight[p], held[p])
         force = torque = self._zero
         if len(held_contacts):
-            net = self.network
-            feedback(x, f_int, held_contacts, normals, pose.position, self._slot, net.first,
-                      net.second, net.stiffness, net.bending, net.rest_length,
-                      net.rest_direction, net.one_sided, net.adjacency_start,
-                      net.adjacency_spring, self._slide_resistance, self._force, self._torque,
-                      self._jacobian)
+            feedback(x, f_int, held_contacts, normals, pose.position, self._slot, self._springs,
+                     self._slide_resistance, self._force, self._torque, self._jacobian)
             force, torque = self._force.copy(), self._torque.copy()
         if len(held_contacts) and not pulls_in(force, held_contacts, self._outward):
             self._model = LinearContactModel(pose.position.copy(), force, torque,
@@ -280,13 +274,10 @@ class Engine:
         """The frictionless sliding of step 2 (module docstring) of the held contact particles
         held (h,) on the tool at ``pose``: moves them in place, updates their internal forces
         ``forces`` (h, 3) N in place; returns the tool normals (h, 3) at their new places."""
-        x, v, net = self.positions, self.velocities, self.network
-        springs = (net.first, net.second, net.stiffness, net.damping, net.bending,
-                   net.rest_length, net.rest_direction, net.one_sided, net.adjacency_start,
-                   net.adjacency_middle, net.adjacency_spring)
-        slide_sweeps(x, v, held, normals, forces, self._slide_resistance, self.dt, *springs)
+        x, v, springs = self.positions, self.velocities, self._springs
+        slide_sweeps(x, v, held, normals, forces, self._slide_resistance, self.dt, springs)
         _, surface, normals = self.tool.signed_distance(pose, x[held])
-        move_held(x, v, held, surface, self.dt, *springs, forces)
+        move_held(x, v, held, surface, self.dt, springs, forces)
         normals = np.ascontiguousarray(normals)
         return normals
 

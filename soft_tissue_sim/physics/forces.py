@@ -116,6 +116,14 @@ class SpringNetwork:
     adjacency_spring: np.ndarray
 
     @property
+    def arrays(self) -> tuple:
+        """The network's arrays as one tuple, in the order of the fields above: the argument
+        ``springs`` of the kernels, which unpack it."""
+        return (self.first, self.second, self.stiffness, self.damping, self.bending,
+                self.rest_length, self.rest_direction, self.one_sided, self.row_start,
+                self.adjacency_start, self.adjacency_middle, self.adjacency_spring)
+
+    @property
     def n_springs(self) -> int:
         return len(self.first)
 
@@ -372,14 +380,14 @@ def _spring_forces_and_system(r, k, c, kb, l0, d0, one_sided, dt, out, turned):
 
 
 @numba.njit(**JIT)
-def particle_forces(x, v, particles, first, second, k, c, kb, l0, d0, one_sided, start, middle,
-                    spring, out):
+def particle_forces(x, v, particles, springs, out):
     """out[q] = complete internal force (damping included) on particle particles[q], N, from
     its own springs only (cost proportional to their springs, not to the model).
 
     x : (n, 3) float, m; v : (n, 3) float, m/s; particles : (k,) int; out : (k, 3) float;
-    the network arrays as :class:`SpringNetwork`
+    springs : :attr:`SpringNetwork.arrays`
     """
+    first, second, k, c, kb, l0, d0, one_sided, row_start, start, middle, spring = springs
     for q in range(len(particles)):
         p = particles[q]
         a0 = 0.0
@@ -403,8 +411,8 @@ def particle_forces(x, v, particles, first, second, k, c, kb, l0, d0, one_sided,
 
 
 @numba.njit(**JIT)
-def _internal_forces(x, v, first, second, k, c, kb, l0, d0, one_sided, row_start, r, w,
-                     per_spring, turned, out):
+def _internal_forces(x, v, springs, r, w, per_spring, turned, out):
+    first, second, k, c, kb, l0, d0, one_sided, row_start, start, middle, spring = springs
     spring_differences(x, first, second, r)
     spring_differences(v, first, second, w)
     _spring_forces(r, w, k, c, kb, l0, d0, one_sided, per_spring, turned)
@@ -412,7 +420,8 @@ def _internal_forces(x, v, first, second, k, c, kb, l0, d0, one_sided, row_start
 
 
 @numba.njit(**JIT)
-def _spring_system(x, first, second, k, c, kb, l0, d0, one_sided, dt, u, per_spring, turned):
+def _spring_system(x, springs, dt, u, per_spring, turned):
+    first, second, k, c, kb, l0, d0, one_sided, row_start, start, middle, spring = springs
     spring_differences(x, first, second, u)
     if _spring_forces_and_system(u, k, c, kb, l0, d0, one_sided, dt, per_spring, turned):
         # the springs turned beyond 90 degrees again, with the wide flexural term (u holds unit
@@ -437,6 +446,7 @@ class ForceField:
 
     def __init__(self, network: SpringNetwork) -> None:
         self.network = network
+        self.springs = network.arrays
         s = network.n_springs
         self.vectors = np.zeros((3, s))
         self.relative_velocity = np.zeros((3, s))
@@ -450,11 +460,8 @@ class ForceField:
         positions : (n, 3) float, m; velocities : (n, 3) float, m/s; out : (n, 3) float buffer
         returns : out, N
         """
-        net = self.network
-        _internal_forces(positions, velocities, net.first, net.second, net.stiffness,
-                         net.damping, net.bending, net.rest_length, net.rest_direction,
-                         net.one_sided, net.row_start, self.vectors, self.relative_velocity,
-                         self.per_spring, self.turned, out)
+        _internal_forces(positions, velocities, self.springs, self.vectors,
+                         self.relative_velocity, self.per_spring, self.turned, out)
         return out
 
     def spring_system(self, positions: np.ndarray, dt: float) -> None:
@@ -464,10 +471,8 @@ class ForceField:
 
         positions : (n, 3) float, m; dt : s
         """
-        net = self.network
-        _spring_system(positions, net.first, net.second, net.stiffness, net.damping,
-                       net.bending, net.rest_length, net.rest_direction, net.one_sided, float(dt),
-                       self.vectors, self.per_spring, self.turned)
+        _spring_system(positions, self.springs, float(dt), self.vectors, self.per_spring,
+                       self.turned)
 
 
 def internal_forces(model: TissueModel, positions: np.ndarray,

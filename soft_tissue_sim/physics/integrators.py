@@ -208,13 +208,13 @@ def _product(p, masses, free, u, coef, row_start, second, out):
 
 
 @numba.njit(**JIT)
-def _held_terms(x, v, held, free, first, second, c, l0, d0, one_sided, start, spring, u, coef,
-                dt, rhs, product):
+def _held_terms(x, v, held, free, springs, u, coef, dt, rhs, product):
     """For each free particle o joined by spring e to a moving held particle h: rhs[o] +=
     dt c ((v_h . u) u), the damping drag of the particles the tool moves (their velocity is not
     solved for), and product[o] += (dt C_e + dt^2 K_e) v_h, which takes v_h out of the
     product of :func:`_gather_and_product` (the solve starts from v on the free particles,
     zero on the held ones)."""
+    first, second, k, c, kb, l0, d0, one_sided, row_start, start, middle, spring = springs
     for h in range(len(v)):
         if not held[h] or (v[h, 0] == 0.0 and v[h, 1] == 0.0 and v[h, 2] == 0.0):
             continue
@@ -240,9 +240,8 @@ def _held_terms(x, v, held, free, first, second, c, l0, d0, one_sided, start, sp
 
 
 @numba.njit(**JIT)
-def _implicit_step(x, v, f, g, masses, held, free, first, second, c, l0, d0, one_sided,
-                   row_start, start, spring, u, coef, product, diagonal, dt, tolerance, floor,
-                   max_iterations, w, rhs, res, z, p, ap):
+def _implicit_step(x, v, f, g, masses, held, free, springs, u, coef, product, diagonal, dt,
+                   tolerance, floor, max_iterations, w, rhs, res, z, p, ap):
     """One linearised backward-Euler step for the new velocity w = v(t + dt) of the free
     particles, (M + dt C + dt^2 K) w = M v + dt (f + g) (f the internal force without damping,
     g the external force), by CG preconditioned with the diagonal, from w = v, until
@@ -253,10 +252,11 @@ def _implicit_step(x, v, f, g, masses, held, free, first, second, c, l0, d0, one
     held : (n,) bool; free : (n,) float buffer, set to 1.0 for a free particle, 0.0 for a held
     one; u, coef : the spring directions and coefficients at this state; product, diagonal :
     (M + dt C + dt^2 K) v and its inverse diagonal (:func:`_gather_and_product`); product is
-    modified. Each
-    vector update is one pass over the particles with its dot product (summed particle by
-    particle in a fixed order: bit-identical from run to run)."""
+    modified; springs : :attr:`~.forces.SpringNetwork.arrays`. Each vector update is one pass
+    over the particles with its dot product (summed particle by particle in a fixed order:
+    bit-identical from run to run)."""
     n = len(x)
+    row_start, second = springs[8], springs[1]
     mass = 0.0
     mx = 0.0
     my = 0.0
@@ -272,8 +272,7 @@ def _implicit_step(x, v, f, g, masses, held, free, first, second, c, l0, d0, one
         my += masses[i] * w[i, 1]
         mz += masses[i] * w[i, 2]
     mean = (mx / mass, my / mass, mz / mass) if mass > 0.0 else (0.0, 0.0, 0.0)
-    _held_terms(x, v, held, free, first, second, c, l0, d0, one_sided, start, spring, u, coef,
-                dt, rhs, product)
+    _held_terms(x, v, held, free, springs, u, coef, dt, rhs, product)
     scale = 0.0
     rz = 0.0
     for i in range(n):
@@ -339,6 +338,7 @@ class ImplicitEuler:
                  tolerance: float = 1e-2, velocity_tolerance: float = 1e-8,
                  max_iterations: int = 30) -> None:
         self.network = network
+        self.springs = network.arrays
         self.dt = float(dt)
         self.tolerance = float(tolerance)
         self.floor = float(np.sum(masses)) * float(velocity_tolerance) ** 2
@@ -373,13 +373,10 @@ class ImplicitEuler:
         """Advance the particles that are not held by one step, in place (arguments as
         :meth:`SymplecticEuler.advance`; :meth:`forces` must have been called at this
         state)."""
-        net = self.network
         self.iterations = _implicit_step(
-            positions, velocities, internal, external, self.masses, held, self.free, net.first,
-            net.second, net.damping, net.rest_length, net.rest_direction, net.one_sided,
-            net.row_start, net.adjacency_start, net.adjacency_spring, field.vectors,
-            field.per_spring, self.product, self.diagonal, self.dt, self.tolerance, self.floor,
-            self.max_iterations, *self.buffers)
+            positions, velocities, internal, external, self.masses, held, self.free, self.springs,
+            field.vectors, field.per_spring, self.product, self.diagonal, self.dt, self.tolerance,
+            self.floor, self.max_iterations, *self.buffers)
 
 
 #: Integrators by name.

@@ -2,7 +2,7 @@
 touches onto its surface and releasing those the tissue pulls off it, their frictionless sliding
 on the tool, the held set, and the feedback force, torque and Jacobian dF/dx of the held
 particles. Positions m, velocities m/s, forces N, (n, 3) float arrays over the model's
-particles; the spring network's arrays as in :class:`~.forces.SpringNetwork`.
+particles; ``springs`` the spring network, :attr:`~.forces.SpringNetwork.arrays`.
 """
 from __future__ import annotations
 
@@ -25,8 +25,7 @@ SLIDE_RELAXATION = 0.7
 
 
 @numba.njit(**JIT)
-def place_and_release(x, v, contacts, targets, normals, was_held, dt, first, second, k, c, kb,
-                       l0, d0, one_sided, start, middle, spring):
+def place_and_release(x, v, contacts, targets, normals, was_held, dt, springs):
     """Steps 1-3 of :mod:`.engine` for the particles the tool query returned (contacts
     (c,) ascending, their targets and tool normals (c, 3)): a particle outside the tool (within
     the skin) stays in contact only if it was held in the last step; the others are set onto the
@@ -58,8 +57,7 @@ def place_and_release(x, v, contacts, targets, normals, was_held, dt, first, sec
             v[i, a] = (targets[q, a] - x[i, a]) / dt
             x[i, a] = targets[q, a]
     f = np.empty((m, 3))
-    particle_forces(x, v, placed, first, second, k, c, kb, l0, d0, one_sided, start, middle,
-                    spring, f)
+    particle_forces(x, v, placed, springs, f)
     held = np.empty(m, np.int64)
     held_normals = np.empty((m, 3))
     held_forces = np.empty((m, 3))
@@ -84,8 +82,7 @@ def place_and_release(x, v, contacts, targets, normals, was_held, dt, first, sec
             held_forces[h] = f[t]
             h += 1
     if restored:  # the released particles moved back: the forces on their neighbours changed
-        particle_forces(x, v, held[:h], first, second, k, c, kb, l0, d0, one_sided, start,
-                        middle, spring, held_forces[:h])
+        particle_forces(x, v, held[:h], springs, held_forces[:h])
     return held[:h], held_normals[:h], held_forces[:h], released[:r]
 
 
@@ -104,8 +101,7 @@ def _slide_scale(resistance):
 
 
 @numba.njit(**JIT)
-def slide_sweeps(x, v, held, normals, forces, resistance, dt, first, second, k, c, kb, l0, d0,
-                  one_sided, start, middle, spring):
+def slide_sweeps(x, v, held, normals, forces, resistance, dt, springs):
     """SLIDE_SWEEPS Jacobi sweeps of the frictionless sliding, in place: each moves every held
     contact particle h = held[q] by :func:`_slide_move` of its internal force forces[q] (N),
     in the tangent plane of the tool normal normals[q], its velocity gaining the move over dt,
@@ -122,13 +118,11 @@ def slide_sweeps(x, v, held, normals, forces, resistance, dt, first, second, k, 
             v[h, 0] += mx / dt
             v[h, 1] += my / dt
             v[h, 2] += mz / dt
-        particle_forces(x, v, held, first, second, k, c, kb, l0, d0, one_sided, start, middle,
-                        spring, forces)
+        particle_forces(x, v, held, springs, forces)
 
 
 @numba.njit(**JIT)
-def move_held(x, v, held, targets, dt, first, second, k, c, kb, l0, d0, one_sided, start,
-               middle, spring, forces):
+def move_held(x, v, held, targets, dt, springs, forces):
     """Move each held contact particle held[q] to targets[q] (m), its velocity gaining the
     displacement over dt, and recompute its internal force forces[q] (N) there."""
     for q in range(len(held)):
@@ -136,16 +130,15 @@ def move_held(x, v, held, targets, dt, first, second, k, c, kb, l0, d0, one_side
         for a in range(3):
             v[h, a] += (targets[q, a] - x[h, a]) / dt
             x[h, a] = targets[q, a]
-    particle_forces(x, v, held, first, second, k, c, kb, l0, d0, one_sided, start, middle,
-                    spring, forces)
+    particle_forces(x, v, held, springs, forces)
 
 
 @numba.njit(**JIT)
-def _held_force_changes(x, held, slot, moves, first, second, k, kb, l0, d0, one_sided, start,
-                        spring, out):
+def _held_force_changes(x, held, slot, moves, springs, out):
     """out[c, q] = change of the internal force on held[q] (N) when the held particles move by
     moves[c, :] (m) and every other particle stays, linearised (the springs' K_e), for each of
     the three columns c; slot : (n,) the index q of each held particle, -1 for the others."""
+    first, second, k, _, kb, l0, d0, one_sided, _, start, _, spring = springs
     for q in range(len(held)):
         i = held[q]
         for c in range(3):
@@ -173,8 +166,8 @@ def _held_force_changes(x, held, slot, moves, first, second, k, kb, l0, d0, one_
 
 
 @numba.njit(**JIT)
-def feedback(x, f_int, held_contacts, normals, reference, slot, first, second, k, kb, l0, d0,
-              one_sided, start, spring, resistance, force, torque, jacobian):
+def feedback(x, f_int, held_contacts, normals, reference, slot, springs, resistance, force,
+             torque, jacobian):
     """Feedback force and torque of the held contact particles (in their ascending order) and
     the Jacobian dF/dx of F with respect to the tool position (see :class:`LinearContactModel`),
     at the state x of the force pass. slot : (n,) int scratch, -1 everywhere (restored)."""
@@ -204,8 +197,7 @@ def feedback(x, f_int, held_contacts, normals, reference, slot, first, second, k
         for q in range(h):
             for a in range(3):
                 moves[c, q, a] = normals[q, c] * normals[q, a]
-    args = (first, second, k, kb, l0, d0, one_sided, start, spring)
-    _held_force_changes(x, held_contacts, slot, moves, *args, changes)
+    _held_force_changes(x, held_contacts, slot, moves, springs, changes)
     for _ in range(SLIDE_SWEEPS):
         for q in range(h):
             scale = _slide_scale(resistance[held_contacts[q]])
@@ -215,7 +207,7 @@ def feedback(x, f_int, held_contacts, normals, reference, slot, first, second, k
                 moves[c, q, 0] += mx
                 moves[c, q, 1] += my
                 moves[c, q, 2] += mz
-        _held_force_changes(x, held_contacts, slot, moves, *args, changes)
+        _held_force_changes(x, held_contacts, slot, moves, springs, changes)
     # dF/dx: the sum of the held particles' force changes (a spring between two of them adds
     # the same change with opposite signs to both)
     for c in range(3):
