@@ -256,7 +256,7 @@ def _implicit_step(x, v, f, g, masses, held, free, springs, u, coef, product, di
     over the particles with its dot product (summed particle by particle in a fixed order:
     bit-identical from run to run)."""
     n = len(x)
-    row_start, second = springs[8], springs[1]
+    _, second, _, _, _, _, _, _, row_start, _, _, _ = springs
     mass = 0.0
     mx = 0.0
     my = 0.0
