@@ -267,12 +267,16 @@ def test_a_driver_with_default_qos_gets_the_wrenches_and_is_heard(graph):
             spin_until(executor, lambda: stamp in stamped, REPLY_TIMEOUT)
             force = stamped.get(stamp)
         # the driver's reliable poses were heard: answered to the best-effort probe too
-        assert spin_until(executor, lambda: stamp in probe.by_stamp, REPLY_TIMEOUT)
-        assert spin_until(executor, lambda: unstamped and arrays, REPLY_TIMEOUT)
+        assert spin_until(executor, lambda: stamp in probe.by_stamp, CONNECT_TIMEOUT)
+        # the adapters' last message carries the wrench (earlier ones, sent before the feedback
+        # was taken, carry zero and may be all that has arrived yet on a loaded machine)
+        assert spin_until(executor, lambda: unstamped and arrays
+                          and np.allclose(unstamped[-1].force.z, 0.5)
+                          and np.allclose(arrays[-1].data, [0.0, 0.0, 0.5]), CONNECT_TIMEOUT)
         assert unstamped[-1].force.z == pytest.approx(0.5)
         np.testing.assert_allclose(arrays[-1].data, [0.0, 0.0, 0.5])
         joy.publish(Joy(buttons=[1]))          # the clutch, from a best-effort publisher
-        assert spin_until(executor, lambda: bridge.clutch, REPLY_TIMEOUT)
+        assert spin_until(executor, lambda: bridge.clutch, CONNECT_TIMEOUT)
     finally:
         executor.remove_node(driver)
         driver.destroy_node()
