@@ -13,7 +13,9 @@ and damper, :class:`HandModel`) pulls it toward the pattern's set-point while th
 pushes it, integrated at the publishing rate: the loop device -> bridge -> simulator -> bridge ->
 device is closed, and its stability is exercised without hardware. With it off, the pattern is
 played open loop. A hand that its integration cannot hold at ``rate`` (:attr:`HandModel.max_dt`)
-is refused at start, naming the parameters and the limit.
+is refused at start, naming the parameters and the limit. The pattern runs on the node's own
+clock, 1 / ``rate`` a published pose: a loaded machine plays it in more wall time, but the
+set-point never jumps between two poses.
 
 Nothing unsafe is published: poses are always finite; a hand state that goes non-finite or
 strays more than ``max_deviation`` from the set-point is reset onto the set-point (warned); device
@@ -270,7 +272,6 @@ class VirtualDevice(Node):
         self._t_force = -math.inf                    # monotonic s of its arrival
         self._sent: dict[int, None] = {}             # stamps (ns) of recent poses, oldest first
         self._latency = np.zeros(LATENCY_SAMPLES)    # s, ring buffer of round trips
-        self._t0: float | None = None
         self._pose = StampedCodec(PoseStamped, self.device_frame)       # CDR bytes out and in
         self._wrench = StampedCodec(WrenchStamped, self.device_frame)
         self._pose_pub = self.create_publisher(PoseStamped, 'measured_cp', STREAM_QOS)
@@ -282,10 +283,10 @@ class VirtualDevice(Node):
                                f'{"on" if use_hand else "off"}')
 
     def _on_tick(self) -> None:
+        # the pattern runs on the device's own clock, one step of dt a tick: a tick the timer ran
+        # late moves the set-point no further than any other, so the hand never feels it jump
         now = time.monotonic()
-        if self._t0 is None:
-            self._t0 = now
-        setpoint, velocity, orientation = self.pattern.setpoint(now - self._t0)
+        setpoint, velocity, orientation = self.pattern.setpoint(self.published * self._dt)
         position = setpoint
         if self.hand is not None:
             force = self._force if now - self._t_force <= self._force_timeout else np.zeros(3)

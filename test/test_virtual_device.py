@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -149,9 +150,9 @@ def test_virtual_device_refuses_a_hand_its_integrator_cannot_hold(mass, stiffnes
                          ids=['defaults', 'just_inside'])
 def test_virtual_device_runs_a_hand_inside_the_limit_smoothly(hand):
     """The stylus follows the pattern (20 mm above to 10 mm below the target) with no reset, in
-    steps of the pattern's: at most 0.16 mm a tick (30 mm in a 0.3 s half cosine), more only
-    where this loaded machine stalled the timer; an unstable hand jumps by up to 5 cm
-    (max_deviation) in most ticks."""
+    steps of the pattern's: at most 0.16 mm a tick (30 mm in a 0.3 s half cosine, on the device's
+    clock however late its timer runs); an unstable hand jumps by up to 5 cm (max_deviation) in
+    most ticks."""
     context = Context()
     rclpy.init(context=context)
     executor = EventsExecutor(context=context)
@@ -167,7 +168,8 @@ def test_virtual_device_runs_a_hand_inside_the_limit_smoothly(hand):
             Parameter(k, value=v) for k, v in (hand | timing).items()])
         nodes.append(device)
         executor.add_node(device)
-        spin_until(executor, lambda: False, 1.2)
+        # one cycle on the device's clock (1 ms a pose), and its poses heard
+        assert spin_until(executor, lambda: device.published >= 1200 and len(z) > 300, 60.0)
     finally:
         close(executor, nodes, context)
     assert device.resets == 0
@@ -208,7 +210,8 @@ class Wall(Node):
     def __init__(self, context: Context) -> None:
         super().__init__('wall', context=context)
         self.pub = self.create_publisher(WrenchStamped, 'feedback_wrench', STREAM_QOS)
-        self.stylus: list[tuple[float, float]] = []    # (monotonic s, device y m)
+        self.clock: Callable[[], float] = time.monotonic     # s, the time messages are taken at
+        self.stylus: list[tuple[float, float]] = []    # (s, device y m)
         self.device_force: list[tuple[float, float]] = []
         self.create_subscription(PoseStamped, 'tool_pose', self._on_tool, STREAM_QOS)
         self.create_subscription(PoseStamped, 'measured_cp', self._on_stylus, STREAM_QOS)
@@ -220,10 +223,10 @@ class Wall(Node):
         self.pub.publish(wrench_stamped(force, np.zeros(3), stamp, 'scene'))
 
     def _on_stylus(self, msg: PoseStamped) -> None:
-        self.stylus.append((time.monotonic(), msg.pose.position.y))
+        self.stylus.append((self.clock(), msg.pose.position.y))
 
     def _on_device_force(self, msg: WrenchStamped) -> None:
-        self.device_force.append((time.monotonic(), wrench_stamped_from_msg(msg)[0][1]))
+        self.device_force.append((self.clock(), wrench_stamped_from_msg(msg)[0][1]))
 
 
 def close(executor: EventsExecutor, nodes: list[Node], context: Context) -> None:
@@ -256,7 +259,7 @@ def test_virtual_device_plays_a_trajectory_open_loop(tmp_path):
             Parameter('hand_model', value=False), Parameter('device_frame', value='stylus')])
         nodes.append(device)
         executor.add_node(device)
-        spin_until(executor, lambda: len(poses) > 50 and poses[-1][0][0] >= 0.004, 5.0)
+        spin_until(executor, lambda: len(poses) > 50 and poses[-1][0][0] >= 0.004, 60.0)
     finally:
         close(executor, nodes, context)
     positions = np.array([p for p, _, _, _ in poses])
@@ -295,8 +298,9 @@ def test_closed_loop_through_the_hand_settles_at_the_analytic_equilibrium():
             Parameter(k, value=v) for k, v in overrides.items()])
         nodes.append(device)
         executor.add_node(device)
-        start = time.monotonic()
-        spin_until(executor, lambda: False, 2.2)
+        # times on the device's clock (1 ms a pose): the pattern's, however loaded the machine
+        start, wall.clock = 0.0, lambda: device.published * 1e-3
+        assert spin_until(executor, lambda: device.published >= 2200, 60.0)
         summary = device.latency_summary()
     finally:
         close(executor, nodes, context)
