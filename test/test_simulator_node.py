@@ -39,6 +39,8 @@ REPO = Path(__file__).resolve().parents[1]
 IDENTITY = (0.0, 0.0, 0.0, 1.0)
 #: Generous bounds for a loaded 2-core machine (s).
 CONNECT_TIMEOUT, REPLY_TIMEOUT = 30.0, 1.0
+#: s, for an answer that is due (the wait ends when it comes): a loaded machine can take seconds
+ANSWER_TIMEOUT = 10.0
 #: Hz, tool poses sent by the probe
 POSE_RATE = 1000.0
 
@@ -158,7 +160,7 @@ def move(executor, probe: Probe, start, end, seconds: float) -> list[np.ndarray]
         next_pose = t0 + len(stamps) / POSE_RATE
         while (wait := next_pose - time.monotonic()) > 0:
             executor.spin_once(timeout_sec=wait)
-    spin_until(executor, lambda: stamps[-1] in probe.feedback, REPLY_TIMEOUT)
+    spin_until(executor, lambda: stamps[-1] in probe.feedback, ANSWER_TIMEOUT)
     return [probe.feedback[s][0][0] for s in stamps if s in probe.feedback]
 
 
