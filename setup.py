@@ -5,9 +5,10 @@ from pathlib import Path
 
 from setuptools import find_packages, setup
 
-PACKAGE = 'haptic_anatomy'
-#: package.xml holds the version (soft_tissue_sim/__init__.py repeats it; test_package checks)
-VERSION = ET.parse(Path(__file__).resolve().with_name('package.xml')).getroot().findtext('version')
+#: package.xml holds the name and the version (soft_tissue_sim.resources.PACKAGE and
+#: soft_tissue_sim/__init__.py repeat them for the code; test_package checks)
+_MANIFEST = ET.parse(Path(__file__).resolve().with_name('package.xml')).getroot()
+PACKAGE, VERSION = _MANIFEST.findtext('name'), _MANIFEST.findtext('version')
 
 setup(
     name=PACKAGE,

@@ -28,8 +28,7 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from haptic_anatomy.workstation_nodes import NODES
-
-PACKAGE = 'haptic_anatomy'
+from soft_tissue_sim.resources import PACKAGE
 
 
 def generate_launch_description() -> LaunchDescription:

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 import soft_tissue_sim
+from soft_tissue_sim.resources import PACKAGE
 
 REPO = Path(__file__).resolve().parents[1]
 COLCON = Path(sys.executable).with_name('colcon')
@@ -124,12 +125,14 @@ def test_requirements_pin_each_library_once_and_as_installed():
         assert importlib.metadata.version(distribution) == version, distribution
 
 
-def test_the_version_is_that_of_package_xml():
-    version = ET.parse(REPO / 'package.xml').getroot().findtext('version')
-    result = subprocess.run([sys.executable, 'setup.py', '--version'], cwd=REPO,
-                            capture_output=True, text=True, timeout=60)
-    assert result.stdout.split()[-1] == version, result.stderr
-    assert soft_tissue_sim.__version__ == version
+def test_the_name_and_version_are_those_of_package_xml():
+    manifest = ET.parse(REPO / 'package.xml').getroot()
+    version, name = manifest.findtext('version'), manifest.findtext('name')
+    for option, value in (('--version', version), ('--name', name)):
+        result = subprocess.run([sys.executable, 'setup.py', option], cwd=REPO,
+                                capture_output=True, text=True, timeout=60)
+        assert result.stdout.split()[-1] == value, result.stderr
+    assert soft_tissue_sim.__version__ == version and PACKAGE == name
 
 
 def test_every_console_script_points_at_a_function():
