@@ -11,7 +11,8 @@ sideways (``contact_us_per_step``, median of the last 300; ``contact_steps_per_s
 1e6 / contact_us_per_step).
 ``kernel_us_per_step`` is the numba work alone (forces + integrator update on the same state,
 best of 20 repeats); ``cg_iterations`` the mean linear-solver iterations; ``stable`` that the
-run stayed finite and bounded (every particle within 0.5 m of its rest position).
+run stayed finite and bounded (every particle within 0.5 m of its rest position); ``refused`` the
+engine's message when it refuses the integrator at this dt (beyond the explicit step limit).
 Prints one JSON object: {"dt_s", "threads", "results": [one object per model and integrator]}.
 Timings are wall-clock on a shared 2-core machine, one thread: expect noise.
 Run: .venv/bin/python bench/physics.py [--quick]
@@ -32,7 +33,7 @@ sys.path.insert(0, str(REPO))
 from soft_tissue_sim.building.creation import block_model  # noqa: E402
 from soft_tissue_sim.building.model import Material, TissueModel  # noqa: E402
 from soft_tissue_sim.geometry.tools import Pose, SphereTool  # noqa: E402
-from soft_tissue_sim.physics.engine import Engine  # noqa: E402
+from soft_tissue_sim.physics.engine import Engine, EngineConfigError  # noqa: E402
 from soft_tissue_sim.physics.forces import gravity_forces  # noqa: E402
 from soft_tissue_sim.physics.integrators import DEFAULT_INTEGRATOR, INTEGRATORS  # noqa: E402
 
@@ -78,7 +79,11 @@ def kernel_time(engine: Engine) -> float:
 
 
 def run(model: TissueModel, integrator: str, free_steps: int, contact_steps: int) -> dict:
-    engine = Engine(model, SphereTool(RADIUS), integrator)
+    try:
+        engine = Engine(model, SphereTool(RADIUS), integrator)
+    except EngineConfigError as exc:   # the explicit scheme beyond its step limit
+        return {'model': model.scene_name or 'block', 'particles': model.n_particles,
+                'integrator': integrator, 'stable': False, 'refused': str(exc)}
     rest = model.rest_positions
     g = float(np.linalg.norm(model.gravity))
     up = -model.gravity / g if g > 0 else ANTERIOR

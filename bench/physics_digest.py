@@ -28,7 +28,7 @@ from soft_tissue_sim.building.builder import model_for_scene  # noqa: E402
 from soft_tissue_sim.building.creation import block_model  # noqa: E402
 from soft_tissue_sim.building.model import Material  # noqa: E402
 from soft_tissue_sim.geometry.tools import CapsuleTool, MeshTool, Pose, SphereTool  # noqa: E402
-from soft_tissue_sim.physics.engine import Engine  # noqa: E402
+from soft_tissue_sim.physics.engine import Engine, EngineConfigError  # noqa: E402
 from soft_tissue_sim.physics.integrators import INTEGRATORS  # noqa: E402
 
 LIVER = Material(youngs_modulus=5000.0, density=1060.0, damping_ratio=0.2, bending_ratio=0.05)
@@ -39,7 +39,10 @@ TOOLS = {'sphere': (SphereTool(0.008), 0.008), 'capsule': (CapsuleTool(0.004, 0.
 
 
 def run(model, integrator: str, tool, reach: float) -> dict:
-    engine = Engine(model, tool, integrator)
+    try:
+        engine = Engine(model, tool, integrator)
+    except EngineConfigError as exc:   # the explicit scheme beyond its step limit
+        return {'refused': str(exc)}
     g = np.linalg.norm(model.gravity)
     up = -model.gravity / g if g else np.array([0.0, 1.0, 0.0])
     side = np.cross(up, [1.0, 0.0, 0.0])

@@ -150,7 +150,7 @@ def test_a_tool_drawn_back_fast_lets_go_of_the_tissue_smoothly(speed):
 @pytest.mark.parametrize('integrator', ['implicit', 'explicit'])
 def test_tissue_at_rest_stays_exactly_at_rest(integrator):
     model = block(gravity=(0.0, 0.0, 0.0))
-    engine = Engine(model, SphereTool(RADIUS), integrator)
+    engine = Engine(model, SphereTool(RADIUS), integrator, dt=5e-4)   # the explicit step limit
     for _ in range(3):
         result = engine.step(pressing(-0.01))
     assert np.array_equal(engine.positions, model.rest_positions)
@@ -383,7 +383,8 @@ def kernel_signatures() -> dict[str, int]:
 def test_no_kernel_compiles_after_the_engine_is_built(integrator, tool):
     # a compilation holds the GIL for up to seconds: in the simulator, the poses would go
     # unanswered meanwhile
-    engine = Engine(liver_and_gallbladder(), tool, integrator)
+    dt = 1e-4 if integrator == 'explicit' else 1e-3      # within the explicit step limit
+    engine = Engine(liver_and_gallbladder(), tool, integrator, dt=dt)
     built = kernel_signatures()
     poses = [Pose([0.0, 0.0, 0.5])] + press_slide_retract(600) + [Pose([0.0, 0.0, 0.5])]
     # then down through the gallbladder into the liver, tilted

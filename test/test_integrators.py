@@ -16,8 +16,8 @@ from soft_tissue_sim.building.creation import block_model
 from soft_tissue_sim.building.model import Material
 from soft_tissue_sim.geometry.tools import Pose, SphereTool
 from soft_tissue_sim.physics import forces
-from soft_tissue_sim.physics.engine import Engine
-from soft_tissue_sim.physics.integrators import DEFAULT_INTEGRATOR, INTEGRATORS
+from soft_tissue_sim.physics.engine import Engine, EngineConfigError
+from soft_tissue_sim.physics.integrators import DEFAULT_INTEGRATOR, INTEGRATORS, explicit_step_limit
 
 EXTENTS = np.array([0.03, 0.03, 0.015])     # a small block: 196 particles, 5 mm edges
 EDGE = 0.005
@@ -85,6 +85,18 @@ def test_damped_motion_loses_energy_monotonically(integrator, dt, zeta):
     assert e[-1] < 0.05 * e[0]
 
 
+def test_explicit_step_limit_bounds_the_spectral_radius_from_below():
+    """At the limit the linearised step is stable; undamped, at twice the limit it is not."""
+    for zeta in (0.0, 0.1, 1.0):
+        model = block_model(EXTENTS, EDGE, Material(1e4, 1000.0, zeta, 0.1),
+                            fixed_below=-0.0074)
+        net = forces.spring_network(model, rigid=model.fixed)
+        limit = explicit_step_limit(net, model.masses, model.fixed)
+        assert spectral_radius(model, limit) <= 1.0 + 1e-9
+        if zeta == 0.0:
+            assert spectral_radius(model, 2.0 * limit) > 1.5
+
+
 def spectral_radius(model, dt: float) -> float:
     """Spectral radius of one explicit step linearised at rest (numpy, independent of the
     kernels): v' = v + dt M^-1 (-K x - C v), x' = x + dt v', fixed particles removed."""
@@ -133,27 +145,33 @@ def run_probing(model, integrator: str, duration: float = 10.0, dt: float = 1e-3
 # The explicit cells at E = 1 kPa with zeta = 0 or 0.1 are stable at dt = 1 ms on this mesh;
 # every stiffer or more damped cell is unstable (spectral radius > 1), except E = 10 kPa with
 # zeta = 0, which is marginal (dt omega_max close to 2: linearly stable at rest, unstable once the
-# tool compresses the tissue) and is skipped for the explicit scheme.
+# tool compresses the tissue). The engine refuses the explicit scheme on all of those (its step
+# limit is below 1 ms there) and accepts it on the stable ones.
 @pytest.mark.parametrize('integrator', sorted(INTEGRATORS))
 @pytest.mark.parametrize('youngs_modulus', [1e3, 1e4, 1e5, 1e6])
 @pytest.mark.parametrize('zeta', [0.0, 0.1, 1.0])
 def test_stability_matrix(integrator, youngs_modulus, zeta):
     model = block_model(EXTENTS, EDGE, Material(youngs_modulus, 1000.0, zeta, 0.1),
                         fixed_below=-0.0074, gravity=(0.0, 0.0, -9.8))
+    if integrator != DEFAULT_INTEGRATOR:
+        net = forces.spring_network(model, rigid=model.fixed)
+        if explicit_step_limit(net, model.masses, model.fixed) < 1e-3:
+            # refused at start: every unstable cell, and the marginal one
+            rho = spectral_radius(model, 1e-3)
+            assert rho > 1.01 or (youngs_modulus, zeta) == (1e4, 0.0), f'spectral radius {rho:.6f}'
+            with pytest.raises(EngineConfigError, match='step limit of the explicit integrator'):
+                Engine(model, SphereTool(0.005), integrator, dt=1e-3)
+            return
     energy = run_probing(model, integrator)
     if integrator == DEFAULT_INTEGRATOR:
         assert energy is not None, 'the default integrator diverged'
         assert energy[50:].max() <= 1.5 * energy[:50].max()        # bounded, not growing
         return
     rho = spectral_radius(model, 1e-3)
-    if rho > 1.01:
-        assert energy is None, f'spectral radius {rho:.3f} > 1 but the explicit run stayed bounded'
-    elif rho < 1.0 + 1e-9 and (youngs_modulus, zeta) != (1e4, 0.0):
-        assert energy is not None, f'spectral radius {rho:.6f} <= 1 but the explicit run diverged'
-        # (undamped, the tool may pump some energy in: bounded, not necessarily periodic)
-        assert energy[50:].max() <= 10.0 * energy[:50].max()
-    else:
-        pytest.skip(f'marginal cell for the explicit scheme (spectral radius {rho:.6f})')
+    assert rho < 1.0 + 1e-9, f'spectral radius {rho:.6f} > 1 but the engine accepted dt'
+    assert energy is not None, f'spectral radius {rho:.6f} <= 1 but the explicit run diverged'
+    # (undamped, the tool may pump some energy in: bounded, not necessarily periodic)
+    assert energy[50:].max() <= 10.0 * energy[:50].max()
 
 
 def probing_run(integrator: str, steps: int = 500) -> np.ndarray:

@@ -133,10 +133,11 @@ def test_simulate_refuses_a_run_too_long_and_stops_one_that_diverges(scene, tmp_
     long = write(tmp_path / 'long.csv', 't,x,y,z\n0,0,0,0.03\n10000000,0,0,0.03\n')
     assert simulate(scene, long, tmp_path / 'long_result.csv') == 2
     assert 'more than 3600000 (are its times in seconds?)' in capsys.readouterr().err
-    # the explicit scheme beyond its step limit: it reported a peak force of 0 N and exit 0
+    # the explicit scheme beyond its step limit: it diverged; now it is refused at start
     press = write(tmp_path / 'press.csv', PRESS)
     assert simulate(scene, press, tmp_path / 'diverged.csv', '--integrator', 'explicit',
                     '--dt', '0.004') == 2
     error = capsys.readouterr().err
-    assert 'diverged at t = ' in error and 'Traceback' not in error
+    assert 'beyond the step limit of the explicit integrator' in error
+    assert 'stable up to dt = ' in error and 'Traceback' not in error
     assert not (tmp_path / 'diverged.csv').exists()

@@ -33,6 +33,7 @@ from msgs_util.nodes import EVENT_LOG_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, S
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.geometry.tools import ToolConfigError
+from soft_tissue_sim.physics.engine import EngineConfigError
 from soft_tissue_sim.resources import default_scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -415,6 +416,11 @@ def test_bad_parameters_are_refused(scene, tmp_path):
             with pytest.raises(error):
                 Simulator(context=context, parameter_overrides=[
                     Parameter(k, value=v) for k, v in overrides.items()])
+        # the explicit scheme beyond its step limit (it diverged and reset, again and again)
+        overrides = {'scene': str(scene), 'integrator': 'explicit', 'dt': 0.05}
+        with pytest.raises(EngineConfigError, match='step limit of the explicit integrator'):
+            Simulator(context=context, parameter_overrides=[
+                Parameter(k, value=v) for k, v in overrides.items()])
     finally:
         rclpy.shutdown(context=context)
 

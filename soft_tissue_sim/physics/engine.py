@@ -36,15 +36,15 @@ from soft_tissue_sim.geometry.tools import Tool
 from soft_tissue_sim.jit import JIT
 
 from .forces import ForceField, elastic_energy, gravity_forces, kinetic_energy, spring_network
-from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS
+from .integrators import DEFAULT_INTEGRATOR, INTEGRATORS, SymplecticEuler, explicit_step_limit
 from .islands import (SLEEP_SPEED, SLEEP_TIME, Island, at_rest, island_ranges, mark_islands,
                       slower_than)
 from .rendering import LinearContactModel, passive
 from .response import feedback, move_held, place_and_release, pulls_in, set_held, slide_sweeps
 
-
 class EngineConfigError(InputError):
-    """An engine parameter that cannot be used (unknown integrator, bad time step)."""
+    """An engine parameter that cannot be used (unknown integrator, bad time step, a time step
+    beyond the explicit integrator's step limit)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,6 +121,13 @@ class Engine:
         self.tool = tool
         self.dt = float(dt)
         self.network = spring_network(model, rigid=model.fixed)
+        if INTEGRATORS[integrator] is SymplecticEuler:
+            limit = explicit_step_limit(self.network, model.masses, model.fixed)
+            if dt > limit:
+                raise EngineConfigError(
+                    f'dt = {dt:g} s is beyond the step limit of the explicit integrator on this '
+                    f'model: it is stable up to dt = {limit:.3g} s (linearised at rest); use a '
+                    'smaller dt or the implicit integrator')
         self._springs = self.network.arrays
         self.islands = []
         for organs, particles in island_ranges(model):

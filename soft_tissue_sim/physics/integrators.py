@@ -42,6 +42,65 @@ def _symplectic_euler(x, v, f, g, inverse_mass, held, dt):
                 x[p, a] += dt * v[p, a]
 
 
+#: power iterations of :func:`explicit_step_limit`, and the factor on their estimate (the
+#: Rayleigh quotient approaches the largest eigenvalue from below)
+POWER_ITERATIONS = 100
+POWER_MARGIN = 1.1
+
+
+def _largest_eigenvalue(network: SpringNetwork, scale: np.ndarray, along: np.ndarray,
+                        across: np.ndarray) -> float:
+    """Largest eigenvalue of S G S by power iteration, G the stiffness-like matrix of blocks
+    along d d^T + across (I - d d^T) per spring at rest, S = diag(scale) (0 on fixed particles).
+
+    scale : (n,) float, 1 / sqrt(mass) or 0; along, across : (S,) float
+    """
+    first, second = network.first.astype(np.int64), network.second.astype(np.int64)
+    d = network.rest_direction.T
+    n = len(scale)
+    u = np.random.default_rng(0).standard_normal((n, 3)) * (scale > 0)[:, None]
+    estimate = 0.0
+    for _ in range(POWER_ITERATIONS):
+        norm = np.linalg.norm(u)
+        if norm == 0.0:
+            return 0.0
+        u /= norm
+        y = u * scale[:, None]
+        w = y[second] - y[first]
+        dw = np.einsum('ij,ij->i', d, w)
+        f = (along - across)[:, None] * dw[:, None] * d + across[:, None] * w
+        g = np.zeros((n, 3))
+        for a in range(3):
+            g[:, a] = np.bincount(first, f[:, a], n) - np.bincount(second, f[:, a], n)
+        g = -g * scale[:, None]
+        estimate = float(np.sum(u * g))
+        u = g
+    return estimate
+
+
+def explicit_step_limit(network: SpringNetwork, masses: np.ndarray, fixed: np.ndarray) -> float:
+    """The largest dt at which :class:`SymplecticEuler` is stable on ``network`` linearised at
+    rest (docs/physics.md, "The explicit step limit"), s.
+
+    A mode x'' = -omega^2 x - gamma x' is stable under the scheme iff
+    dt^2 omega^2 + 2 dt gamma < 4; with a and b the largest eigenvalues of M^-1 K and M^-1 C
+    (power iteration, times :data:`POWER_MARGIN`), dt < 4 / (b + sqrt(b^2 + 4 a)).
+
+    network : the springs (:func:`~.forces.spring_network`); masses : (n,) float, kg;
+    fixed : (n,) bool, particles that never move
+    returns : s, inf when nothing that moves has a spring
+    """
+    length = network.rest_length
+    flexural = np.divide(network.bending, length, out=np.zeros_like(length), where=length > 0)
+    scale = np.where(fixed, 0.0, 1.0 / np.sqrt(masses))
+    a = POWER_MARGIN * _largest_eigenvalue(network, scale, network.stiffness, flexural)
+    b = POWER_MARGIN * _largest_eigenvalue(network, scale, network.damping,
+                                           np.zeros_like(length))
+    if a <= 0.0 and b <= 0.0:
+        return float('inf')
+    return float(4.0 / (b + np.sqrt(b * b + 4.0 * a)))
+
+
 class SymplecticEuler:
     """The patent's explicit scheme, positions then velocities (see the module docstring)."""
 
