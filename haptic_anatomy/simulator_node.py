@@ -62,7 +62,7 @@ from msgs_util.session.layout import MAX_CONTACT_GAP_S
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.geometry.tools import DEFAULT_TOOL_RADIUS, Pose, tool_for_parameters
-from soft_tissue_sim.physics.engine import Engine
+from soft_tissue_sim.physics.engine import DT_RANGE, Engine
 from soft_tissue_sim.physics.integrators import DEFAULT_INTEGRATOR, INTEGRATORS
 from soft_tissue_sim.resources import default_scene
 
@@ -106,7 +106,8 @@ class Simulator(Node):
         scene = declare(self, 'scene', '', 'scene YAML file (empty: the package default scene)')
         integrator = declare(self, 'integrator', DEFAULT_INTEGRATOR,
                              'time integrator: ' + ' or '.join(sorted(INTEGRATORS)))
-        dt = declare(self, 'dt', 1e-3, 'physics time step', low=1e-5, high=0.05, unit='s')
+        dt = declare(self, 'dt', 1e-3, 'physics time step', low=DT_RANGE[0], high=DT_RANGE[1],
+                     unit='s')
         self.physics_rate = declare(self, 'physics_rate', 1000.0,
                                     'physics steps per second of wall time (dt each)',
                                     low=1.0, high=10000.0, unit='Hz')

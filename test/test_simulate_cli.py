@@ -128,6 +128,14 @@ def test_simulate_refuses_a_bad_trajectory_with_exit_status_2(scene, tmp_path, c
     assert not (tmp_path / 'result.csv').exists()
 
 
+def test_simulate_refuses_a_dt_outside_the_simulator_nodes_range(scene, tmp_path, capsys):
+    press = write(tmp_path / 'press.csv', PRESS)
+    for dt in ('10', '1e-7'):
+        assert simulate(scene, press, tmp_path / 'result.csv', '--dt', dt) == 2
+        assert '--dt must be from 1e-05 to 0.05 s' in capsys.readouterr().err
+    assert not (tmp_path / 'result.csv').exists()
+
+
 def test_simulate_refuses_a_run_too_long_and_stops_one_that_diverges(scene, tmp_path, capsys):
     # nanosecond times read as seconds: ten million seconds
     long = write(tmp_path / 'long.csv', 't,x,y,z\n0,0,0,0.03\n10000000,0,0,0.03\n')

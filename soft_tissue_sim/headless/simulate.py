@@ -22,7 +22,7 @@ import yaml
 
 from soft_tissue_sim.errors import InputError, yaml_problem
 from soft_tissue_sim.geometry.tools import DEFAULT_TOOL_RADIUS, tool_from_config
-from soft_tissue_sim.physics.engine import Engine
+from soft_tissue_sim.physics.engine import DT_RANGE, Engine
 from soft_tissue_sim.physics.integrators import DEFAULT_INTEGRATOR, INTEGRATORS
 from soft_tissue_sim.units import UNITS
 
@@ -48,12 +48,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='tool shape as a JSON/YAML mapping '
                              f'(default {json.dumps(DEFAULT_TOOL)})')
     parser.add_argument('--dt', type=float, default=1e-3, metavar='S',
-                        help='physics time step, s (default 0.001)')
+                        help=f'physics time step, s, from {DT_RANGE[0]:g} to {DT_RANGE[1]:g} '
+                             '(default 0.001)')
 
 
 def run(args: argparse.Namespace) -> int:
     from soft_tissue_sim.building.builder import model_for_scene
 
+    if not DT_RANGE[0] <= args.dt <= DT_RANGE[1]:
+        raise InputError(f'--dt must be from {DT_RANGE[0]:g} to {DT_RANGE[1]:g} s (the '
+                         f'simulator node\'s range), got {args.dt:g}')
     trajectory = read_trajectory(args.trajectory, args.trajectory_units)
     try:
         tool_config = yaml.safe_load(args.tool)

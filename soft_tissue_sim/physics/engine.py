@@ -42,6 +42,11 @@ from .islands import (SLEEP_SPEED, SLEEP_TIME, Island, at_rest, island_ranges, m
 from .rendering import LinearContactModel, passive
 from .response import feedback, move_held, place_and_release, pulls_in, set_held, slide_sweeps
 
+#: s, the time steps an engine may be run at (inclusive): the simulator node's and the
+#: headless simulation's range
+DT_RANGE = (1e-5, 0.05)
+
+
 class EngineConfigError(InputError):
     """An engine parameter that cannot be used (unknown integrator, bad time step, a time step
     beyond the explicit integrator's step limit)."""
