@@ -111,6 +111,15 @@ def test_unrepairable_surfaces_are_refused(tmp_path, make, units, message):
         load_surface(path, units, {'m': 1.0, 'mm': 0.001}[units])
 
 
+def test_a_garbage_stl_is_refused_as_holding_no_triangles(tmp_path):
+    # trimesh reads a binary STL that does not parse as text, guessing its encoding with
+    # charset_normalizer: without it, 'No module named' reached the user
+    path = tmp_path / 'garbage.stl'
+    path.write_bytes(np.random.default_rng(0).bytes(3000))
+    with pytest.raises(SurfaceError, match='garbage.stl: the file holds no triangles'):
+        load_surface(path, 'mm', 0.001)
+
+
 def _half_sphere():
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=30.0)
     keep = sphere.triangles_center[:, 2] > 0
