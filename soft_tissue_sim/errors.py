@@ -3,7 +3,9 @@
 Every refusal of bad input raises a subclass of :class:`InputError` whose message names the file
 and the problem; the command-line tool prints it and exits with status 2, never a traceback.
 """
+import os
 import re
+import stat
 
 import yaml
 
@@ -13,6 +15,22 @@ _POINTLESS_FLOAT = re.compile(r'[-+]?[0-9]+[eE][-+]?[0-9]+')
 
 class InputError(ValueError):
     """Input that the workstation refuses, with a message fit for the user."""
+
+
+def file_problem(path: str | os.PathLike) -> str:
+    """Why ``path`` cannot be read as an input file: 'no such file', 'not a regular file (a
+    directory)' or '(a device, pipe or socket)', or '' for a regular file (or a link to one).
+    A pipe is never opened: reading one would wait for a writer."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        return 'no such file'
+    except OSError as exc:
+        return f'cannot read it ({exc.strerror})'
+    if stat.S_ISREG(mode):
+        return ''
+    kind = 'a directory' if stat.S_ISDIR(mode) else 'a device, pipe or socket'
+    return f'not a regular file ({kind})'
 
 
 def number_text_hint(value: object) -> str:

@@ -1,5 +1,6 @@
 """The model builder on real organ meshes (../shared/data) and on broken input."""
 import json
+import os
 import re
 from pathlib import Path
 
@@ -11,9 +12,11 @@ import trimesh
 import yaml
 
 from haptic_anatomy import cli
+from soft_tissue_sim.building import tetmesh
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.building.creation import box_tetmesh
 from soft_tissue_sim.building.surface import SurfaceError, load_surface
+from soft_tissue_sim.building.tetmesh import TetMeshError
 
 MATERIAL = {'E': 5000, 'rho': 1060, 'zeta': 0.1}
 
@@ -118,6 +121,19 @@ def test_a_garbage_stl_is_refused_as_holding_no_triangles(tmp_path):
     path.write_bytes(np.random.default_rng(0).bytes(3000))
     with pytest.raises(SurfaceError, match='garbage.stl: the file holds no triangles'):
         load_surface(path, 'mm', 0.001)
+
+
+def test_a_mesh_that_is_not_a_regular_file_is_refused_so(tmp_path, capsys):
+    fifo = tmp_path / 'pipe.stl'
+    os.mkfifo(fifo)                  # read, it would wait for a writer forever
+    with pytest.raises(SurfaceError, match='pipe.stl: not a regular file'):
+        load_surface(fifo, 'mm', 0.001)
+    for special in (fifo, Path('/dev/zero')):
+        err = _build_error(capsys, scene_file(tmp_path, [organ('liver', special)]))
+        assert f'not a regular file (a device, pipe or socket): {special}' in err
+    os.mkfifo(tmp_path / 'pipe.vtk')
+    with pytest.raises(TetMeshError, match='pipe.vtk: not a regular file'):
+        tetmesh.read(tmp_path / 'pipe.vtk')
 
 
 def _half_sphere():

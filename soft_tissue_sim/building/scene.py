@@ -39,7 +39,7 @@ from typing import Any
 
 import yaml
 
-from soft_tissue_sim.errors import InputError, number_text_hint, yaml_problem
+from soft_tissue_sim.errors import InputError, file_problem, number_text_hint, yaml_problem
 from soft_tissue_sim.units import UNITS
 
 from .model import InterfaceInfo, Material
@@ -234,8 +234,9 @@ class _Fields:
 
 def _path(f: _Fields, key: str, base: Path) -> Path:
     path = (base / f.string(key)).resolve()
-    if not path.is_file():
-        raise f.error(key, f'no such file: {path}')
+    problem = file_problem(path)
+    if problem:
+        raise f.error(key, f'{problem}: {path}')
     return path
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.errors import InputError, file_problem
 
 SURFACE_SUFFIXES = ('.obj', '.stl', '.ply', '.off')
 
@@ -159,6 +159,9 @@ def load_surface(path: str | os.PathLike, units: str, scale: float
     path = Path(path)
     if path.suffix.lower() not in SURFACE_SUFFIXES:
         raise SurfaceError(f'{path}: not a surface mesh format ({", ".join(SURFACE_SUFFIXES)})')
+    problem = file_problem(path)
+    if problem:
+        raise SurfaceError(f'{path}: {problem}')
     try:
         mesh = trimesh.load(path, force='mesh', process=False)
     except Exception as exc:  # trimesh's loaders raise many types for broken files

@@ -17,7 +17,7 @@ from typing import Iterator
 import numpy as np
 import trimesh
 
-from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.errors import InputError, file_problem
 
 from .springs import tet_volumes
 
@@ -167,6 +167,9 @@ def read(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """
     path = Path(path)
     suffix = path.suffix.lower()
+    problem = file_problem(path)
+    if problem:
+        raise TetMeshError(f'{path}: {problem}')
     if suffix == '.msh':
         with _gmsh(f'{path}: gmsh cannot read it') as gmsh:
             gmsh.open(str(path))

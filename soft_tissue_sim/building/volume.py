@@ -19,7 +19,7 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
-from soft_tissue_sim.errors import InputError
+from soft_tissue_sim.errors import InputError, file_problem
 
 from .surface import check_size, closed, decimate
 
@@ -178,8 +178,9 @@ def load_volume(path: str | os.PathLike) -> Volume:
     if suffix not in VOLUME_SUFFIXES:
         raise VolumeError(f'{path}: not a volume format (expected one of '
                           f'{", ".join(VOLUME_SUFFIXES)})')
-    if not path.is_file():
-        raise VolumeError(f'{path}: no such file')
+    problem = file_problem(path)
+    if problem:
+        raise VolumeError(f'{path}: {problem}')
     data, affine = _read_nifti(path) if suffix in ('.nii', '.nii.gz') else _read_nrrd(path)
     if not (np.issubdtype(data.dtype, np.integer) or np.issubdtype(data.dtype, np.floating)
             or data.dtype == bool):
