@@ -64,6 +64,8 @@ from soft_tissue_sim.physics.engine import Engine
 #: Recorded topics re-simulation reads (matched by their last name component), and those it reads
 #: if they are recorded (no buttons, no events: none happened).
 TOPICS, OPTIONAL_TOPICS = ('measured_cp', 'tool_pose', 'physics_step'), ('joy', 'simulator_events')
+#: Name the attached scene is written under (the attachment's own name comes from the file)
+SCENE_COPY = 'scene.yaml'
 #: Events of ``simulator_events`` after which the tissue is back at rest.
 RESET_EVENTS = ('reset', 'failure')
 #: Most physics steps missing from a recording that re-simulation steps through (a larger gap
@@ -158,7 +160,8 @@ class _Recorded:
 
 def scene_file(summary: reading.Summary, session: dict[str, str], folder: Path) -> Path:
     """The session's scene: the recorded scene path if its content is still what was recorded,
-    else the attached copy written into ``folder`` (InputError if the session has neither)."""
+    else the attached copy written into ``folder`` as :data:`SCENE_COPY` (InputError if the
+    session has neither)."""
     recorded = Path(session.get('scene_path') or '')
     if session.get('scene_path') and recorded.is_file() and \
             hashlib.sha256(recorded.read_bytes()).hexdigest() == session.get('scene_sha256'):
@@ -166,7 +169,7 @@ def scene_file(summary: reading.Summary, session: dict[str, str], folder: Path) 
     name = session.get('scene_attachment', '')
     data = reading.attachment_named(summary, name)
     if data is not None:
-        path = folder / Path(name).name
+        path = folder / SCENE_COPY
         path.write_bytes(data)
         return path
     raise InputError(f'{summary.path}: the scene of the session is neither at its recorded path '

@@ -31,10 +31,11 @@ REGENERATE = 'regenerate it with `make sample-session`'
 def rewrite(source: Path, target: Path,
             edit: Callable[[str, Message], Message | None] = lambda topic, m: m,
             metadata: Callable[[str, dict], dict] = lambda name, data: data,
-            attachment: Callable[[str, bytes], bytes | None] = lambda name, data: data) -> Path:
+            attachment: Callable[[str, bytes], bytes | None] = lambda name, data: data,
+            rename: Callable[[str], str] = lambda name: name) -> Path:
     """Copy a complete session, passing each message (topic, message), each metadata record
     (name, data) and each attachment (name, data) through an edit; a message or attachment
-    edited to None is dropped."""
+    edited to None is dropped; attachments are renamed by ``rename``."""
     summary = reading.read_summary(source)
     with SessionWriter(target) as writer:
         channels = {}
@@ -50,7 +51,7 @@ def rewrite(source: Path, target: Path,
             found = reading.read_attachment(summary, index)
             data = attachment(found.name, found.data)
             if data is not None:
-                writer.add_attachment(found.name, found.media_type, data,
+                writer.add_attachment(rename(found.name), found.media_type, data,
                                       log_time=found.log_time)
         for message in reading.iter_messages(summary):
             edited = edit(summary.channels[message.channel_id].topic, message)
@@ -125,6 +126,24 @@ def test_a_session_without_its_model_is_rebuilt_from_its_scene(sample, sample_re
     result = resimulate(bare)
     assert result.model_source == 'built from the scene'
     assert result.reproduced and result.max_force_diff == sample_result.max_force_diff
+
+
+@pytest.mark.parametrize('name', ['..', '.', '/', '../../escape.yaml', 'a/../../b'])
+def test_a_scene_attachment_of_any_name_is_written_under_a_fixed_name(sample, sample_result,
+                                                                      tmp_path, name):
+    """The attachment's name comes from the file: the scene is written under a fixed name in a
+    folder of its own, never where the name points (a name '..' ended in IsADirectoryError)."""
+    scene = reading.read_summary(sample).metadata[SESSION_METADATA]['scene_attachment']
+    crafted = rewrite(
+        sample, tmp_path / 'crafted.mcap',
+        metadata=lambda key, data: data if key != SESSION_METADATA else dict(
+            data, scene_attachment=name, scene_path=str(tmp_path / 'moved.yaml')),
+        attachment=lambda found, data: None if found == MODEL_ATTACHMENT else data,
+        rename=lambda found: name if found == scene else found)
+    result = resimulate(crafted)
+    assert result.model_source == 'built from the scene'
+    assert result.reproduced and result.max_force_diff == sample_result.max_force_diff
+    assert [p.name for p in tmp_path.iterdir()] == ['crafted.mcap']
 
 
 def test_a_damaged_model_attachment_is_refused(sample, tmp_path, capsys):
