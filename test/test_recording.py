@@ -3,6 +3,7 @@ recovery of cut-off and corrupt files, refusal of foreign ones, a full disk (a r
 in a child process)."""
 from __future__ import annotations
 
+import importlib
 import json
 import re
 import resource
@@ -30,7 +31,7 @@ from support import pose_stamped, wrench_stamped
 from msgs_util.convert import point_cloud
 from msgs_util.session import reading, recover as recover_mod
 from msgs_util.session.definitions import (DEFINITION_SEPARATOR, DefinitionError, check_definition,
-                                           message_definition)
+                                           message_class, message_definition)
 from msgs_util.session.layout import SESSION_METADATA
 from msgs_util.session.qos_yaml import qos_profiles_yaml
 from msgs_util.session.reading import RecordingFileError
@@ -168,6 +169,23 @@ def test_check_definition_passes_every_installed_type_and_finds_one_damaged_byte
     ]:
         with pytest.raises(DefinitionError, match=problem):
             check_definition('geometry_msgs/msg/PoseStamped', damaged)
+
+
+@pytest.mark.parametrize('name', ['this/msg/Zen', 'antigravity/msg/Fly', 'os/msg/path',
+                                  'rclpy/msg/Node', 'geometry_msgs/msg/PoseStampedX'])
+def test_message_class_imports_only_installed_interface_types(name, monkeypatch):
+    """A recording names its types: one that is no installed interface package's .msg is refused
+    before anything is imported (a schema this/msg/Zen printed the Zen of Python)."""
+    imported = []
+    monkeypatch.setattr(importlib, 'import_module', lambda module: imported.append(module))
+    with pytest.raises(DefinitionError, match=f'message type {name} is not installed'):
+        message_class(name)
+    assert imported == []
+
+
+def test_message_class_gives_installed_types():
+    assert message_class('geometry_msgs/msg/PoseStamped') is PoseStamped
+    assert message_class('geometry_msgs/PoseStamped') is PoseStamped
 
 
 def test_qos_yaml_is_byte_for_byte_rosbag2s_and_rosbags_reads_it():

@@ -10,6 +10,7 @@ import functools
 import importlib
 import json
 import re
+from pathlib import Path
 
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.resources import share_directories
@@ -134,9 +135,27 @@ def installed_type(type_hash: str) -> str | None:
     return _installed_type_hashes().get(type_hash)
 
 
+def interface_file(type_name: str) -> Path | None:
+    """The ``<share>/<pkg>/<msg|srv>/<Type>.msg`` (or ``.idl``) of an installed interface package
+    that defines ``type_name``; None if there is none (or the name is not of that form)."""
+    try:
+        package, namespace, name = _split_type_name(type_name)
+    except DefinitionError:
+        return None
+    return next((path for share in share_directories() for suffix in ('.msg', '.idl')
+                 if (path := share / package / namespace / f'{name}{suffix}').is_file()), None)
+
+
 def message_class(type_name: str) -> type:
-    """The generated Python class of 'pkg/msg/Type'; raises DefinitionError if not installed."""
+    """The generated Python class of 'pkg/msg/Type'; raises DefinitionError if not installed.
+
+    Only a type that an installed interface package defines (:func:`interface_file`) is
+    imported: a recording names its types, and ``importlib`` would run any module it names."""
     package, namespace, name = _split_type_name(type_name)
+    if interface_file(type_name) is None:
+        raise DefinitionError(f'message type {type_name} is not installed (no {package}/'
+                              f'{namespace}/{name}.msg or .idl in any of '
+                              f'{[str(d) for d in share_directories()]})')
     try:
         return getattr(importlib.import_module(f'{package}.{namespace}'), name)
     except (ImportError, AttributeError):
