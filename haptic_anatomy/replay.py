@@ -8,10 +8,15 @@ history keep-last 10; rosbag2's default (reliable, volatile) otherwise. A chunk 
 decode is reported and skipped. The file must be a complete recording (``recover`` first) holding
 the workstation's topics, or the topics named with ``--topics``.
 
-Replay refuses to start (exit 2, before publishing anything) when a topic it would publish already
-has another publisher on the ROS domain: a running workstation would take the recorded tool poses
-and device force commands (these reach the device without the bridge's clamp) as live ones. To
-see them, it watches the graph for :data:`~.nodes.DISCOVERY_SETTLE_S` (4 s) at every start. With
+Replay never publishes a recorded device command, whatever ``--topics`` says: a device driver only
+subscribes, so no check of the graph finds it, and it would take them open loop, past the bridge's
+safety filter. Held back (and counted on stderr) is every channel that :func:`device_command` names:
+a topic named like one of the bridge's outputs (:data:`DEVICE_COMMAND_TOPICS`, in any namespace)
+or of one of their message types (:data:`DEVICE_COMMAND_TYPES`, whatever the topic: a recording
+names neither a topic's publisher nor the bridge's remaps). Replay refuses to start (exit 2,
+before publishing anything) when a topic it would publish already has another publisher on the
+ROS domain: a running workstation would take the recorded tool poses as live ones. To see them,
+it watches the graph for :data:`~.nodes.DISCOVERY_SETTLE_S` (4 s) at every start. With
 ``--loop``, a round lasts at least :data:`MIN_ROUND_S` (a selection whose messages all have one
 time, such as a latched topic alone, is sent once a second, not as fast as the CPU allows).
 """
@@ -19,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import signal
 import sys
 import time
@@ -43,6 +49,26 @@ MATCH_SETTLE_S = 0.3
 MIN_ROUND_S = 1.0
 #: --rate accepted: at the slowest a 1 h session lasts 1000 h, at the fastest 3.6 ms
 RATES = (1e-3, 1e6)
+#: The bridge's outputs, the device's force commands: last name component of their topics
+DEVICE_COMMAND_TOPICS = ('servo_cf', 'servo_cf_wrench', 'servo_cf_array')
+#: The message types of the bridge's outputs, (package, type)
+DEVICE_COMMAND_TYPES = (('geometry_msgs', 'WrenchStamped'), ('geometry_msgs', 'Wrench'),
+                        ('std_msgs', 'Float64MultiArray'))
+_TYPE_NAME = re.compile(r'([^/]*)/(?:msg/)?([^/]*)')
+#: Said on stderr and in --help
+HELD_BACK = ('recorded device commands are never replayed, whatever --topics says: topics named '
+             f'{", ".join(DEVICE_COMMAND_TOPICS)} (in any namespace) and every topic of type '
+             + ', '.join(f'{p}/msg/{t}' for p, t in DEVICE_COMMAND_TYPES)
+             + ' (the types of the bridge\'s force commands, under whatever remap it ran; '
+             'the simulator\'s wrenches too), since a device driver would take them open loop')
+
+
+def device_command(topic: str, type_name: str) -> bool:
+    """Whether a recorded channel may hold the device's force commands: a topic whose last name
+    is one of :data:`DEVICE_COMMAND_TOPICS`, or a type of :data:`DEVICE_COMMAND_TYPES`."""
+    match = _TYPE_NAME.fullmatch(type_name)
+    return (topic.rstrip('/').rpartition('/')[2] in DEVICE_COMMAND_TOPICS
+            or (match is not None and match.groups() in DEVICE_COMMAND_TYPES))
 
 
 def play(summary: reading.Summary, publishers: dict[int, Any], rate: float,
@@ -88,8 +114,8 @@ def wait_for_graph(node: Any, created: float, publishers: list[Any], topics: lis
         if foreign and now >= created + DISCOVERY_SETTLE_S:
             raise InputError(
                 f'another node already publishes {", ".join(sorted(foreign))} on ROS domain '
-                f'{node.context.get_domain_id()}: replaying would feed recorded poses and force '
-                'commands into the live graph; stop the workstation, set another ROS_DOMAIN_ID, '
+                f'{node.context.get_domain_id()}: replaying would feed recorded poses into the '
+                'live graph; stop the workstation, set another ROS_DOMAIN_ID, '
                 'or leave these topics out with --topics')
         if matched_at is None and all(p.get_subscription_count() for p in publishers):
             matched_at = now
@@ -101,6 +127,7 @@ def wait_for_graph(node: Any, created: float, publishers: list[Any], topics: lis
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.epilog = HELD_BACK[0].upper() + HELD_BACK[1:] + '.'
     parser.add_argument('file', type=Path, help='session file (.mcap)')
     parser.add_argument('--rate', type=float, default=1.0,
                         help=f'playback speed factor (2: twice as fast; {RATES[0]:g} to '
@@ -123,16 +150,23 @@ def run(args: argparse.Namespace) -> int:
     if not args.delay >= 0:
         raise InputError(f'--delay must be >= 0, not {args.delay}')
     summary = reading.read_summary(args.file)
-    plan = {}
+    plan, held_back = {}, []
     for channel_id, channel in reading.select_channels(summary, args.topics).items():
         type_name = summary.type_name(channel_id)
+        if device_command(channel.topic, type_name):
+            held_back.append(channel.topic)
+            continue
         try:
             plan[channel_id] = (channel.topic, message_class(type_name),
                                 publisher_qos(channel.topic, reading.offered_qos(summary, channel)))
         except DefinitionError as exc:
             print(f'replay: skipping {channel.topic}: {exc}', file=sys.stderr)
     if not plan:
-        raise InputError(f'{args.file}: none of its topics has a message type installed here')
+        raise InputError(f'{args.file}: nothing to replay: ' + (
+            HELD_BACK if held_back else 'no topic has a message type installed here'))
+    if held_back:
+        print(f'replay: not replaying {len(held_back)} topics ({", ".join(sorted(held_back))}): '
+              f'{HELD_BACK}', file=sys.stderr)
 
     previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # ends like Ctrl-C
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)

@@ -1,6 +1,7 @@
 """`haptic-anatomy replay` over real DDS: the recorded bytes come back with their timing (rate 2
 halves the span), their QoS and topic selection; `--loop` repeats, a round lasting a second at
-least; replay refuses topics that another node publishes; bad files and arguments exit with
+least; a driver subscribed to the device commands receives none of them, whatever `--topics`
+says; replay refuses topics that another node publishes; bad files and arguments exit with
 status 2 and a message, Ctrl-C at any moment with 130, never a traceback; `recover` from the
 command line."""
 from __future__ import annotations
@@ -15,11 +16,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
-from geometry_msgs.msg import PoseStamped, WrenchStamped
+from geometry_msgs.msg import PoseStamped, Wrench, WrenchStamped
 from rcl_interfaces.msg import Log
 from rclpy.experimental import EventsExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
+from std_msgs.msg import Float64MultiArray
 from support import pose_stamped, wrench_stamped
 
 from msgs_util.session.qos_yaml import qos_profiles_yaml
@@ -32,6 +34,11 @@ QOS = {'history': 'unknown', 'depth': 0, 'reliability': 'best_effort', 'durabili
        'deadline': INFINITE, 'lifespan': INFINITE, 'liveliness': 'automatic',
        'liveliness_lease_duration': INFINITE, 'avoid_ros_namespace_conventions': False}
 N = 100  # per topic, 100 Hz: a 0.99 s recording
+#: The replayed topics of the session, and its device commands: the bridge's outputs (one under a
+#: namespace) and a force command remapped to a name of its own
+PLAYED = {'/measured_cp': PoseStamped, '/tool_pose': PoseStamped}
+COMMANDS = {'/servo_cf': WrenchStamped, '/robot/servo_cf_wrench': Wrench,
+            '/servo_cf_array': Float64MultiArray, '/device/force_command': WrenchStamped}
 
 
 def cli(*args: str, **kwargs) -> subprocess.Popen:
@@ -43,37 +50,47 @@ def cli(*args: str, **kwargs) -> subprocess.Popen:
 
 @pytest.fixture(scope='module')
 def session(tmp_path_factory) -> tuple[Path, dict[str, list[bytes]]]:
+    """/measured_cp best effort, /tool_pose reliable, and the device commands of 1000 N."""
     path = tmp_path_factory.mktemp('replay') / 'session.mcap'
-    sent: dict[str, list[bytes]] = {'/measured_cp': [], '/servo_cf': []}
+    sent: dict[str, list[bytes]] = {topic: [] for topic in PLAYED}
     with SessionWriter(path) as writer:
         poses = writer.add_topic('/measured_cp', 'geometry_msgs/msg/PoseStamped',
                                  qos_profiles_yaml([QOS]))
-        wrenches = writer.add_topic('/servo_cf', 'geometry_msgs/msg/WrenchStamped',
-                                    qos_profiles_yaml([dict(QOS, reliability='reliable')]))
+        tool = writer.add_topic('/tool_pose', 'geometry_msgs/msg/PoseStamped',
+                                qos_profiles_yaml([dict(QOS, reliability='reliable')]))
+        commands = {topic: writer.add_topic(topic, f'{cls.__module__.split(".")[0]}/msg/'
+                                            f'{cls.__name__}',
+                                            qos_profiles_yaml([dict(QOS, reliability='reliable')]))
+                    for topic, cls in COMMANDS.items()}
         for k in range(N):
             stamp = T0 + k * 10_000_000
             pose = bytes(serialize_message(pose_stamped(np.array([k * 1e-3, 0, 0.0]),
                                                         np.array([0, 0, 0, 1.0]), stamp, 'd')))
-            wrench = bytes(serialize_message(wrench_stamped(np.array([0, 0, 0.1 * k]),
-                                                            np.zeros(3), stamp, 'd')))
+            wrench = wrench_stamped(np.array([0, 0, 1000.0]), np.zeros(3), stamp, 'd')
             writer.add_message(poses, stamp + 100_000, stamp, pose)
-            writer.add_message(wrenches, stamp + 300_000, stamp, wrench)
+            writer.add_message(tool, stamp + 200_000, stamp, pose)
+            for topic, message in (('/servo_cf', wrench), ('/robot/servo_cf_wrench', wrench.wrench),
+                                   ('/servo_cf_array', Float64MultiArray(data=[0, 0, 1000.0])),
+                                   ('/device/force_command', wrench)):
+                writer.add_message(commands[topic], stamp + 300_000, stamp,
+                                   bytes(serialize_message(message)))
             sent['/measured_cp'].append(pose)
-            sent['/servo_cf'].append(wrench)
+            sent['/tool_pose'].append(pose)
     return path, sent
 
 
 @pytest.fixture(scope='module')
 def listener():
-    """A node receiving /measured_cp and /servo_cf raw, with receive times."""
+    """A node receiving the replayed topics raw, with receive times, and a fake device driver that
+    subscribes to the device commands (it never publishes: no check of the graph can see it)."""
     context = rclpy.Context()
     rclpy.init(context=context)
     node = rclpy.create_node('replay_listener', context=context)
     executor = EventsExecutor(context=context)
     executor.add_node(node)
-    received: dict[str, list[tuple[float, bytes]]] = {'/measured_cp': [], '/servo_cf': []}
-    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)
-    for topic, cls in (('/measured_cp', PoseStamped), ('/servo_cf', WrenchStamped)):
+    received: dict[str, list[tuple[float, bytes]]] = {t: [] for t in {**PLAYED, **COMMANDS}}
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)   # matches any
+    for topic, cls in {**PLAYED, **COMMANDS}.items():
         node.create_subscription(cls, topic, lambda data, topic=topic: received[topic].append(
             (time.monotonic(), data)), qos, raw=True)
 
@@ -111,10 +128,11 @@ def test_replay_publishes_the_recorded_bytes_with_their_timing_and_qos(session, 
     assert proc.returncode == 0, err
     assert f'replayed {2 * N} messages on 2 topics' in out
     assert [data for _, data in received['/measured_cp']] == sent['/measured_cp']
-    assert [data for _, data in received['/servo_cf']] == sent['/servo_cf']
+    assert [data for _, data in received['/tool_pose']] == sent['/tool_pose']
     assert 0.85 < span(received['/measured_cp']) < 1.3  # recorded: 0.99 s
     assert offered == {'/measured_cp': ReliabilityPolicy.BEST_EFFORT,
-                       '/servo_cf': ReliabilityPolicy.RELIABLE}
+                       '/tool_pose': ReliabilityPolicy.RELIABLE}
+    assert all(received[topic] == [] for topic in COMMANDS)
 
 
 def test_rate_two_halves_the_span_and_topics_select(session, listener):
@@ -124,8 +142,37 @@ def test_rate_two_halves_the_span_and_topics_select(session, listener):
     out, err = proc.communicate(timeout=10)
     assert proc.returncode == 0, err
     assert [data for _, data in received['/measured_cp']] == sent['/measured_cp']
-    assert received['/servo_cf'] == []
+    assert received['/tool_pose'] == []
     assert 0.40 < span(received['/measured_cp']) < 0.7  # 0.99 s / 2
+
+
+@pytest.mark.parametrize('topics', [(), tuple(COMMANDS), ('/servo_cf', '/tool_pose')])
+def test_a_driver_subscribed_to_the_device_commands_receives_none(session, listener, topics):
+    """A driver only subscribes: replay publishes no recorded device command (here 1000 N), not
+    the bridge's outputs in any namespace, nor a force command type under another name, whatever
+    --topics says; it says on stderr how many it held back, and why."""
+    path, sent = session
+    proc = cli('replay', path, '--delay', '0', *(('--topics', *topics) if topics else ()))
+    received, _ = listener(proc)
+    out, err = proc.communicate(timeout=10)
+    assert {topic: len(received[topic]) for topic in COMMANDS} == dict.fromkeys(COMMANDS, 0)
+    held = sorted(set(topics or COMMANDS) & set(COMMANDS))
+    if set(topics) <= set(COMMANDS) and topics:     # nothing else selected: nothing to do
+        assert proc.returncode == 2 and err.count('\n') == 1, err
+        assert err.startswith('haptic-anatomy replay: error: ') and 'nothing to replay' in err
+    else:
+        assert proc.returncode == 0, err
+        assert f'replay: not replaying {len(held)} topics ({", ".join(held)}): recorded device ' \
+            'commands are never replayed' in err, err
+        for topic in set(topics or PLAYED) & set(PLAYED):
+            assert [data for _, data in received[topic]] == sent[topic]
+    assert 'Traceback' not in err
+
+
+def test_help_says_that_device_commands_are_never_replayed():
+    out, _ = cli('replay', '--help').communicate(timeout=30)
+    assert 'Recorded device commands are never replayed, whatever --topics says' in \
+        ' '.join(out.split())
 
 
 def test_loop_plays_again_until_interrupted(session, listener):
@@ -147,29 +194,29 @@ def test_loop_plays_again_until_interrupted(session, listener):
 
 
 def test_replay_refuses_topics_that_another_node_publishes(session, listener):
-    """A running workstation publishes the topics: replay would feed it recorded poses and force
-    commands. It refuses before publishing anything, and plays once the other publisher is gone."""
+    """A running workstation publishes the topics: replay would feed it recorded poses. It refuses
+    before publishing anything, and plays once the other publisher is gone."""
     path, sent = session
     context = rclpy.Context()
     rclpy.init(context=context)
     node = rclpy.create_node('live_bridge', context=context)
     try:
-        live = node.create_publisher(WrenchStamped, '/servo_cf', 10)
-        proc = cli('replay', path)
+        live = node.create_publisher(PoseStamped, '/tool_pose', 10)
+        proc = cli('replay', path, '--topics', *PLAYED)
         received, _ = listener(proc)
         out, err = proc.communicate(timeout=10)
         assert proc.returncode == 2, err
         assert err.startswith('haptic-anatomy replay: error: another node already publishes '
-                              '/servo_cf on ROS domain ') and err.count('\n') == 1, err
+                              '/tool_pose on ROS domain ') and err.count('\n') == 1, err
         assert err.rstrip().endswith('stop the workstation, set another ROS_DOMAIN_ID, or leave '
                                      'these topics out with --topics'), err
-        assert received == {'/measured_cp': [], '/servo_cf': []}    # nothing of the file
+        assert all(m == [] for m in received.values())     # nothing of the file
         node.destroy_publisher(live)
-        proc = cli('replay', path, '--topics', '/servo_cf')
+        proc = cli('replay', path, '--topics', '/tool_pose')
         received, _ = listener(proc)
         out, err = proc.communicate(timeout=10)
         assert proc.returncode == 0, err
-        assert [data for _, data in received['/servo_cf']] == sent['/servo_cf']
+        assert [data for _, data in received['/tool_pose']] == sent['/tool_pose']
     finally:
         node.destroy_node()
         rclpy.try_shutdown(context=context)
@@ -263,7 +310,7 @@ def _cut(path: Path, tmp_path: Path) -> Path:
     (lambda p, t: (t / 'scene.mcap').write_text('organs: []\n') and t / 'scene.mcap', (),
      'not an MCAP file'),
     (lambda p, t: t / 'missing.mcap', (), 'no such file'),
-    (lambda p, t: p, ('--topics', '/tool_pose'), 'no topic /tool_pose'),
+    (lambda p, t: p, ('--topics', '/joy'), 'no topic /joy'),
     (lambda p, t: p, ('--rate', '0'), '--rate must be from 0.001 to 1e+06, not 0.0'),
     (lambda p, t: p, ('--rate=1e-300',), '--rate must be from 0.001 to 1e+06, not 1e-300'),
     (lambda p, t: p, ('--rate', 'inf'), '--rate must be from 0.001 to 1e+06, not inf'),
