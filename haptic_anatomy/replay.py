@@ -150,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.delay >= 0:
         raise InputError(f'--delay must be >= 0, not {args.delay}')
     summary = reading.read_summary(args.file)
-    plan, held_back = {}, []
+    plan, held_back, skipped = {}, [], []
     for channel_id, channel in reading.select_channels(summary, args.topics).items():
         type_name = summary.type_name(channel_id)
         if device_command(channel.topic, type_name):
@@ -160,10 +160,13 @@ def run(args: argparse.Namespace) -> int:
             plan[channel_id] = (channel.topic, message_class(type_name),
                                 publisher_qos(channel.topic, reading.offered_qos(summary, channel)))
         except DefinitionError as exc:
-            print(f'replay: skipping {channel.topic}: {exc}', file=sys.stderr)
+            skipped.append(f'{channel.topic}: {exc}')
     if not plan:
         raise InputError(f'{args.file}: nothing to replay: ' + (
-            HELD_BACK if held_back else 'no topic has a message type installed here'))
+            HELD_BACK if held_back else 'no topic has a message type installed here')
+            + ''.join(f'; {problem}' for problem in skipped))
+    for problem in skipped:
+        print(f'replay: skipping {problem}', file=sys.stderr)
     if held_back:
         print(f'replay: not replaying {len(held_back)} topics ({", ".join(sorted(held_back))}): '
               f'{HELD_BACK}', file=sys.stderr)

@@ -305,6 +305,17 @@ def _cut(path: Path, tmp_path: Path) -> Path:
     return cut
 
 
+def _crafted_schema(tmp_path: Path) -> Path:
+    """A session whose only topic names the type this/msg/Zen (importing it prints a poem)."""
+    path = tmp_path / 'zen.mcap'
+    with SessionWriter(path) as writer:
+        schema = writer.add_schema('this/msg/Zen', 'ros2msg', b'string data')
+        channel = writer.add_channel('/zen', schema, {'offered_qos_profiles': qos_profiles_yaml(
+            [QOS]), 'topic_type_hash': ''})
+        writer.add_message(channel, T0, T0, b'\x00\x01\x00\x00\x01\x00\x00\x00\x00')
+    return path
+
+
 @pytest.mark.parametrize('make, args, problem', [
     (_cut, (), 'truncated'),
     (lambda p, t: (t / 'scene.mcap').write_text('organs: []\n') and t / 'scene.mcap', (),
@@ -317,6 +328,8 @@ def _cut(path: Path, tmp_path: Path) -> Path:
     (lambda p, t: _with_deadline(t, (99999999999999, 0)),
      (), "topic /measured_cp: recorded QoS deadline {'sec': 99999999999999, 'nsec': 0} is longer "
          'than a duration holds'),
+    (lambda p, t: _crafted_schema(t), ('--topics', '/zen'),
+     'message type this/msg/Zen is not installed'),
     (lambda p, t: _with_deadline(t, (-1, 0)),
      (), "topic /measured_cp: recorded QoS deadline {'sec': -1, 'nsec': 0} is negative"),
 ])
@@ -324,8 +337,9 @@ def test_bad_input_exits_with_status_2_and_a_message(session, tmp_path, make, ar
     path = make(session[0], tmp_path)
     proc = cli('replay', path, *args)
     out, err = proc.communicate(timeout=30)
-    assert proc.returncode == 2 and 'haptic-anatomy replay: error: ' in err and problem in err, err
-    assert 'Traceback' not in err
+    assert proc.returncode == 2 and err.startswith('haptic-anatomy replay: error: ') and \
+        problem in err and err.count('\n') == 1, err
+    assert 'Beautiful is better than ugly' not in out + err
 
 
 def test_recover_from_the_command_line(session, tmp_path):
