@@ -255,6 +255,20 @@ def _read(summary: reading.Summary, mapping: DeviceMapping, bridge: dict[str, An
     return recorded
 
 
+def _check_bridge(bridge: dict[str, Any]) -> None:
+    """ValueError unless the recorded bridge parameters that :func:`_read` uses besides the
+    mapping have their types: frames strings, the clutch button an int, pose_timeout a positive
+    number of s that nanoseconds hold."""
+    for name in ('device_frame', 'scene_frame'):
+        if not isinstance(bridge[name], str):
+            raise ValueError(f'{name} {bridge[name]!r} is not a string')
+    if type(bridge['clutch_button']) is not int:
+        raise ValueError(f'clutch_button {bridge["clutch_button"]!r} is not an integer')
+    timeout = bridge['pose_timeout']
+    if type(timeout) not in (int, float) or not 0 < timeout < 2 ** 63 / NS_PER_S:
+        raise ValueError(f'pose_timeout {timeout!r} is not a positive number of s')
+
+
 def resimulate(path: str | Path, scene: str | Path | None = None) -> Resimulation:
     """Re-run the session of ``path`` (module docstring); InputError if it cannot be."""
     summary = reading.read_summary(path)
@@ -269,6 +283,7 @@ def resimulate(path: str | Path, scene: str | Path | None = None) -> Resimulatio
         raise reading.RecordingFileError(f'{summary.path}: the recorded parameters lack '
                                          f'{", ".join(missing)}')
     try:
+        _check_bridge(bridge)
         mapping = DeviceMapping.from_parameters(bridge)
         tool = tool_for_parameters(simulator)
     except (TypeError, ValueError) as exc:

@@ -233,6 +233,19 @@ def test_missing_parameters_and_topics_are_named(sample, tmp_path, capsys):
     assert 'no physics step is recorded' in capsys.readouterr().err
 
 
+@pytest.mark.parametrize('name, value', [
+    ('pose_timeout', 'abc'), ('pose_timeout', float('nan')), ('pose_timeout', 1e300),
+    ('pose_timeout', -1.0), ('device_frame', 5), ('scene_frame', None), ('clutch_button', 'x'),
+    ('clutch_button', True)])
+def test_crafted_bridge_parameters_are_refused_in_one_line(sample, tmp_path, capsys, name, value):
+    copy = rewrite(sample, tmp_path / 'crafted.mcap', metadata=lambda key, data: (
+        dict(data, **{name: json.dumps(value)}) if key == 'parameters:/haptic_bridge' else data))
+    assert cli(['resimulate', str(copy)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith('haptic-anatomy resimulate: error: ') and err.count('\n') == 1, err
+    assert f'the recorded parameters are not valid: {name} ' in err
+
+
 def test_a_truncated_or_foreign_file_is_refused_without_a_traceback(sample, tmp_path):
     truncated = tmp_path / 'cut.mcap'
     truncated.write_bytes(sample.read_bytes()[:sample.stat().st_size // 2])
