@@ -172,10 +172,12 @@ def test_check_definition_passes_every_installed_type_and_finds_one_damaged_byte
 
 
 @pytest.mark.parametrize('name', ['this/msg/Zen', 'antigravity/msg/Fly', 'os/msg/path',
-                                  'rclpy/msg/Node', 'geometry_msgs/msg/PoseStampedX'])
+                                  'rclpy/msg/Node', 'geometry_msgs/msg/PoseStampedX',
+                                  'std_srvs/srv/Trigger'])
 def test_message_class_imports_only_installed_interface_types(name, monkeypatch):
-    """A recording names its types: one that is no installed interface package's .msg is refused
-    before anything is imported (a schema this/msg/Zen printed the Zen of Python)."""
+    """A recording names its types: one that is no installed interface package's message (a .msg
+    or .idl under msg/; a service is none) is refused before anything is imported (a schema
+    this/msg/Zen printed the Zen of Python)."""
     imported = []
     monkeypatch.setattr(importlib, 'import_module', lambda module: imported.append(module))
     with pytest.raises(DefinitionError, match=f'message type {name} is not installed'):

@@ -136,14 +136,16 @@ def installed_type(type_hash: str) -> str | None:
 
 
 def interface_file(type_name: str) -> Path | None:
-    """The ``<share>/<pkg>/<msg|srv>/<Type>.msg`` (or ``.idl``) of an installed interface package
-    that defines ``type_name``; None if there is none (or the name is not of that form)."""
+    """The ``<share>/<pkg>/msg/<Type>.msg`` (or ``.idl``) of an installed interface package that
+    defines the message type ``type_name``; None if there is none (a service, or a name not of
+    that form)."""
     try:
         package, namespace, name = _split_type_name(type_name)
     except DefinitionError:
         return None
     return next((path for share in share_directories() for suffix in ('.msg', '.idl')
-                 if (path := share / package / namespace / f'{name}{suffix}').is_file()), None)
+                 if namespace == 'msg'
+                 and (path := share / package / 'msg' / f'{name}{suffix}').is_file()), None)
 
 
 def message_class(type_name: str) -> type:
@@ -153,8 +155,8 @@ def message_class(type_name: str) -> type:
     imported: a recording names its types, and ``importlib`` would run any module it names."""
     package, namespace, name = _split_type_name(type_name)
     if interface_file(type_name) is None:
-        raise DefinitionError(f'message type {type_name} is not installed (no {package}/'
-                              f'{namespace}/{name}.msg or .idl in any of '
+        raise DefinitionError(f'message type {type_name} is not installed (no {package}/msg/'
+                              f'{name}.msg or .idl in any of '
                               f'{[str(d) for d in share_directories()]})')
     try:
         return getattr(importlib.import_module(f'{package}.{namespace}'), name)
