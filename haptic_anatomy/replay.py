@@ -32,7 +32,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 import rclpy
+from rclpy.exceptions import InvalidTopicNameException
 from rclpy.signals import SignalHandlerOptions
+from rclpy.validate_full_topic_name import validate_full_topic_name
 
 from msgs_util.convert import NS_PER_S
 from msgs_util.nodes import DISCOVERY_SETTLE_S
@@ -155,6 +157,11 @@ def run(args: argparse.Namespace) -> int:
         type_name = summary.type_name(channel_id)
         if device_command(channel.topic, type_name):
             held_back.append(channel.topic)
+            continue
+        try:
+            validate_full_topic_name(channel.topic)
+        except InvalidTopicNameException as exc:
+            skipped.append(f'{channel.topic!r}: not a topic name ({str(exc).splitlines()[0]})')
             continue
         try:
             plan[channel_id] = (channel.topic, message_class(type_name),

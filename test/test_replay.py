@@ -305,12 +305,12 @@ def _cut(path: Path, tmp_path: Path) -> Path:
     return cut
 
 
-def _crafted_schema(tmp_path: Path) -> Path:
-    """A session whose only topic names the type this/msg/Zen (importing it prints a poem)."""
-    path = tmp_path / 'zen.mcap'
+def _crafted(tmp_path: Path, type_name: str = 'this/msg/Zen', topic: str = '/zen') -> Path:
+    """A session of one crafted topic (this/msg/Zen: importing it prints a poem)."""
+    path = tmp_path / 'crafted.mcap'
     with SessionWriter(path) as writer:
-        schema = writer.add_schema('this/msg/Zen', 'ros2msg', b'string data')
-        channel = writer.add_channel('/zen', schema, {'offered_qos_profiles': qos_profiles_yaml(
+        schema = writer.add_schema(type_name, 'ros2msg', b'string data')
+        channel = writer.add_channel(topic, schema, {'offered_qos_profiles': qos_profiles_yaml(
             [QOS]), 'topic_type_hash': ''})
         writer.add_message(channel, T0, T0, b'\x00\x01\x00\x00\x01\x00\x00\x00\x00')
     return path
@@ -328,8 +328,13 @@ def _crafted_schema(tmp_path: Path) -> Path:
     (lambda p, t: _with_deadline(t, (99999999999999, 0)),
      (), "topic /measured_cp: recorded QoS deadline {'sec': 99999999999999, 'nsec': 0} is longer "
          'than a duration holds'),
-    (lambda p, t: _crafted_schema(t), ('--topics', '/zen'),
-     'message type this/msg/Zen is not installed'),
+    (lambda p, t: _crafted(t), ('--topics', '/zen'), 'message type this/msg/Zen is not installed'),
+    (lambda p, t: _crafted(t, 'std_srvs/srv/Trigger'), ('--topics', '/zen'),
+     'message type std_srvs/srv/Trigger is not installed'),
+    (lambda p, t: _crafted(t, 'std_msgs/msg/String', '/bad topic!'), ('--topics', '/bad topic!'),
+     "'/bad topic!': not a topic name"),
+    (lambda p, t: _crafted(t, 'std_msgs/msg/String', ''), ('--topics', ''),
+     "'': not a topic name"),
     (lambda p, t: _with_deadline(t, (-1, 0)),
      (), "topic /measured_cp: recorded QoS deadline {'sec': -1, 'nsec': 0} is negative"),
 ])
