@@ -146,6 +146,23 @@ def test_a_scene_attachment_of_any_name_is_written_under_a_fixed_name(sample, sa
     assert [p.name for p in tmp_path.iterdir()] == ['crafted.mcap']
 
 
+@pytest.mark.parametrize('content, problem', [(b'\xff\xfe\x00', 'byte 0 is not UTF-8'),
+                                              (b'[' * 100_000, 'its YAML nests too deep')])
+def test_a_crafted_scene_attachment_is_refused_in_one_line(sample, tmp_path, capsys, content,
+                                                          problem):
+    scene = reading.read_summary(sample).metadata[SESSION_METADATA]['scene_attachment']
+    crafted = rewrite(
+        sample, tmp_path / 'crafted.mcap',
+        metadata=lambda key, data: data if key != SESSION_METADATA else dict(
+            data, scene_path=str(tmp_path / 'moved.yaml')),
+        attachment=lambda found, data: (None if found == MODEL_ATTACHMENT else
+                                        content if found == scene else data))
+    assert cli(['resimulate', str(crafted)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith('haptic-anatomy resimulate: error: ') and err.count('\n') == 1, err
+    assert problem in err
+
+
 def test_a_damaged_model_attachment_is_refused(sample, tmp_path, capsys):
     copy = rewrite(sample, tmp_path / 'damaged.mcap', attachment=lambda name, data: (
         data[:len(data) // 2] if name == MODEL_ATTACHMENT else data))

@@ -387,11 +387,15 @@ def load(path: str | Path) -> Scene:
     """Read and validate a scene YAML file."""
     path = Path(path).resolve()
     try:
-        text = path.read_text()
+        text = path.read_text(encoding='utf-8')
     except OSError as exc:
         raise SceneError(f'{path}: cannot read the scene file ({exc.strerror})') from exc
+    except UnicodeDecodeError as exc:
+        raise SceneError(f'{path}: not a YAML text file (byte {exc.start} is not UTF-8)') from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise SceneError(f'{path}: not valid YAML {yaml_problem(exc)}') from exc
+    except RecursionError:
+        raise SceneError(f'{path}: not a scene: its YAML nests too deep') from None
     return parse(data, path)
