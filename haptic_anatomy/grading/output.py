@@ -7,13 +7,13 @@ import csv
 import io
 import json
 import math
-import re
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
 from soft_tissue_sim.errors import InputError
 
 from .report import render_html, verdict
+from .session import safe_name
 
 if TYPE_CHECKING:
     from .grade import Graded
@@ -79,12 +79,6 @@ def write_text(path: Path, text: str) -> None:
         path.write_text(text, encoding='utf-8')
     except OSError as exc:
         raise InputError(f'{path}: cannot write: {exc.strerror or exc}') from None
-
-
-def safe_name(text: str) -> str:
-    """``text`` as a file name: characters other than letters, digits, ``._-`` replaced by
-    ``_``, no leading dot ('session' if nothing is left)."""
-    return re.sub(r'[^A-Za-z0-9._-]', '_', text).lstrip('.') or 'session'
 
 
 def report_name(report: dict[str, Any]) -> str:

@@ -12,6 +12,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +31,6 @@ from msgs_util.session.reading import (Problems, RecordingFileError, Summary, it
                                        session_metadata, topic_channels)
 from soft_tissue_sim.errors import InputError
 
-from .output import safe_name
 
 #: Topics grading needs (matched by their last name component), and their types.
 REQUIRED_TOPICS = {'physics_step': 'geometry_msgs/msg/WrenchStamped',
@@ -314,3 +314,9 @@ def frame_positions(session: Session, frame: int) -> np.ndarray | None:
         if stamp_ns(cloud.header.stamp) == stamp:
             return point_cloud_arrays(cloud)[0]
     return None
+
+
+def safe_name(text: str) -> str:
+    """``text`` as a file name: characters other than letters, digits, ``._-`` replaced by
+    ``_``, no leading dot ('session' if nothing is left)."""
+    return re.sub(r'[^A-Za-z0-9._-]', '_', text).lstrip('.') or 'session'
