@@ -25,6 +25,9 @@ ROSBAG2_VERSION = 9
 SESSION_METADATA = 'haptic_anatomy_session'
 #: Its ``session_format``: what the file holds (topics, metadata), for the tools that read it.
 SESSION_FORMAT = '1'
+#: Metadata record of the messages the recorder lost (gaps in the publishers' sequence numbers),
+#: topic -> JSON (:mod:`.losses`); written when a loss is found and at close, the last one holds.
+LOSSES_METADATA = 'haptic_anatomy_losses'
 #: Metadata record of a node's parameters: this prefix + the node's name (name -> JSON value).
 PARAMETERS_METADATA = 'parameters:'
 #: s: a physics step lasts until the next one is received, at most this long; a longer wall-clock

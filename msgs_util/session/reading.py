@@ -37,8 +37,9 @@ from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkInde
 
 from soft_tissue_sim.errors import InputError
 
-from .layout import (MAGIC, PARAMETERS_METADATA, PROFILE, SESSION_FORMAT, SESSION_METADATA,
-                     WORKSTATION_TOPICS, record_bytes)
+from .layout import (LOSSES_METADATA, MAGIC, PARAMETERS_METADATA, PROFILE, SESSION_FORMAT,
+                     SESSION_METADATA, WORKSTATION_TOPICS, record_bytes)
+from .losses import RecordedLoss, parse_record
 from .qos_yaml import parse_qos_profiles
 
 _RECORD_HEADER = struct.Struct('<BQ')
@@ -377,6 +378,18 @@ def recorded_parameters(summary: Summary, node: str) -> dict[str, Any]:
     except json.JSONDecodeError as exc:
         raise RecordingFileError(f'{summary.path}: metadata {found[0]!r} is not JSON '
                                  f'({exc})') from None
+
+
+def recorded_losses(summary: Summary,
+                    on_problem: Callable[[str], None]) -> dict[str, RecordedLoss] | None:
+    """topic -> the messages the recorder lost of it (gaps in its publishers' sequence numbers,
+    :mod:`.losses`), for every topic it recorded; None for a file without the record (a recorder
+    older than it, or not the session_recorder). A topic whose entry does not read is reported to
+    ``on_problem`` (with the file's name) and left out."""
+    found = summary.metadata.get(LOSSES_METADATA)
+    if found is None:
+        return None
+    return parse_record(found, lambda problem: on_problem(f'{summary.path.name}: {problem}'))
 
 
 def topic_channels(summary: Summary, names: Iterable[str],
