@@ -24,7 +24,8 @@ session_recorder:
     compression: zstd                   # zstd, lz4 or none
     compression_level: 1
     fsync: true
-    history_depth: 500                  # reader history per topic between two polls
+    history_depth: 3000                 # reader history per topic: what a publisher resends
+                                        # after a 1 s stall at 1 kHz, and 2 s of lag more
     poll_period: 0.05                   # s (the CPU it costs: haptic_anatomy/recorder_node.py)
     discovery_period: 0.05              # s: a topic that appears later loses up to this (at
                                         # 0.5 s the demo's first 152 device poses were lost);

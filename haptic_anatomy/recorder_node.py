@@ -9,8 +9,14 @@ middleware's receive time, publish time = the source time, sequence = the publis
 number. ``rate_limits`` thin a topic (the particles) by
 dropping messages (a limit of a topic that is not recorded is ignored, with a warning).
 
-Reader history: ``history_depth`` (500) for a volatile topic, at least the depth of
-:data:`msgs_util.nodes.RECORD_QOS` (1000) for a transient-local one, whose backlog arrives at once.
+Reader history: ``history_depth`` (3000) messages a topic (at least the depth of
+:data:`msgs_util.nodes.RECORD_QOS`, 1000, for a transient-local one, whose backlog arrives at
+once): after a stall of the recorder a reliable publisher resends its whole history at once, and
+the Python thread may lag behind the middleware's. Lost messages (jumps in a publisher's sequence
+numbers, :mod:`msgs_util.session.losses`: publishers that keep too little history, best-effort
+streams, a reader history that overflowed) are warned about (throttled), logged at close and
+stored in a ``haptic_anatomy_losses`` metadata record, after each chunk that follows a new loss
+and at close. Figures: docs/sessions.md, "Losses".
 The subscriptions live on a second node, ``<name>_io``, that no executor spins (the EventsExecutor
 cannot deliver the message info): a timer drains them every ``poll_period`` (50 ms) with
 ``take_message`` and writes the batch in receive-time order; the times come from the middleware,
@@ -37,7 +43,7 @@ import os
 import signal
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -51,12 +57,13 @@ from rclpy.subscription import Subscription
 
 from haptic_bridge.checks import check_choice
 from msgs_util.convert import NS_PER_S
-from msgs_util.nodes import RECORD_QOS, ParameterError, declare, run_node
+from msgs_util.nodes import RECORD_QOS, WARN_PERIOD_S, ParameterError, declare, run_node
 from msgs_util.qos import profile_dict
 from msgs_util.session.definitions import DefinitionError, message_class
-from msgs_util.session.layout import (MODEL_ATTACHMENT, MODEL_MEDIA_TYPE, PARAMETERS_METADATA,
-                                      SESSION_FORMAT, SESSION_METADATA, WORKSTATION_NODES,
-                                      WORKSTATION_TOPICS, cpu_name)
+from msgs_util.session.layout import (LOSSES_METADATA, MODEL_ATTACHMENT, MODEL_MEDIA_TYPE,
+                                      PARAMETERS_METADATA, SESSION_FORMAT, SESSION_METADATA,
+                                      WORKSTATION_NODES, WORKSTATION_TOPICS, cpu_name)
+from msgs_util.session.losses import TopicLosses, record as losses_record
 from msgs_util.session.qos_yaml import qos_profiles_yaml
 from msgs_util.session.recording import COMPRESSIONS, RecordingStopped, SessionWriter
 from soft_tissue_sim import __version__
@@ -76,6 +83,7 @@ class _Tap:
     next_ns: int = 0
     taken: int = 0
     kept: int = 0
+    losses: TopicLosses = field(default_factory=TopicLosses)
 
 
 @dataclass
@@ -143,9 +151,10 @@ class SessionRecorder(Node):
         compression_level = p('compression_level', 1, 'zstd level (1 fast ... 19 small)',
                               low=-7, high=22)
         fsync = p('fsync', True, 'fsync every chunk (survives power loss, not only a crash)')
-        history_depth = p('history_depth', 500, 'reader history of each subscription: holds '
-                          'what arrives between two polls (of a transient-local topic: at least '
-                          f'{RECORD_QOS.depth}, its backlog)', low=1, high=100000)
+        history_depth = p('history_depth', 3000, 'reader history of each subscription: holds '
+                          'what a reliable publisher resends after a stall of the recorder and '
+                          'what arrives while the recorder lags (of a transient-local topic: at '
+                          f'least {RECORD_QOS.depth}, its backlog)', low=1, high=100000)
         poll_period = p('poll_period', 0.05, 'how often the subscriptions are drained',
                         low=0.001, high=1.0, unit='s')
         discovery_period = p('discovery_period', 0.05, 'how often missing topics are looked '
@@ -172,6 +181,7 @@ class SessionRecorder(Node):
         path = Path(output) if output else Path(output_dir) / f'session_{self.session_id}.mcap'
         self.path = path
         self._taps: list[_Tap] = []
+        self._losses_unrecorded = False     # losses found since the last record of them
         try:
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
@@ -360,8 +370,10 @@ class SessionRecorder(Node):
     # -- recording ------------------------------------------------------------------------------
 
     def _poll(self) -> None:
-        """Take every waiting message, write them in receive-time order, close a due chunk."""
+        """Take every waiting message, count the gaps in their sequence numbers, write them in
+        receive-time order, close a due chunk (and then record the losses, if there are new)."""
         batch = []
+        lost: dict[str, int] = {}
         for tap in self._taps:
             handle = tap.subscription.handle
             with handle:
@@ -371,7 +383,12 @@ class SessionRecorder(Node):
                         break
                     data, info = taken
                     received = info['received_timestamp'] or time.time_ns()
+                    sequence = info.get('publication_sequence_number') or 0
                     tap.taken += 1
+                    if sequence:
+                        gap = tap.losses.add(sequence, handle.get_publisher_count)
+                        if gap:
+                            lost[tap.topic] = lost.get(tap.topic, 0) + gap
                     if tap.period_ns:
                         if received < tap.next_ns:
                             continue
@@ -381,14 +398,28 @@ class SessionRecorder(Node):
                         tap.next_ns = (received if late else tap.next_ns) + tap.period_ns
                     tap.kept += 1
                     batch.append((received, info['source_timestamp'], tap.channel_id, data,
-                                  info.get('publication_sequence_number') or 0))
+                                  sequence))
+        if lost:
+            self._losses_unrecorded = True
+            self.get_logger().warning(
+                'lost ' + ', '.join(f'{n} messages of {topic}' for topic, n in lost.items())
+                + ' (gaps in their publishers\' sequence numbers; so far '
+                + ', '.join(f'{t.topic} {t.losses.lost}' for t in self._taps if t.losses.lost)
+                + ')', throttle_duration_sec=WARN_PERIOD_S)
         batch.sort(key=lambda item: item[0])
         try:
             for received, sent, channel_id, data, sequence in batch:
                 self.writer.add_message(channel_id, received, sent, data, sequence)
-            self.writer.flush_if_due()
+            if self.writer.flush_if_due() and self._losses_unrecorded:
+                self._record_losses()
         except RecordingStopped as exc:
             self._stop(exc)
+
+    def _record_losses(self) -> None:
+        """The losses so far into the file (a metadata record: the last one holds)."""
+        self.writer.add_metadata(LOSSES_METADATA,
+                                 losses_record({t.topic: t.losses for t in self._taps}))
+        self._losses_unrecorded = False
 
     def _stop(self, exc: RecordingStopped) -> None:
         """A write failed: the writer has closed the file; stop and end the node (status 1)."""
@@ -406,6 +437,8 @@ class SessionRecorder(Node):
             try:
                 if self.context.ok():
                     self._poll()  # what arrived since the last poll
+                if not writer.closed:
+                    self._record_losses()
                 writer.close()
             except RecordingStopped as exc:
                 self.get_logger().error(str(exc))
@@ -415,6 +448,12 @@ class SessionRecorder(Node):
                                for t in self._taps) or 'no topics'
             self.get_logger().info(f'closed {self.path}: {writer.message_count} messages '
                                    f'({counts})')
+            lost = [t for t in self._taps if t.losses.lost]
+            if lost:
+                self.get_logger().warning(
+                    "lost by the recorder (gaps in the publishers' sequence numbers): "
+                    + ', '.join(f'{t.topic} {t.losses.lost} in {t.losses.gaps} gaps'
+                                for t in lost))
         io = getattr(self, '_io', None)
         if io is not None:
             io.destroy_node()
