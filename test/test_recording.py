@@ -32,7 +32,8 @@ from msgs_util.convert import point_cloud
 from msgs_util.session import reading, recover as recover_mod
 from msgs_util.session.definitions import (DEFINITION_SEPARATOR, DefinitionError, check_definition,
                                            message_class, message_definition)
-from msgs_util.session.layout import SESSION_METADATA
+from msgs_util.session.layout import LOSSES_METADATA, SESSION_METADATA
+from msgs_util.session.losses import RecordedLoss, TopicLosses, record as losses_record
 from msgs_util.session.qos_yaml import qos_profiles_yaml
 from msgs_util.session.reading import RecordingFileError
 from msgs_util.session.recording import SessionWriter
@@ -689,3 +690,71 @@ def test_read_channels_gives_what_iter_messages_gives(recorded, tmp_path):
     assert sum(len(v.data) for v in got.values()) == len(survivors)
     with pytest.raises(RecordingFileError, match='unreadable'):
         reading.read_channels(reading.read_summary(bad), ids)
+
+
+# --- losses ------------------------------------------------------------------------------------
+
+def _losses(sequences, publishers: int = 1) -> tuple[TopicLosses, list[int]]:
+    """The losses of a topic receiving ``sequences``, and what each message reported."""
+    topic = TopicLosses()
+    return topic, [topic.add(s, lambda: publishers) for s in sequences]
+
+
+def test_a_jump_in_the_sequence_numbers_is_counted_as_lost_messages():
+    topic, found = _losses([1, 2, 3, 7, 8, 20])
+    assert found == [0, 0, 0, 3, 0, 11] and (topic.lost, topic.gaps) == (14, 2)
+    assert [(p.first, p.last, p.received) for p in topic.publishers] == [(1, 20, 6)]
+    late, _ = _losses([501, 502, 504])  # joined late: what came before is not counted
+    assert (late.lost, late.gaps, late.publishers[0].first) == (1, 1, 501)
+
+
+def test_a_restarted_publisher_starts_anew_and_its_gaps_still_count():
+    topic, found = _losses([1, 2, 3, 4, 1, 2, 5, 6])
+    assert found == [0, 0, 0, 0, 0, 0, 2, 0] and (topic.lost, topic.gaps) == (2, 1)
+    assert [(p.first, p.last, p.lost) for p in topic.publishers] == [(1, 4, 0), (1, 6, 2)]
+
+
+def test_interleaved_publishers_are_told_apart_by_their_sequence_numbers():
+    # two publishers at the same rate, one 1000 ahead; each loses a run of messages
+    a = list(range(1, 101))
+    b = list(range(1001, 1101))
+    sequences = [s for pair in zip(a, b) for s in pair]
+    lost_a, lost_b = set(range(30, 40)), set(range(1060, 1065))
+    sequences = [s for s in sequences if s not in lost_a | lost_b]
+    topic, _ = _losses(sequences, publishers=2)
+    assert [(p.first, p.last, p.gaps, p.lost) for p in topic.publishers] == [
+        (1, 100, 1, 10), (1001, 1100, 1, 5)]
+    # a third publisher that appears (the count says so) is new, not a gap
+    topic.add(1200, lambda: 3)
+    assert (topic.lost, len(topic.publishers)) == (15, 3)
+
+
+def test_the_loss_record_is_read_back_and_a_damaged_entry_is_reported(tmp_path):
+    topic, _ = _losses([1, 2, 5])
+    entries = losses_record({'/measured_cp': topic, '/servo_cf': TopicLosses()})
+    path = tmp_path / 'losses.mcap'
+    with SessionWriter(path, fsync=False) as writer:     # as the recorder writes them
+        channel = writer.add_topic('/servo_cf', TYPES['/servo_cf'], qos_profiles_yaml([RELIABLE]))
+        for k, entry in enumerate([{'/measured_cp': '{}'},        # an earlier record
+                                   entries | {'/joy': '{"lost": -1, "gaps": 0, '
+                                                      '"publishers": []}'}]):
+            writer.add_message(channel, T0 + k, T0 + k, bytes(serialize_message(WrenchStamped())))
+            writer.flush_chunk()
+            writer.add_metadata(LOSSES_METADATA, entry)
+    problems = reading.Problems()
+    summary = reading.read_summary(path)
+    found = reading.recorded_losses(summary, problems)
+    assert found == {'/measured_cp': RecordedLoss(2, 1, 1), '/servo_cf': RecordedLoss(0, 0, 0)}
+    assert len(problems) == 1 and problems[0].startswith(
+        "losses.mcap: the recorder's loss record of /joy does not read")
+    # a file cut short (here before the records of its closing) keeps the last record written
+    cut = tmp_path / 'cut.mcap'
+    cut.write_bytes(path.read_bytes()[:summary.metadata_indexes[-1].offset])
+    report = recover_mod.recover(cut)
+    assert not report.source_complete and report.messages == 2
+    assert reading.recorded_losses(reading.read_summary(report.output), problems) == found
+
+
+def test_a_file_without_a_loss_record_has_none(recorded):
+    path, _ = recorded
+    assert reading.recorded_losses(reading.read_summary(path), reading.Problems()) is None
