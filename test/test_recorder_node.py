@@ -28,13 +28,14 @@ from rclpy.serialization import deserialize_message
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import UInt32
 from support import pose_stamped, wrench_stamped
 
 from msgs_util.convert import point_cloud
 from msgs_util.nodes import RECORD_QOS
 from msgs_util.session import reading, recover as recover_mod, scan
-from msgs_util.session.layout import (MODEL_ATTACHMENT, PARAMETERS_METADATA, SESSION_FORMAT,
-                                      SESSION_METADATA, WORKSTATION_TOPICS)
+from msgs_util.session.layout import (LOSSES_METADATA, MODEL_ATTACHMENT, PARAMETERS_METADATA,
+                                      SESSION_FORMAT, SESSION_METADATA, WORKSTATION_TOPICS)
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.building.model import from_bytes
 from soft_tissue_sim.resources import share_directories
@@ -378,3 +379,70 @@ def test_sigkill_loses_at_most_the_last_chunk_and_recover_completes_the_file(pri
     # flight, with a margin for the stalls of this shared machine
     assert xs == pytest.approx([i * 1e-3 for i in range(len(xs))])
     assert k - rate * (chunk_period + 0.75) <= len(xs) <= k
+
+
+def _publish_at(rate: float, publishers, done: threading.Event) -> list[int]:
+    """Publish UInt32 1, 2, 3, ... on each of ``publishers`` at ``rate`` Hz from a thread until
+    ``done`` is set; the list (its one element: the last number sent) is filled as it goes."""
+    sent = [0]
+
+    def run():
+        start = time.monotonic()
+        while not done.is_set():
+            sent[0] += 1
+            for publisher in publishers:
+                publisher.publish(UInt32(data=sent[0]))
+            time.sleep(max(0.0, start + sent[0] / rate - time.monotonic()))
+
+    threading.Thread(target=run, daemon=True).start()
+    return sent
+
+
+def test_a_stalled_recorder_records_exactly_what_it_lost(private_node, tmp_path):
+    # a 1 kHz stream offered reliable with two seconds of history (nothing need be lost), and one
+    # best effort with a history of one (what a stall costs is lost before the recorder sees it)
+    output = tmp_path / 'stalled.mcap'
+    topics = {'/stall_reliable': QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE),
+              '/stall_best_effort': BEST_EFFORT}
+    publishers = [private_node.create_publisher(UInt32, t, qos) for t, qos in topics.items()]
+    done = threading.Event()
+    try:
+        with recorder(output, f'topics:=[{", ".join(topics)}]', 'parameter_nodes:=[none]',
+                      'fsync:=false') as proc:
+            wait_matched(publishers)
+            sent = _publish_at(1000.0, publishers, done)
+            time.sleep(1.0)
+            proc.send_signal(signal.SIGSTOP)
+            try:
+                time.sleep(1.0)
+            finally:
+                proc.send_signal(signal.SIGCONT)
+            time.sleep(1.5)
+            done.set()
+            time.sleep(1.0)                     # what is in flight arrives
+            log = stop(proc)
+    finally:
+        done.set()
+        for publisher in publishers:
+            private_node.destroy_publisher(publisher)
+    assert proc.returncode == 0 and 'Traceback' not in log, log
+    with open(output, 'rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        received = {topic: [] for topic in topics}
+        for _, channel, _, decoded in reader.iter_decoded_messages():
+            received[channel.topic].append(decoded.data)
+        f.seek(0)
+        records = [m.metadata for m in make_reader(f).iter_metadata()
+                   if m.name == LOSSES_METADATA]
+    stored = {topic: json.loads(text) for topic, text in records[-1].items()}
+    for topic, numbers in received.items():
+        assert numbers == sorted(set(numbers)) and len(numbers) > 2000, (topic, numbers[:5], log)
+        missing = set(range(numbers[0], numbers[-1] + 1)) - set(numbers)
+        # nothing is missing, or exactly what is missing is recorded as lost
+        assert stored[topic]['lost'] == len(missing), (topic, sorted(missing)[:3], stored[topic])
+        assert [(p['first'], p['last'], p['received']) for p in stored[topic]['publishers']] \
+            == [(numbers[0], numbers[-1], len(numbers))]
+        print(f'{topic}: {sent[0]} sent, {len(numbers)} recorded, {len(missing)} missing, '
+              f'{stored[topic]["lost"]} recorded as lost')
+        if missing:
+            assert re.search(rf'lost by the recorder .*{topic} {len(missing)} in', log), log
