@@ -29,7 +29,8 @@ from haptic_anatomy.grading.output import report_json
 from haptic_anatomy.grading.rubric import default_rubric_path, load_rubric
 from msgs_util.convert import MarkerArrayEncoder, point_cloud
 from msgs_util.session import reading
-from msgs_util.session.layout import SESSION_METADATA
+from msgs_util.session.layout import LOSSES_METADATA, SESSION_METADATA
+from msgs_util.session.losses import TopicLosses, record as losses_record
 from msgs_util.session.qos_yaml import qos_profiles_yaml
 from msgs_util.session.recording import SessionWriter
 from soft_tissue_sim.building.creation import box_tetmesh
@@ -118,7 +119,7 @@ def frames(n: int = N_STEPS) -> list[tuple[int, np.ndarray, np.ndarray]]:
 def write_session(path: Path, *, session_id: str = 'known', n: int = N_STEPS,
                   metadata: dict | None = None, topics=None, forces: np.ndarray | None = None,
                   stamps: np.ndarray | None = None, received: np.ndarray | None = None,
-                  parameters: dict | None = None) -> Path:
+                  parameters: dict | None = None, losses: dict | None = None) -> Path:
     """The known session as the recorder writes it (real messages, serialised by rclpy).
 
     metadata : replaces the session metadata (None: the default of format 1)
@@ -127,6 +128,7 @@ def write_session(path: Path, *, session_id: str = 'known', n: int = N_STEPS,
     header stamps and receive times of step k and of the tool pose and particle frame sent with
     it (default: 1 kHz from T0, received 0.2 ms later)
     parameters : the simulator's recorded parameters (None: dt 1 ms, physics_rate 1 kHz)
+    losses : the recorder's loss record, written at the end (None: none, as an older recorder)
     """
     forces = step_forces(n) if forces is None else forces
     poses = tool_positions(n)
@@ -172,6 +174,8 @@ def write_session(path: Path, *, session_id: str = 'known', n: int = N_STEPS,
                                                      contact), log=log)
             if k % 500 == 499:
                 writer.flush_chunk()
+        if losses is not None:
+            writer.add_metadata(LOSSES_METADATA, losses)
     return path
 
 
@@ -519,6 +523,22 @@ def test_a_corrupt_chunk_in_the_middle_is_skipped_and_reported(tmp_path, rubric_
     assert any('unreadable' in w for w in report['warnings'])
     assert any('physics steps are not in the recording' in w for w in report['warnings'])
     assert 'unreadable' in (tmp_path / 'damaged.html').read_text()
+
+
+def test_messages_the_recorder_lost_are_warned_about(known, report, tmp_path, rubric_file):
+    poses = TopicLosses()
+    for sequence in (1, 2, 3, 10, 11, 40):
+        poses.add(sequence, lambda: 1)
+    losses = losses_record({'/tool_pose': poses, '/physics_step': TopicLosses()})
+    path = write_session(tmp_path / 'lossy.mcap', losses=losses | {'/particles': 'nonsense'})
+    warnings = grade.grade_session(path, rubric_file)['warnings']
+    lost = [w for w in warnings if 'lost by the recorder' in w]
+    assert lost == ["34 messages of /tool_pose lost by the recorder (2 gaps in its publishers' "
+                    'sequence numbers)']
+    assert any(w.startswith("lossy.mcap: the recorder's loss record of /particles does not "
+                            'read') for w in warnings)
+    # a file without the record (an older recorder) grades as before
+    assert not any('recorder' in w for w in report['warnings'])
 
 
 def test_sample_session_grades_twice_to_the_same_plausible_json(tmp_path):

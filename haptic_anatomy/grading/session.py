@@ -27,8 +27,8 @@ from visualization_msgs.msg import MarkerArray
 from msgs_util.convert import (NS_PER_S, point_cloud_arrays, pose_stamped_arrays, stamp_ns,
                                wrench_stamped_arrays)
 from msgs_util.session.reading import (Problems, RecordingFileError, Summary, iter_messages,
-                                       read_channels, read_summary, recorded_parameters,
-                                       session_metadata, topic_channels)
+                                       read_channels, read_summary, recorded_losses,
+                                       recorded_parameters, session_metadata, topic_channels)
 from soft_tissue_sim.errors import InputError
 
 
@@ -187,6 +187,10 @@ def read_session(path: str | os.PathLike) -> Session:
     def on_problem(text: str) -> None:
         problems(text.replace(str(path), path.name))  # the same report wherever the file is
 
+    for topic, loss in sorted((recorded_losses(summary, on_problem) or {}).items()):
+        if loss.lost:
+            warnings.append(f'{loss.lost} messages of {topic} lost by the recorder ({loss.gaps} '
+                            "gaps in its publishers' sequence numbers)")
     rest_msg = markers = None
     events: Counter[str] = Counter()
     bad_events = 0
