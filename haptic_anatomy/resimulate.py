@@ -23,9 +23,11 @@ The engine is deterministic (bit-identical on the same kind of processor, whatev
 count), so with the same software and model every difference is exactly zero: that proves the
 recording intact and its grade reproducible. A session recorded on another kind of processor is
 compared within :data:`FORCE_TOLERANCE` instead, and the result says which comparison it made.
-A step whose device pose was not recorded (a best-effort sample the recorder missed) falls back to the recorded tool pose of that stamp; steps missing from the
-recording (a gap in the sequence numbers) are stepped at the last known pose and reported, and
-the comparison is then no longer exact.
+A step whose device pose was not recorded (a best-effort sample the recorder missed) falls back
+to the recorded tool pose of that stamp; steps missing from the recording (a gap in the sequence
+numbers) are stepped at the last known pose and reported, and the comparison is then no longer
+exact. The messages the recorder found lost (its loss record:
+:func:`msgs_util.session.reading.recorded_losses`) are reported topic by topic.
 
 Exit status: 0 when every recorded step is reproduced, 1 when some differ, 2 when the file cannot
 be re-simulated (not a workstation session, an older session format, a model that is not the
@@ -95,6 +97,9 @@ class Resimulation:
     resets : resets and failures replayed
     model_source : where the model came from (attached to the session, or built from its scene)
     same_processor : re-simulated on the kind of processor that recorded the session
+    recorder_lost : topic -> messages the recorder lost of it (gaps in its publishers' sequence
+        numbers; topics that lost none are left out); None: the file has no record of them (an
+        older recorder)
     problems : what makes the comparison inexact, or parts of the file that could not be read
     """
 
@@ -118,6 +123,7 @@ class Resimulation:
     resets: int = 0
     model_source: str = ''
     same_processor: bool = True
+    recorder_lost: dict[str, int] | None = None
     problems: reading.Problems = field(default_factory=reading.Problems)
 
     @property
@@ -292,6 +298,13 @@ def resimulate(path: str | Path, scene: str | Path | None = None) -> Resimulatio
     result = Resimulation(str(summary.path), session.get('session_id', ''),
                           session.get('model_hash') or simulator.get('model_hash', ''))
     on_problem = result.problems
+    losses = reading.recorded_losses(summary, on_problem)
+    if losses is not None:
+        result.recorder_lost = {topic: loss.lost for topic, loss in sorted(losses.items())
+                                if loss.lost}
+        for topic, lost in result.recorder_lost.items():
+            on_problem(f'{lost} messages of {topic} lost by the recorder (gaps in its '
+                       "publishers' sequence numbers)")
 
     simulated = simulator.get('model_hash')
     if simulated and result.model_hash and simulated != result.model_hash:
@@ -397,6 +410,9 @@ def run(args: argparse.Namespace) -> int:
         print(f'  tool poses: {result.device_poses} device poses mapped '
               f'({result.refused_device_poses} refused), largest difference from the recorded '
               f'tool pose {result.max_tool_pose_diff:.3g} m')
+        print('  messages lost by the recorder: ' + (
+            'not recorded (an older recorder)' if result.recorder_lost is None else
+            ', '.join(f'{n} of {t}' for t, n in result.recorder_lost.items()) or 'none'))
         if result.exact:
             print('  exact: the recording reproduces its forces bit for bit')
         elif result.reproduced:

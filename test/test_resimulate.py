@@ -19,7 +19,8 @@ from rclpy.serialization import deserialize_message, serialize_message
 from haptic_anatomy.cli import main as cli
 from haptic_anatomy.resimulate import resimulate
 from msgs_util.session import reading
-from msgs_util.session.layout import MODEL_ATTACHMENT, SESSION_METADATA, cpu_name
+from msgs_util.session.layout import LOSSES_METADATA, MODEL_ATTACHMENT, SESSION_METADATA, cpu_name
+from msgs_util.session.losses import TopicLosses, record as losses_record
 from msgs_util.session.reading import Message
 from msgs_util.session.recording import SessionWriter
 
@@ -32,10 +33,12 @@ def rewrite(source: Path, target: Path,
             edit: Callable[[str, Message], Message | None] = lambda topic, m: m,
             metadata: Callable[[str, dict], dict] = lambda name, data: data,
             attachment: Callable[[str, bytes], bytes | None] = lambda name, data: data,
-            rename: Callable[[str], str] = lambda name: name) -> Path:
+            rename: Callable[[str], str] = lambda name: name,
+            more_metadata: dict[str, dict[str, str]] | None = None) -> Path:
     """Copy a complete session, passing each message (topic, message), each metadata record
     (name, data) and each attachment (name, data) through an edit; a message or attachment
-    edited to None is dropped; attachments are renamed by ``rename``."""
+    edited to None is dropped; attachments are renamed by ``rename``; ``more_metadata``: records
+    added (name -> data)."""
     summary = reading.read_summary(source)
     with SessionWriter(target) as writer:
         channels = {}
@@ -47,6 +50,8 @@ def rewrite(source: Path, target: Path,
         for name, data in summary.metadata.items():
             if name != 'rosbag2':
                 writer.add_metadata(name, metadata(name, dict(data)))
+        for name, data in (more_metadata or {}).items():
+            writer.add_metadata(name, data)
         for index in summary.attachment_indexes:
             found = reading.read_attachment(summary, index)
             data = attachment(found.name, found.data)
@@ -199,6 +204,27 @@ def test_a_step_missing_from_the_recording_is_reported(sample, tmp_path):
     result = resimulate(dropped)
     assert result.missing_steps == 1 and not result.exact
     assert any('not in the recording' in p for p in result.problems)
+
+
+def test_messages_the_recorder_lost_are_reported(sample, sample_result, tmp_path, capsys):
+    poses = TopicLosses()
+    for sequence in (1, 2, 3, 275):
+        poses.add(sequence, lambda: 1)
+    lossy = rewrite(sample, tmp_path / 'lossy.mcap', more_metadata={LOSSES_METADATA: losses_record(
+        {'/measured_cp': poses, '/physics_step': TopicLosses()})})
+    result = resimulate(lossy)
+    assert result.recorder_lost == {'/measured_cp': 271}
+    assert result.problems == ["271 messages of /measured_cp lost by the recorder (gaps in its "
+                               "publishers' sequence numbers)"]
+    assert result.identical_steps == sample_result.identical_steps   # the record changes no step
+    assert cli(['resimulate', str(lossy)]) == (0 if sample_result.reproduced else 1)
+    captured = capsys.readouterr()
+    assert 'messages lost by the recorder: 271 of /measured_cp' in captured.out
+    assert 'resimulate: 271 messages of /measured_cp lost by the recorder' in captured.err
+    # the sample was recorded before the record existed
+    assert sample_result.recorder_lost is None
+    cli(['resimulate', str(sample)])
+    assert 'messages lost by the recorder: not recorded' in capsys.readouterr().out
 
 
 def test_a_recording_that_starts_after_the_physics_is_refused(sample, tmp_path, capsys):
