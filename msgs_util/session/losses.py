@@ -63,13 +63,17 @@ class TopicLosses:
         ``publisher_count()``: the publishers the subscription matches now (asked only when the
         message continues no publisher). Returns the messages lost just before it (0: none)."""
         active = self._active
-        for i in range(len(active) - 1, -1, -1):
+        publisher = active[-1] if active else None
+        if publisher is not None and publisher.last + 1 == sequence:   # the usual case, first
+            publisher.last = sequence
+            publisher.received += 1
+            return 0
+        for i in range(len(active) - 2, -1, -1):
             publisher = active[i]
             if publisher.last + 1 == sequence:
                 publisher.last = sequence
                 publisher.received += 1
-                if i != len(active) - 1:
-                    active.append(active.pop(i))
+                active.append(active.pop(i))
                 return 0
         below = [p for p in active if p.last < sequence]
         count = publisher_count()
