@@ -452,7 +452,8 @@ class SessionRecorder(Node):
             if lost:
                 self.get_logger().warning(
                     "lost by the recorder (gaps in the publishers' sequence numbers): "
-                    + ', '.join(f'{t.topic} {t.losses.lost} in {t.losses.gaps} gaps'
+                    + ', '.join(f'{t.topic} {t.losses.lost} in {t.losses.gaps} gap'
+                                + 's' * (t.losses.gaps != 1)
                                 for t in lost))
         io = getattr(self, '_io', None)
         if io is not None:

@@ -190,7 +190,7 @@ def read_session(path: str | os.PathLike) -> Session:
     for topic, loss in sorted((recorded_losses(summary, on_problem) or {}).items()):
         if loss.lost:
             warnings.append(f'{loss.lost} messages of {topic} lost by the recorder ({loss.gaps} '
-                            "gaps in its publishers' sequence numbers)")
+                            f"gap{'s' * (loss.gaps != 1)} in its publishers' sequence numbers)")
     rest_msg = markers = None
     events: Counter[str] = Counter()
     bad_events = 0
