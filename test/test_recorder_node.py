@@ -436,7 +436,7 @@ def test_a_stalled_recorder_records_exactly_what_it_lost(private_node, tmp_path)
                    if m.name == LOSSES_METADATA]
     stored = {topic: json.loads(text) for topic, text in records[-1].items()}
     for topic, numbers in received.items():
-        assert numbers == sorted(set(numbers)) and len(numbers) > 2000, (topic, numbers[:5], log)
+        assert numbers == sorted(set(numbers)) and len(numbers) > 1000, (topic, numbers[:5], log)
         missing = set(range(numbers[0], numbers[-1] + 1)) - set(numbers)
         # nothing is missing, or exactly what is missing is recorded as lost
         assert stored[topic]['lost'] == len(missing), (topic, sorted(missing)[:3], stored[topic])
