@@ -28,7 +28,10 @@ haptic_bridge:
     peak_force: 3.3                     # N
     continuous_force: 0.88              # N (0: no continuous limit)
     continuous_window: 30.0             # s, time constant of the RMS force
-    max_force_rate: 200.0               # N/s
+    max_force_rate: 200.0               # N/s, in device time (the answered poses' stamps)
+    max_output_interval: 0.002          # s, device time one command is granted: <= 0.4 N a step
+    force_travel: 10.0                  # N, oscillation limit: force travel at the full rate,
+    force_travel_rate: 20.0             # N/s, then this on average (a 10 Hz swing: <= 1 N p-p)
     peak_torque: 0.0                    # N m (3-DoF device: no torque)
     max_torque_rate: 1.0                # N m/s
     feedback_timeout: 0.05              # s without simulator feedback -> ramp to zero

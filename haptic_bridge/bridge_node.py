@@ -92,7 +92,15 @@ SAFETY_SPECS: dict[str, tuple[str, float, float, str]] = {
     'max_torque_rate': ('torque rate limit', 1e-3, 1e4, 'N m/s'),
     'feedback_timeout': ('simulator feedback older than this is stale', 1e-3, 1.0, 's'),
     'pose_timeout': ('device poses older than this are stale', 1e-3, 1.0, 's'),
-    'stale_ramp_time': ('time to ramp from peak force to zero when stale', 1e-3, 1.0, 's')}
+    'stale_ramp_time': ('time to ramp from peak force to zero when stale', 1e-3, 1.0, 's'),
+    'max_output_interval': ('longest device time (between the stamps of the poses answered) one '
+                            'command step is granted: a step is at most max_force_rate times it',
+                            1e-4, 0.01, 's'),
+    'force_travel': ('oscillation limit: force travel (sum of |steps|) allowed at the rate limit',
+                     0.1, 1000.0, 'N'),
+    'force_travel_rate': ('oscillation limit: average force travel rate once force_travel is '
+                          'used (a swing at f Hz is at most this / (2 f) peak to peak)',
+                          0.1, 1e5, 'N/s')}
 SAFETY_DEFAULTS = SafetyLimits()
 
 

@@ -1,42 +1,35 @@
 """The device-safety filter: what may be sent to a haptic device, whatever the simulation says.
 
-Pure numpy, no ROS, no clock: every call takes the time ``now`` (seconds, any monotonic origin),
-so the filter is tested without clocks. Forces are in the device frame (newtons, newton-metres).
+Pure numpy, no ROS, no clock: every call takes the time ``now`` (s, any monotonic origin) and
+device poses their stamps (int ns, device clock). Device frame, N and N m. Rules, in order (the
+reasons: docs/workstation.md, "The safety filter"):
 
-Rules, in the order they apply to the target (the latest accepted feedback wrench):
-
-1. Rejection: a feedback wrench is refused (``set_feedback`` returns why) and the previous target
-   stays; it does not count as fresh feedback. Refused are a force or torque whose magnitude is
-   not a finite float64 (a NaN or Inf component, or a magnitude beyond ~1.8e308; a finite one is
-   clamped by rule 4, in its direction), and a wrench whose stamp is not one the filter could
-   have caused: each device pose is noted with the stamp of the tool pose it gave (which the
-   simulator copies onto the feedback that answers it), and the stamp must lie between the
-   oldest and the newest stamp noted in the last ``feedback_timeout`` (a stamp in between that
-   no pose had is accepted). So replayed feedback (stamps from the past) and feedback
-   answering no recent pose are refused. A noted stamp earlier than the previous one (a new
-   timeline: a restarted driver) forgets the earlier stamps, so that feedback of the old
-   timeline is refused too.
-2. Staleness: if no feedback was accepted for longer than ``feedback_timeout``, or no device pose
-   for longer than ``pose_timeout``, the target is zero and the output ramps down at least at
-   ``peak_force / stale_ramp_time`` (and ``peak_torque / stale_ramp_time``), counted from the
-   moment the input became stale (not from the previous output, which may be long before when
-   device poses stop): any output computed ``timeout + stale_ramp_time`` or more after the last
-   fresh input is zero, however long after the previous output (rule 5); an output drops at most
-   by that rate times the time since the previous output, so it ramps, without one step to zero,
-   when outputs come more often than every ``stale_ramp_time``.
-3. Disengaged (the clutch is held): the target is zero; the output ramps at the normal rate.
-4. Magnitude: the target is clamped to ``peak_force`` (``peak_torque``). With a continuous limit,
-   the RMS force over ``continuous_window`` (an exponential average of |F|^2) is tracked, and
-   while it exceeds ``continuous_force`` the target is clamped to ``continuous_force``: peaks are
-   allowed for short times only, as a device's motors are rated.
-5. Rate: the output moves toward the target by at most ``max_force_rate * dt`` (vector norm;
-   ``max_torque_rate`` for torque), dt = time since the previous output (0 if time went back).
-   Toward a non-zero target dt is at most ``max_output_interval``: after a pause the force comes
-   back at the rate limit instead of in one step. Toward zero (stale inputs, clutch held) dt is
-   not capped: lowering the force is the safe direction, and the ramp to zero keeps its rate in
-   real time however seldom the output is computed (a slow device, a watchdog).
-6. The output itself never exceeds ``peak_force`` / ``peak_torque``.
-7. Emergency stop: the output is exactly zero, at once, until ``reset``.
+1. Rejection: a feedback wrench is refused (``set_feedback`` returns why; the previous target
+   stays, and it is no fresh feedback) if its force or torque magnitude is not a finite float64,
+   or its stamp lies outside the stamps of the device poses noted in the last
+   ``feedback_timeout`` (the simulator stamps feedback like the tool pose it answers): replayed
+   feedback, or feedback answering no recent pose. A noted stamp earlier than the previous one
+   (a restarted driver) forgets the earlier stamps.
+2. Staleness: with no accepted feedback for ``feedback_timeout`` or no device pose for
+   ``pose_timeout``, the target is zero and the output ramps down at least at ``peak_force /
+   stale_ramp_time`` (``peak_torque``), counted from when the input went stale, on the bridge's
+   clock: any output ``timeout + stale_ramp_time`` after the last fresh input is zero.
+3. Disengaged (the clutch is held): the target is zero; the output ramps at the rate limit.
+4. Magnitude: the target is clamped to ``peak_force`` (``peak_torque``), and to
+   ``continuous_force`` while the RMS output force over ``continuous_window`` (real time: each
+   output counts for as long as the device held it) exceeds it.
+5. Rate: toward the target by at most ``max_force_rate * dt`` (``max_torque_rate``), dt in
+   device time: the difference of the stamps of the poses this output and the previous one
+   answer (the latest noted pose), at most ``max_output_interval``; 0 if the stamp did not
+   advance (no new pose) and for the first output. Toward zero while stale or disengaged, dt is
+   the bridge's time since the previous output, not capped.
+6. Oscillation: the force's travel (the sum of the output's |dF|, decaying with the time constant
+   ``force_travel / force_travel_rate`` of device time) is held to ``force_travel``: a step
+   toward a non-zero target is cut to what is left. A press or a release moves at the rate
+   limit; a force that keeps changing moves at ``force_travel_rate`` on average. Steps toward a
+   zero target count but are not cut.
+7. The output itself never exceeds ``peak_force`` / ``peak_torque``.
+8. Emergency stop: the output is exactly zero, at once, until ``reset``.
 """
 from __future__ import annotations
 
@@ -65,8 +58,9 @@ class SafetyLimits:
     max_force_rate : N/s, > 0
     peak_torque : N m, >= 0 (0: torque always zero); max_torque_rate : N m/s, > 0
     feedback_timeout, pose_timeout : s, > 0; stale_ramp_time : s, > 0
-    max_output_interval : s, > 0, the longest dt one output step toward a non-zero target is
-        granted (rule 5)
+    max_output_interval : s, > 0, the longest device time one output step toward a non-zero
+        target is granted (rule 5)
+    force_travel : N, > 0; force_travel_rate : N/s, > 0 (rule 6)
     """
 
     peak_force: float = 3.3
@@ -78,12 +72,15 @@ class SafetyLimits:
     feedback_timeout: float = 0.05
     pose_timeout: float = 0.05
     stale_ramp_time: float = 0.02
-    max_output_interval: float = 0.01
+    max_output_interval: float = 0.002
+    force_travel: float = 10.0
+    force_travel_rate: float = 20.0
 
     def __post_init__(self) -> None:
         for name in ('peak_force', 'continuous_window', 'max_force_rate', 'max_torque_rate',
                      'feedback_timeout', 'pose_timeout', 'stale_ramp_time',
-                     'max_output_interval', 'continuous_force', 'peak_torque'):
+                     'max_output_interval', 'force_travel', 'force_travel_rate',
+                     'continuous_force', 'peak_torque'):
             check_number(SafetyConfigError, f'safety limit {name}', getattr(self, name),
                          positive=name not in ('continuous_force', 'peak_torque'))
         if self.continuous_force > self.peak_force:
@@ -118,11 +115,14 @@ class SafetyFilter:
         self.stopped = False                # emergency stop latched
         self.rejected = 0                   # feedback wrenches refused (rule 1)
         self.mean_square_force = 0.0        # N^2, exponential average of |output|^2
+        self.travel = 0.0                   # N, decaying sum of the output's |dF| (rule 6)
         self._target_force = _ZERO.copy()
         self._target_torque = _ZERO.copy()
         self._t_feedback = -math.inf
         self._t_pose = -math.inf
         self._t_output: float | None = None
+        self._pose_stamp: int | None = None     # ns, of the latest noted pose
+        self._output_stamp: int | None = None   # ns, of the pose the previous output answered
         # (s noted, ns stamp) of the poses of the last feedback_timeout, stamps non-decreasing
         self._stamps: deque[tuple[float, int]] = deque()
 
@@ -159,6 +159,7 @@ class SafetyFilter:
         """A valid device pose arrived at ``now`` (s) and gave the tool pose stamped ``stamp``
         (int ns): the device is alive, and feedback stamped like it may be accepted (rule 1)."""
         self._t_pose = now
+        self._pose_stamp = stamp
         if self._stamps and stamp < self._stamps[-1][1]:
             self._stamps.clear()                 # a new timeline
         self._stamps.append((now, stamp))
@@ -189,14 +190,19 @@ class SafetyFilter:
                    self._t_pose + self.limits.pose_timeout)
 
     def output(self, now: float, engaged: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """The wrench to send at ``now`` (s): (force (3,) N, torque (3,) N m), device frame.
+        """The wrench to send at ``now`` (s), answering the latest noted device pose: (force (3,)
+        N, torque (3,) N m), device frame.
 
         engaged : False while the clutch is held (the target is then zero)
         """
         lim = self.limits
         elapsed = 0.0 if self._t_output is None else max(0.0, now - self._t_output)
-        dt = min(elapsed, lim.max_output_interval)
         self._t_output = now if self._t_output is None else max(now, self._t_output)
+        dt = self._device_dt()
+        # the device held the previous output since it was sent: the RMS runs in real time
+        blend = -math.expm1(-elapsed / lim.continuous_window)
+        self.mean_square_force += (float(self.force @ self.force)
+                                   - self.mean_square_force) * blend
         if self.stopped:
             self.force, self.torque = _ZERO.copy(), _ZERO.copy()
             return self.force, self.torque
@@ -210,20 +216,30 @@ class SafetyFilter:
             target_f = _clip_norm(self._target_force, force_limit)
             target_t = _clip_norm(self._target_torque, lim.peak_torque)
         force_rate, torque_rate = lim.max_force_rate, lim.max_torque_rate
-        ramp_dt = dt if engaged else elapsed          # toward zero (rule 5): not capped
+        ramp_dt = dt if engaged else elapsed          # toward zero (rule 5): the bridge's time
         if stale:
             force_rate = max(force_rate, lim.peak_force / lim.stale_ramp_time)
             torque_rate = max(torque_rate, lim.peak_torque / lim.stale_ramp_time)
             ramp_dt = min(elapsed, max(0.0, now - self._stale_since()))
-        self.force = _clip_norm(_toward(self.force, target_f, force_rate * ramp_dt),
-                                lim.peak_force)
+        max_step = force_rate * ramp_dt
+        kept = self.travel * math.exp(-dt * lim.force_travel_rate / lim.force_travel)
+        if target_f.any():                            # rule 6: what is left of the travel
+            max_step = min(max_step, max(0.0, lim.force_travel - kept))
+        previous = self.force
+        self.force = _clip_norm(_toward(previous, target_f, max_step), lim.peak_force)
         self.torque = _clip_norm(_toward(self.torque, target_t, torque_rate * ramp_dt),
                                  lim.peak_torque)
-        if dt > 0:
-            blend = -math.expm1(-dt / lim.continuous_window)
-            self.mean_square_force += (float(self.force @ self.force)
-                                       - self.mean_square_force) * blend
+        self.travel = kept + _norm(self.force - previous)
         return self.force, self.torque
+
+    def _device_dt(self) -> float:
+        """s of device time since the previous output (rule 5): the advance of the answered
+        pose's stamp, at most ``max_output_interval``; 0 for the first and without a pose."""
+        stamp, previous = self._pose_stamp, self._output_stamp
+        self._output_stamp = stamp
+        if stamp is None or previous is None:
+            return 0.0
+        return min(max(0, stamp - previous) * 1e-9, self.limits.max_output_interval)
 
     def emergency_stop(self) -> None:
         """Zero output at once, latched until :meth:`reset`."""

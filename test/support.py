@@ -1,4 +1,5 @@
-"""Helpers of the tests: stamped messages built from numpy values, and a bounded spin.
+"""Helpers of the tests: stamped messages built from numpy values, a bounded spin, and the swings
+of a force.
 
 Positions in metres, forces in newtons, torques in newton-metres, quaternions (x, y, z, w),
 stamps in integer nanoseconds.
@@ -61,3 +62,17 @@ def spin_until(executor: EventsExecutor, done: Callable[[], bool], timeout_s: fl
             return done()
         executor.spin_once(timeout_sec=min(SPIN_TIMEOUT_S, remaining))
     return True
+
+
+def swings(values: np.ndarray) -> np.ndarray:
+    """The swings of a sampled quantity: the changes between its successive reversals.
+
+    values : (k,) float (a force component, N); returns (m,) float, the absolute change of each
+    monotone run (flat samples join the run they are in), in order.
+    """
+    steps = np.diff(np.asarray(values, dtype=float))
+    steps = steps[steps != 0.0]
+    if not len(steps):
+        return np.zeros(0)
+    ends = np.flatnonzero(np.diff(np.sign(steps)) != 0) + 1       # first step of each new run
+    return np.abs(np.add.reduceat(steps, np.concatenate(([0], ends))))

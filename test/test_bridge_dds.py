@@ -93,6 +93,10 @@ class Probe(Node):
         self._stamp += 1_000_000
         return self._stamp
 
+    def jump_clock(self, seconds: float) -> None:
+        """The device's clock jumps: the next stamp is ``seconds`` later than due."""
+        self._stamp += round(seconds * 1e9)
+
     def send_pose(self, position, quaternion=IDENTITY, frame='device', stamp=None) -> int:
         stamp = self.next_stamp() if stamp is None else stamp
         self.sent_at[stamp] = time.monotonic()
@@ -283,28 +287,29 @@ def test_a_driver_with_default_qos_gets_the_wrenches_and_is_heard(graph):
 
 
 def test_force_clamp_and_rate_limit_hold(graph):
+    # the rate limit is in device time: the probe's stamps advance 1 ms a pose, however fast or
+    # late the exchanges run on the wall clock
     executor, bridge, probe = graph(peak_force=2.0, continuous_force=0.0, max_force_rate=50.0,
                                     diagnostics_rate=0.0)
-    sent, replies = [], []
-    start = time.monotonic()
-    while time.monotonic() < start + 0.3:
-        t = time.monotonic()
-        reply = exchange(executor, probe, (0.0, 0.0, 0.0), feedback=(0.0, 0.0, 10.0))
-        if reply is not None:
-            sent.append(t)
-            replies.append(reply)
+    replies = []
+    for k in range(80):
+        if k == 20:
+            probe.jump_clock(1.0)
+        replies.append(exchange(executor, probe, (0.0, 0.0, 0.0), feedback=(0.0, 0.0, 10.0)))
+    replies = [r for r in replies if r is not None]
     force = np.array([r.force for r in replies])
-    received = np.array([r.received for r in replies])
+    stamps = np.array([r.stamp for r in replies])
     magnitude = np.linalg.norm(force, axis=1)
     assert magnitude.max() <= 2.0 + 1e-9                       # the peak clamp
-    # the rate limit: two successive replies differ by at most 50 N/s times the time between
-    # them (the bridge computed them after the first pose was sent and before the second reply
-    # arrived), and at most 50 N/s times the 10 ms of max_output_interval
+    # two successive replies differ by at most 50 N/s times the device time between the poses
+    # they answer, each command's share at most max_output_interval (2 ms): the jump of a
+    # second steps 0.1 N
     steps = np.linalg.norm(np.diff(force, axis=0), axis=1)
-    assert np.all(steps <= 50.0 * np.minimum(received[1:] - np.array(sent[:-1]), 0.01) + 1e-9)
-    assert magnitude[0] <= 50.0 * 0.01 + 1e-9
-    reached = received[np.argmax(magnitude >= 2.0 - 1e-9)]
-    assert reached - start >= (2.0 - 50.0 * 0.01) / 50.0     # a ramp of at least 30 ms
+    poses = np.diff(np.searchsorted(sorted(probe.sent_at), stamps))   # answered between replies
+    assert np.all(steps <= 50.0 * np.minimum(np.diff(stamps) * 1e-9, 0.002 * poses) + 1e-9)
+    assert len(replies) >= 60 and magnitude[0] <= 50.0 * 0.002 + 1e-9
+    reached = np.argmax(magnitude >= 2.0 - 1e-9)
+    assert reached >= (2.0 - 2 * 50.0 * 0.002) / (50.0 * 0.001) - 1   # a ramp of 38 poses
     np.testing.assert_allclose(force[-1], [0.0, 0.0, 2.0])    # reached, direction kept
 
 

@@ -1,9 +1,10 @@
-"""Device-safety filter: rejection (NaN, overflow, stamps), clamps, rate limit, watchdog ramps,
-emergency stop."""
+"""Device-safety filter: rejection (NaN, overflow, stamps), clamps, rate limit in device time,
+oscillation limit, watchdog ramps, emergency stop."""
 import math
 
 import numpy as np
 import pytest
+from support import swings
 
 from haptic_bridge.safety import SafetyConfigError, SafetyFilter, SafetyLimits
 
@@ -59,6 +60,7 @@ def test_rate_limit_holds_and_ramps_linearly():
 def test_force_comes_back_at_the_rate_limit_after_a_pause():
     limits = SafetyLimits(continuous_force=0.0, max_force_rate=10.0, max_output_interval=0.01)
     filt = SafetyFilter(limits)
+    filt.note_pose(0.0, _stamp(0.0))
     filt.output(0.0)
     filt.note_pose(5.0, _stamp(5.0))                           # 5 s later, poses and feedback
     filt.set_feedback(np.array([0.0, 0.0, 3.0]), ZERO, 5.0, _stamp(5.0))
@@ -181,7 +183,7 @@ def test_time_going_back_changes_nothing():
 @pytest.mark.parametrize('kwargs', [
     {'peak_force': 0.0}, {'peak_force': math.nan}, {'max_force_rate': -1.0},
     {'continuous_force': 5.0}, {'feedback_timeout': 0.0}, {'peak_torque': -0.1},
-    {'max_output_interval': 0.0},
+    {'max_output_interval': 0.0}, {'force_travel': 0.0}, {'force_travel_rate': -1.0},
 ])
 def test_bad_limits_are_refused(kwargs):
     with pytest.raises(SafetyConfigError):
@@ -251,6 +253,7 @@ def test_feedback_stamped_outside_the_recent_poses_is_refused():
     np.testing.assert_allclose(filt.output(0.2)[0], [0.0, 0.0, 0.5])   # the target stayed
     for stamp in (_stamp(0.151), _stamp(0.1805), _stamp(0.2)):   # within the recent poses
         assert filt.set_feedback(force, ZERO, 0.2, stamp) is None
+    filt.note_pose(0.201, _stamp(0.201))
     np.testing.assert_allclose(filt.output(0.201)[0], [0.0, 0.0, 1.0])
 
 
@@ -263,3 +266,101 @@ def test_a_stamp_that_goes_back_starts_a_new_timeline():
     filt.note_pose(1.2, 1000)
     assert 'after the latest' in filt.set_feedback(np.ones(3), ZERO, 1.2, _stamp(1.05))
     assert filt.set_feedback(np.ones(3), ZERO, 1.2, 1000) is None
+
+
+# --- rate limit in device time, oscillation limit ------------------------------------------------
+
+def _bridge_clock(kind: str, stamps: np.ndarray) -> np.ndarray:
+    """s, when the bridge handles the poses of ``stamps`` (s, device clock): 'batches' of ten
+    at the end of each 10 ms, or 'late' (0 to 20 ms late, at random, in order)."""
+    if kind == 'batches':
+        return (np.floor(stamps / 0.01 + 1e-9) + 1) * 0.01
+    late = stamps + np.random.default_rng(7).uniform(0.0, 0.02, len(stamps))
+    return np.maximum.accumulate(late)
+
+
+def _render(filt, feedback, seconds, clock='late', t0=0.0):
+    """A 1 kHz device for ``seconds`` from ``t0`` (s, its stamps), handled on the bridge clock
+    ``clock``, each pose answered by the feedback ``feedback(t)`` ((3,) N at device time t, s);
+    returns the device times (k,) s and the output forces (k, 3) N."""
+    stamps = t0 + np.arange(round(seconds / DT)) * DT
+    out = []
+    for t, now in zip(stamps, _bridge_clock(clock, stamps)):
+        filt.note_pose(now, _stamp(t))
+        filt.set_feedback(np.asarray(feedback(t), float), ZERO, now, _stamp(t))
+        out.append(filt.output(now)[0].copy())
+    return stamps, np.array(out)
+
+
+def _alternating(half_period: float, amplitude: float = 50.0):
+    """Feedback of +-amplitude N along z, changing sign every half_period s of device time."""
+    return lambda t: [0.0, 0.0, amplitude if int(t / half_period + 1e-6) % 2 == 0 else -amplitude]
+
+
+@pytest.mark.parametrize('clock', ['batches', 'late'])
+def test_the_rate_limit_follows_the_device_stamps_whatever_the_bridge_clock(clock):
+    # the bridge handles the poses in batches or late: each command steps max_force_rate times
+    # the 1 ms between the stamps of the poses it answers (the bridge's own clock gave a step of
+    # 200 N/s * 10 ms = 2 N to the first command after each gap, none to the others)
+    filt = SafetyFilter(SafetyLimits(continuous_force=0.0))        # 200 N/s, 2 ms cap
+    times, out = _render(filt, lambda t: [0.0, 0.0, 3.0], 0.04, clock)
+    np.testing.assert_allclose(out[:, 2], np.minimum(200.0 * times, 3.0), atol=1e-12)
+    # a stamp an hour later opens the limit by one cap of device time only: 0.4 N
+    stamp = _stamp(times[-1] + 3600.0)
+    filt.note_pose(0.05, stamp)
+    filt.set_feedback(np.array([0.0, 0.0, -3.0]), ZERO, 0.05, stamp)
+    assert filt.output(0.05)[0][2] == pytest.approx(3.0 - 200.0 * 0.002)
+    # no new pose (the bridge answering a refused one): no step at all, 10 ms later or not
+    assert filt.output(0.06)[0][2] == pytest.approx(3.0 - 200.0 * 0.002)
+
+
+# swing bound of rule 6 in steady state: force_travel * (exp(half_period / time constant) - 1)
+TRAVEL, TRAVEL_RATE = SafetyLimits().force_travel, SafetyLimits().force_travel_rate
+
+
+@pytest.mark.parametrize('half_period', [0.001, 0.01, 0.05])   # every message, 50 Hz, 10 Hz
+def test_an_alternating_simulator_is_held_by_the_oscillation_limit(half_period):
+    filt = SafetyFilter(SafetyLimits(continuous_force=0.0))
+    times, out = _render(filt, _alternating(half_period), 3.0)
+    assert np.linalg.norm(out, axis=1).max() <= 3.3 + 1e-12
+    assert np.linalg.norm(np.diff(out, axis=0), axis=1).max() <= 200.0 * DT + 1e-12
+    # after the first second the travel is used: each swing (a half period) is at most the
+    # force_travel_rate's share of it, 1.05 N at 10 Hz, 0.2 N at 50 Hz, 0.02 N every message
+    # (without the limit: 6.6 N, 2 N and 0.2 N)
+    steady = swings(out[times >= 1.0, 2])[1:-1]         # whole swings
+    bound = TRAVEL * math.expm1(half_period * TRAVEL_RATE / TRAVEL)
+    assert len(steady) >= 1.9 / (2 * half_period) - 2
+    assert steady.max() <= bound + 1e-9
+    assert steady.min() >= 0.9 * bound                 # the limit, not the rate, holds them
+
+
+def test_a_press_and_a_hard_tap_are_not_changed_by_the_oscillation_limit():
+    def press(t):        # a 2.5 N half-cosine press over 1 s, held 1 s, released over 1 s,
+        if t < 3.0:      # then a tap on a hard surface: 3 N at once for 0.2 s
+            return [0.0, 0.0, 2.5 * (1.0 - math.cos(math.pi * min(t, 3.0 - t, 1.0))) / 2.0]
+        return [0.0, 0.0, 3.0 if 3.5 <= t < 3.7 else 0.0]
+    limited = SafetyFilter(SafetyLimits(continuous_force=0.0))
+    free = SafetyFilter(SafetyLimits(continuous_force=0.0, force_travel_rate=1e5))
+    times, out = _render(limited, press, 4.0)
+    _, reference = _render(free, press, 4.0)
+    np.testing.assert_array_equal(out, reference)
+    z = out[:, 2]
+    np.testing.assert_allclose(z[1:3000], [press(t)[2] for t in times[1:3000]], atol=1e-12)
+    tap = z[(times >= 3.5) & (times < 3.7)]
+    np.testing.assert_allclose(tap[:16], np.minimum(200.0 * DT * np.arange(1, 17), 3.0))
+
+
+def test_the_oscillation_limit_never_holds_back_a_fall_to_zero():
+    filt = SafetyFilter(SafetyLimits(continuous_force=0.0))
+    _render(filt, _alternating(0.05), 2.0)                     # the travel is used
+    start = filt.force[2]
+    assert abs(start) > 0.2
+    times, out = _render(filt, lambda t: ZERO, 0.05, t0=2.0)   # out of contact
+    expected = np.sign(start) * np.maximum(abs(start) - 200.0 * DT * np.arange(1, 51), 0.0)
+    np.testing.assert_allclose(out[:, 2], expected, atol=1e-12)
+    # clutch held: to zero at the rate limit too
+    _render(filt, _alternating(0.05), 2.0, clock='batches', t0=2.05)   # last handled at 4.05 s
+    start = filt.force[2]
+    filt.note_pose(4.051, _stamp(4.05))
+    assert abs(filt.output(4.051, engaged=False)[0][2]) == pytest.approx(
+        max(abs(start) - 200.0 * 0.001, 0.0))
