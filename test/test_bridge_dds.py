@@ -25,10 +25,11 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Joy
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
-from support import pose_stamped, spin_until, wrench_stamped, wrench_stamped_from_msg
+from support import pose_stamped, spin_until, swings, wrench_stamped, wrench_stamped_from_msg
 
 from haptic_bridge.bridge_node import HapticBridge
 from haptic_bridge.mapping import DeviceMapping
+from haptic_bridge.safety import SafetyLimits
 from msgs_util.convert import pose_from_msg
 from msgs_util.nodes import STREAM_QOS, ParameterError
 from soft_tissue_sim.geometry.transforms import quaternion_from_rpy
@@ -311,6 +312,58 @@ def test_force_clamp_and_rate_limit_hold(graph):
     reached = np.argmax(magnitude >= 2.0 - 1e-9)
     assert reached >= (2.0 - 2 * 50.0 * 0.002) / (50.0 * 0.001) - 1   # a ramp of 38 poses
     np.testing.assert_allclose(force[-1], [0.0, 0.0, 2.0])    # reached, direction kept
+
+
+def test_an_alternating_simulator_cannot_shake_the_device(graph):
+    # a simulator answering every tool pose at once with +-50 N, the sign changing every
+    # message, then at 50 Hz, then at 10 Hz of the poses' stamps; the probe, the device, counts
+    # what it receives. Every 50 poses it sends 5 at once (the bridge takes the newest: its
+    # stamps jump). Each command steps at most 200 N/s * 2 ms; once the travel is used, each
+    # swing is held to force_travel_rate's share of a half period, and of the 5 ms more the sign
+    # may be seen to hold when feedback arrives a few poses late (without: 6.6 N at 10 Hz)
+    executor, bridge, probe = graph(continuous_force=0.0, diagnostics_rate=0.0)
+    simulator = Node('alternating_simulator', context=probe.context)
+    executor.add_node(simulator)
+    feedback = simulator.create_publisher(WrenchStamped, 'feedback_wrench', STREAM_QOS)
+    half_period = [0.001]                                   # s of device time
+
+    def answer(msg: PoseStamped) -> None:
+        stamp = pose_from_msg(msg)[2]
+        sign = 1.0 if int(stamp * 1e-9 / half_period[0] + 1e-6) % 2 == 0 else -1.0
+        feedback.publish(wrench_stamped(np.array([0.0, 0.0, 50.0 * sign]), np.zeros(3), stamp,
+                                        'scene'))
+    simulator.create_subscription(PoseStamped, 'tool_pose', answer, STREAM_QOS)
+    limits = SafetyLimits()
+    try:
+        assert spin_until(executor, lambda: feedback.get_subscription_count() >= 2,
+                          CONNECT_TIMEOUT)
+        phases = {}
+        for half_period[0] in (0.001, 0.01, 0.05):           # 1.5 s of device time each
+            first = probe.next_stamp()
+            for k in range(1500):
+                if k % 50 == 49:
+                    for _ in range(4):
+                        probe.send_pose((0.0, 0.0, 0.0))
+                exchange(executor, probe, (0.0, 0.0, 0.0))
+            phases[half_period[0]] = (first, probe.next_stamp())
+    finally:
+        executor.remove_node(simulator)
+        simulator.destroy_node()
+    replies = sorted((r for r in probe.replies if r.stamp >= phases[0.001][0]),
+                     key=lambda r: r.stamp)
+    force = np.array([r.force for r in replies])
+    stamps = np.array([r.stamp for r in replies])
+    assert len(replies) >= 3000
+    assert np.linalg.norm(force, axis=1).max() <= 3.3 + 1e-9
+    steps = np.linalg.norm(np.diff(force, axis=0), axis=1)
+    poses = np.diff(np.searchsorted(sorted(probe.sent_at), stamps))   # answered between replies
+    assert np.all(steps <= 200.0 * np.minimum(np.diff(stamps) * 1e-9, 0.002 * poses) + 1e-9)
+    for period, (first, last) in phases.items():
+        steady = (stamps >= first + 300 * 10 ** 6) & (stamps < last)   # the travel is used
+        bound = limits.force_travel * math.expm1((period + 0.005) * limits.force_travel_rate
+                                                 / limits.force_travel)
+        swung = swings(force[steady, 2])[1:-1]
+        assert len(swung) and swung.max() <= bound, (period, swung.max(), bound)
 
 
 def test_bad_poses_and_feedback_change_nothing(graph):
