@@ -32,7 +32,8 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q test
 
 bench: $(STAMP)
-	for b in build physics collision convert latency sessions; do $(BIN)/python bench/$$b.py; done
+	for b in build physics collision convert latency sessions oscillation; do \
+		$(BIN)/python bench/$$b.py; done
 
 # bags/sample_session.mcap, recorded anew from a short demo (after a change of the physics or of
 # the model builder, whose forces it then no longer reproduces: test/test_resimulate.py says so).
