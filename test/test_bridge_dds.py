@@ -569,7 +569,9 @@ def test_parameters_out_of_range_are_refused():
     rclpy.init(context=context)
     try:
         for name, value in (('scale', 0.0), ('peak_force', 500.0), ('array_adapter', 4),
-                            ('watchdog_rate', 50.0)):       # too slow to ramp in time
+                            ('watchdog_rate', 50.0),        # too slow to ramp in time
+                            ('max_output_interval', 0.05),  # a step of 10 N at 200 N/s
+                            ('force_travel_rate', 0.0)):
             with pytest.raises(rclpy.exceptions.InvalidParameterValueException):
                 HapticBridge(context=context, parameter_overrides=[Parameter(name, value=value)])
         with pytest.raises(ParameterError, match='offset'):
