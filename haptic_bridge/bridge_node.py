@@ -356,6 +356,7 @@ class HapticBridge(Node):
             'pose_age_s': _age(safety.pose_age(now)),
             'force_N': f'{math.sqrt(float(safety.force @ safety.force)):.4f}',
             'rms_force_N': f'{math.sqrt(safety.mean_square_force):.4f}',
+            'force_travel_N': f'{safety.travel:.4f}',       # at force_travel: steps are cut
             'clutch': self.clutch, 'emergency_stop': safety.stopped,
         }
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]

@@ -558,6 +558,7 @@ def test_diagnostics_report_state(graph):
     values = {v.key: v.value for v in ok.values}
     assert ok.level == DiagnosticStatus.OK and ok.hardware_id == 'device'
     assert int(values['device_poses']) > 10 and values['emergency_stop'] == 'False'
+    assert 0.0 < float(values['force_travel_N']) <= 0.2 + 1e-4     # the 0.2 N step, decaying
     spin_until(executor, lambda: False, 0.1)                      # no poses, no feedback now
     statuses.clear()
     assert spin_until(executor, lambda: statuses, 2.0)
