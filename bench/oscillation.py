@@ -18,7 +18,8 @@ for ``--seconds`` of a 1 kHz device (stamps 1 ms apart), each pose handled on th
 handles only the newest pose: the bridge takes device poses with depth 1). With ``--dds``
 (clock ``dds``): the bridge node as a child process, and in this process a device publishing
 poses at 1 kHz (stamped with its monotonic clock) that keeps what it receives, and the
-simulator; on ``ROS_DOMAIN_ID`` (keep it free of other nodes).
+simulator, which adds ``device_poses`` (published); on ``ROS_DOMAIN_ID`` (keep it free of
+other nodes).
 
     .venv/bin/python bench/oscillation.py [--seconds S] [--dds]
 """
@@ -124,7 +125,7 @@ def run_dds(seconds: float) -> dict:
     executor = EventsExecutor(context=context)
     node = rclpy.create_node('oscillation_bench', context=context)
     executor.add_node(node)
-    case = {'answer': lambda t: 0.0, 'start': 0, 'received': None}
+    case = {'answer': lambda t: 0.0, 'start': 0, 'received': None, 'poses': 0}
     poses = node.create_publisher(PoseStamped, 'measured_cp', STREAM_QOS)
     feedback = node.create_publisher(WrenchStamped, 'feedback_wrench', STREAM_QOS)
 
@@ -140,8 +141,11 @@ def run_dds(seconds: float) -> dict:
             case['received'].append((stamp, force[2]))
     node.create_subscription(PoseStamped, 'tool_pose', answer, STREAM_QOS)
     node.create_subscription(WrenchStamped, 'servo_cf', receive, STREAM_QOS)
-    node.create_timer(DT, lambda: poses.publish(pose_stamped(
-        np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), time.monotonic_ns(), 'device')))
+    def publish_pose() -> None:                      # the device
+        poses.publish(pose_stamped(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]),
+                                   time.monotonic_ns(), 'device'))
+        case['poses'] += 1
+    node.create_timer(DT, publish_pose)
     results = {}
     try:
         assert spin_until(executor, lambda: feedback.get_subscription_count() >= 1
@@ -149,12 +153,13 @@ def run_dds(seconds: float) -> dict:
         for simulator, answer_at in SIMULATORS.items():
             case.update(answer=lambda t: 0.0, received=None)
             spin_until(executor, lambda: False, 2.0)
-            case.update(answer=answer_at, start=time.monotonic_ns(), received=[])
+            case.update(answer=answer_at, start=time.monotonic_ns(), received=[], poses=0)
             spin_until(executor, lambda: False, seconds)
             stamps, force = np.array(sorted(case['received'])).T
             target = [answer_at((stamp - case['start']) * 1e-9) for stamp in stamps]
             results[f'{simulator}/dds'] = figures((stamps - case['start']) * 1e-9, force,
                                                   np.array(target), seconds)
+            results[f'{simulator}/dds']['device_poses'] = case['poses']
     finally:
         executor.remove_node(node)
         node.destroy_node()

@@ -94,8 +94,9 @@ SAFETY_SPECS: dict[str, tuple[str, float, float, str]] = {
     'pose_timeout': ('device poses older than this are stale', 1e-3, 1.0, 's'),
     'stale_ramp_time': ('time to ramp from peak force to zero when stale', 1e-3, 1.0, 's'),
     'max_output_interval': ('longest device time (between the stamps of the poses answered) one '
-                            'command step is granted: a step is at most max_force_rate times it',
-                            1e-4, 0.01, 's'),
+                            'command step is granted, and how far the device time granted may '
+                            'run ahead of the bridge clock: a step is at most max_force_rate '
+                            'times it', 1e-4, 0.01, 's'),
     'force_travel': ('oscillation limit: force travel (sum of |steps|) allowed at the rate limit',
                      0.1, 1000.0, 'N'),
     'force_travel_rate': ('oscillation limit: average force travel rate once force_travel is '

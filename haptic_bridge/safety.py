@@ -20,9 +20,10 @@ reasons: docs/workstation.md, "The safety filter"):
    output counts for as long as the device held it) exceeds it.
 5. Rate: toward the target by at most ``max_force_rate * dt`` (``max_torque_rate``), dt in
    device time: the difference of the stamps of the poses this output and the previous one
-   answer (the latest noted pose), at most ``max_output_interval``; 0 if the stamp did not
-   advance (no new pose) and for the first output. Toward zero while stale or disengaged, dt is
-   the bridge's time since the previous output, not capped.
+   answer (the latest noted pose), at most ``max_output_interval``, and never running ahead of
+   the bridge's clock by more than ``max_output_interval``; 0 if the stamp did not advance (no
+   new pose) and for the first output. Toward zero while stale or disengaged, dt is the
+   bridge's time since the previous output, not capped.
 6. Oscillation: the force's travel (the sum of the output's |dF|, decaying with the time constant
    ``force_travel / force_travel_rate`` of device time) is held to ``force_travel``: a step
    toward a non-zero target is cut to what is left. A press or a release moves at the rate
@@ -59,7 +60,7 @@ class SafetyLimits:
     peak_torque : N m, >= 0 (0: torque always zero); max_torque_rate : N m/s, > 0
     feedback_timeout, pose_timeout : s, > 0; stale_ramp_time : s, > 0
     max_output_interval : s, > 0, the longest device time one output step toward a non-zero
-        target is granted (rule 5)
+        target is granted, and how far the device time granted may run ahead of ``now`` (rule 5)
     force_travel : N, > 0; force_travel_rate : N/s, > 0 (rule 6)
     """
 
@@ -123,6 +124,7 @@ class SafetyFilter:
         self._t_output: float | None = None
         self._pose_stamp: int | None = None     # ns, of the latest noted pose
         self._output_stamp: int | None = None   # ns, of the pose the previous output answered
+        self._credit = 0.0          # s of device time the bridge's clock allows yet (rule 5)
         # (s noted, ns stamp) of the poses of the last feedback_timeout, stamps non-decreasing
         self._stamps: deque[tuple[float, int]] = deque()
 
@@ -198,6 +200,7 @@ class SafetyFilter:
         lim = self.limits
         elapsed = 0.0 if self._t_output is None else max(0.0, now - self._t_output)
         self._t_output = now if self._t_output is None else max(now, self._t_output)
+        self._credit = min(self._credit + elapsed, lim.max_output_interval)
         dt = self._device_dt()
         # the device held the previous output since it was sent: the RMS runs in real time
         blend = -math.expm1(-elapsed / lim.continuous_window)
@@ -234,12 +237,15 @@ class SafetyFilter:
 
     def _device_dt(self) -> float:
         """s of device time since the previous output (rule 5): the advance of the answered
-        pose's stamp, at most ``max_output_interval``; 0 for the first and without a pose."""
+        pose's stamp, at most ``max_output_interval`` and the bridge's time credit (spent
+        here); 0 for the first and without a pose."""
         stamp, previous = self._pose_stamp, self._output_stamp
         self._output_stamp = stamp
         if stamp is None or previous is None:
             return 0.0
-        return min(max(0, stamp - previous) * 1e-9, self.limits.max_output_interval)
+        dt = min(max(0, stamp - previous) * 1e-9, self.limits.max_output_interval, self._credit)
+        self._credit -= dt
+        return dt
 
     def emergency_stop(self) -> None:
         """Zero output at once, latched until :meth:`reset`."""

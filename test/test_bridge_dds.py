@@ -288,14 +288,20 @@ def test_a_driver_with_default_qos_gets_the_wrenches_and_is_heard(graph):
 
 
 def test_force_clamp_and_rate_limit_hold(graph):
-    # the rate limit is in device time: the probe's stamps advance 1 ms a pose, however fast or
-    # late the exchanges run on the wall clock
+    # the rate limit is in device time (the probe's stamps advance 1 ms a pose), never running
+    # ahead of the bridge's clock by more than max_output_interval (2 ms). (Timeouts of 0.5 s:
+    # a stalled exchange must not make the inputs stale, whose ramp runs on the bridge's clock.)
     executor, bridge, probe = graph(peak_force=2.0, continuous_force=0.0, max_force_rate=50.0,
-                                    diagnostics_rate=0.0)
+                                    diagnostics_rate=0.0, feedback_timeout=0.5,
+                                    pose_timeout=0.5)
     replies = []
-    for k in range(80):
-        if k == 20:
+    deadline = time.monotonic() + CONNECT_TIMEOUT
+    while not replies or replies[-1] is None or _norm(replies[-1].force) < 2.0 - 1e-9:
+        assert time.monotonic() < deadline, 'the force did not reach the clamp'
+        if len(replies) == 20:
             probe.jump_clock(1.0)
+        replies.append(exchange(executor, probe, (0.0, 0.0, 0.0), feedback=(0.0, 0.0, 10.0)))
+    for _ in range(10):
         replies.append(exchange(executor, probe, (0.0, 0.0, 0.0), feedback=(0.0, 0.0, 10.0)))
     replies = [r for r in replies if r is not None]
     force = np.array([r.force for r in replies])
@@ -308,9 +314,11 @@ def test_force_clamp_and_rate_limit_hold(graph):
     steps = np.linalg.norm(np.diff(force, axis=0), axis=1)
     poses = np.diff(np.searchsorted(sorted(probe.sent_at), stamps))   # answered between replies
     assert np.all(steps <= 50.0 * np.minimum(np.diff(stamps) * 1e-9, 0.002 * poses) + 1e-9)
-    assert len(replies) >= 60 and magnitude[0] <= 50.0 * 0.002 + 1e-9
+    assert magnitude[0] <= 50.0 * 0.002 + 1e-9
     reached = np.argmax(magnitude >= 2.0 - 1e-9)
     assert reached >= (2.0 - 2 * 50.0 * 0.002) / (50.0 * 0.001) - 1   # a ramp of 38 poses
+    # and of 36 ms at least (2 N at 50 N/s less two caps), however fast the exchanges ran
+    assert replies[reached].received - probe.sent_at[stamps[0]] >= 2.0 / 50.0 - 2 * 0.002
     np.testing.assert_allclose(force[-1], [0.0, 0.0, 2.0])    # reached, direction kept
 
 
@@ -320,8 +328,11 @@ def test_an_alternating_simulator_cannot_shake_the_device(graph):
     # what it receives. Every 50 poses it sends 5 at once (the bridge takes the newest: its
     # stamps jump). Each command steps at most 200 N/s * 2 ms; once the travel is used, each
     # swing is held to force_travel_rate's share of a half period, and of the 5 ms more the sign
-    # may be seen to hold when feedback arrives a few poses late (without: 6.6 N at 10 Hz)
-    executor, bridge, probe = graph(continuous_force=0.0, diagnostics_rate=0.0)
+    # may be seen to hold when feedback arrives a few poses late (without: 6.6 N at 10 Hz).
+    # (Timeouts of 0.5 s: a stalled exchange on a loaded machine must not make the inputs stale,
+    # whose ramp to zero runs on the bridge's clock.)
+    executor, bridge, probe = graph(continuous_force=0.0, diagnostics_rate=0.0,
+                                    feedback_timeout=0.5, pose_timeout=0.5)
     simulator = Node('alternating_simulator', context=probe.context)
     executor.add_node(simulator)
     feedback = simulator.create_publisher(WrenchStamped, 'feedback_wrench', STREAM_QOS)
@@ -349,7 +360,8 @@ def test_an_alternating_simulator_cannot_shake_the_device(graph):
     finally:
         executor.remove_node(simulator)
         simulator.destroy_node()
-    replies = sorted((r for r in probe.replies if r.stamp >= phases[0.001][0]),
+    replies = sorted((r for r in probe.replies              # answers to poses, no watchdog's
+                      if r.stamp >= phases[0.001][0] and r.stamp in probe.sent_at),
                      key=lambda r: r.stamp)
     force = np.array([r.force for r in replies])
     stamps = np.array([r.stamp for r in replies])

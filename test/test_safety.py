@@ -271,15 +271,20 @@ def test_a_stamp_that_goes_back_starts_a_new_timeline():
 # --- rate limit in device time, oscillation limit ------------------------------------------------
 
 def _bridge_clock(kind: str, stamps: np.ndarray) -> np.ndarray:
-    """s, when the bridge handles the poses of ``stamps`` (s, device clock): 'batches' of ten
-    at the end of each 10 ms, or 'late' (0 to 20 ms late, at random, in order)."""
+    """s, when the bridge handles the poses of ``stamps`` (s, device clock): 'even', 0.3 ms
+    after each; 'batches' of ten at the end of each 10 ms; 'late', 0 to 20 ms late at random,
+    in order; 'fast', ten times faster than the stamps (stamps running ahead of real time)."""
+    if kind == 'even':
+        return stamps + 0.0003
     if kind == 'batches':
         return (np.floor(stamps / 0.01 + 1e-9) + 1) * 0.01
+    if kind == 'fast':
+        return stamps / 10
     late = stamps + np.random.default_rng(7).uniform(0.0, 0.02, len(stamps))
     return np.maximum.accumulate(late)
 
 
-def _render(filt, feedback, seconds, clock='late', t0=0.0):
+def _render(filt, feedback, seconds, clock='even', t0=0.0):
     """A 1 kHz device for ``seconds`` from ``t0`` (s, its stamps), handled on the bridge clock
     ``clock``, each pose answered by the feedback ``feedback(t)`` ((3,) N at device time t, s);
     returns the device times (k,) s and the output forces (k, 3) N."""
@@ -297,13 +302,9 @@ def _alternating(half_period: float, amplitude: float = 50.0):
     return lambda t: [0.0, 0.0, amplitude if int(t / half_period + 1e-6) % 2 == 0 else -amplitude]
 
 
-@pytest.mark.parametrize('clock', ['batches', 'late'])
-def test_the_rate_limit_follows_the_device_stamps_whatever_the_bridge_clock(clock):
-    # the bridge handles the poses in batches or late: each command steps max_force_rate times
-    # the 1 ms between the stamps of the poses it answers (the bridge's own clock gave a step of
-    # 200 N/s * 10 ms = 2 N to the first command after each gap, none to the others)
+def test_the_rate_limit_runs_on_the_device_stamps():
     filt = SafetyFilter(SafetyLimits(continuous_force=0.0))        # 200 N/s, 2 ms cap
-    times, out = _render(filt, lambda t: [0.0, 0.0, 3.0], 0.04, clock)
+    times, out = _render(filt, lambda t: [0.0, 0.0, 3.0], 0.04)
     np.testing.assert_allclose(out[:, 2], np.minimum(200.0 * times, 3.0), atol=1e-12)
     # a stamp an hour later opens the limit by one cap of device time only: 0.4 N
     stamp = _stamp(times[-1] + 3600.0)
@@ -312,6 +313,26 @@ def test_the_rate_limit_follows_the_device_stamps_whatever_the_bridge_clock(cloc
     assert filt.output(0.05)[0][2] == pytest.approx(3.0 - 200.0 * 0.002)
     # no new pose (the bridge answering a refused one): no step at all, 10 ms later or not
     assert filt.output(0.06)[0][2] == pytest.approx(3.0 - 200.0 * 0.002)
+
+
+@pytest.mark.parametrize('clock', ['batches', 'late', 'fast'])
+def test_the_rate_limit_holds_whatever_the_bridge_scheduling(clock):
+    # each command steps at most max_force_rate times the 1 ms between the stamps of the poses
+    # it answers, and over any stretch of the bridge's clock the force moves at most
+    # max_force_rate times it plus the 2 ms cap: a batch handled at once moves 0.4 N in all,
+    # stamps that run ahead of real time gain nothing (the bridge's clock alone gave the first
+    # command after each gap of a batch or a late executor 2 N)
+    filt = SafetyFilter(SafetyLimits(continuous_force=0.0))
+    stamps = np.arange(300) * DT
+    now = _bridge_clock(clock, stamps)
+    _, out = _render(filt, lambda t: [0.0, 0.0, 3.0 if t < 0.2 else -3.0], 0.3, clock)
+    steps = np.abs(np.diff(np.concatenate(([0.0], out[:, 2]))))
+    assert steps.max() <= 200.0 * DT + 1e-12
+    moved = np.cumsum(steps)
+    later = np.triu(np.ones((len(now), len(now)), dtype=bool))        # pairs i <= j
+    allowed = 200.0 * (now[None, :] - now[:, None] + 0.002) + 1e-9
+    assert np.all((moved[None, :] - moved[:, None] <= allowed) | ~later)
+    assert (out[:, 2] >= 3.0).any()                        # and it got there
 
 
 # swing bound of rule 6 in steady state: force_travel * (exp(half_period / time constant) - 1)
@@ -359,8 +380,8 @@ def test_the_oscillation_limit_never_holds_back_a_fall_to_zero():
     expected = np.sign(start) * np.maximum(abs(start) - 200.0 * DT * np.arange(1, 51), 0.0)
     np.testing.assert_allclose(out[:, 2], expected, atol=1e-12)
     # clutch held: to zero at the rate limit too
-    _render(filt, _alternating(0.05), 2.0, clock='batches', t0=2.05)   # last handled at 4.05 s
+    _render(filt, _alternating(0.05), 2.0, t0=2.05)           # the last handled at 4.0493 s
     start = filt.force[2]
-    filt.note_pose(4.051, _stamp(4.05))
-    assert abs(filt.output(4.051, engaged=False)[0][2]) == pytest.approx(
+    filt.note_pose(4.0503, _stamp(4.05))
+    assert abs(filt.output(4.0503, engaged=False)[0][2]) == pytest.approx(
         max(abs(start) - 200.0 * 0.001, 0.0))
