@@ -44,6 +44,8 @@ def test_sofa_liver_msh_loads_as_its_own_nodes_and_tets(shared_data, tmp_path, c
     liver = info['organs'][0]
     assert (liver['particles'], liver['tets']) == (181, 596)
     assert liver['surface_triangles'] == 276  # the boundary of SOFA's mesh: 140 vertices, 276 faces
+    # its skin: that boundary subdivided once (each edge's midpoint a new vertex)
+    assert (liver['skin_vertices'], liver['skin_triangles']) == (140 + 276 * 3 // 2, 4 * 276)
     assert liver['mass_kg'] == pytest.approx(1060 * liver['volume_m3'])
 
 
@@ -174,7 +176,7 @@ def test_default_scene_builds_from_the_phantom_and_comes_back_from_cache(capsys)
     default = Path(__file__).resolve().parents[1] / 'config' / 'scenes' / 'default.yaml'
     info = build_json(capsys, default)
     keys = {'name', 'particles', 'tets', 'springs', 'surface_triangles', 'volume_m3', 'mass_kg',
-            'fixed'}
+            'fixed', 'skin_vertices', 'skin_triangles'}
     assert all(keys <= set(o) for o in info['organs'])
     organs = {o['name']: o for o in info['organs']}
     assert set(organs) == {'liver', 'gallbladder', 'kidney'}

@@ -10,6 +10,7 @@ from scipy import ndimage
 from soft_tissue_sim.building import scene as scene_mod
 from soft_tissue_sim.building.phantom import abdominal_ct
 from soft_tissue_sim.building.segmentation import segment
+from soft_tissue_sim.building.surface import decimated
 from soft_tissue_sim.building.volume import VolumeError, mask_surface
 
 DEFAULT_SCENE = Path(__file__).resolve().parents[1] / 'config' / 'scenes' / 'default.yaml'
@@ -146,8 +147,10 @@ def test_default_scene_segments_each_organ_alone(phantom, default_scene, name):
     rim = ndimage.binary_dilation(truth, np.ones((3, 3, 3), bool))
     assert not (others & ~rim).any()
     assert others.sum() <= 0.01 * mask.sum()
-    # The surface the builder gets: closed, outward, the mask's volume, in the organ's place.
-    surface, notes = mask_surface(phantom.ct, mask, spec.resolution, name)
+    # The surface the builder makes the tets from: closed, outward, the mask's volume, in the
+    # organ's place.
+    smooth, _ = mask_surface(phantom.ct, mask, spec.resolution, name)
+    surface, notes = decimated(smooth, spec.resolution / 2, 'tet surface')
     assert surface.is_watertight and surface.is_winding_consistent
     assert surface.volume == pytest.approx(mask.sum() * phantom.ct.voxel_volume, rel=0.02)
     truth_centre = phantom.ct.index_to_world(np.argwhere(truth)).mean(axis=0)

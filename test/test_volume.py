@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from soft_tissue_sim.building.surface import decimated
 from soft_tissue_sim.building.volume import (Volume, VolumeError, label_mask, load_volume,
                                              mask_surface)
 from soft_tissue_sim.errors import InputError
@@ -65,11 +66,14 @@ def test_nifti_in_metres_and_label_volumes_match_voxel_counts(labels_nifti):
         mask = label_mask(volume, label, 'labels.nii.gz')
         voxels_m3 = mask.sum() * volume.voxel_volume
         assert voxels_m3 == pytest.approx(exact, rel=0.03)
-        surface, notes = mask_surface(volume, mask, 0.006, f'label {label}')
+        smooth, notes = mask_surface(volume, mask, 0.006, f'label {label}')
+        assert smooth.edges_unique_length.mean() < 0.002  # at the detail of the voxels
+        assert any('Taubin-smoothed' in n for n in notes)
+        # What the builder makes the tets from: decimated toward half the target edge.
+        surface, notes = decimated(smooth, 0.003, 'tet surface')
         assert surface.is_watertight and surface.is_winding_consistent
         assert surface.volume == pytest.approx(voxels_m3, rel=0.03)
-        assert any('decimated' in n for n in notes)
-        # Decimated toward half the target edge.
+        assert notes[0].startswith('tet surface: decimated from')
         assert 0.002 <= surface.edges_unique_length.mean() <= 0.0045
     sphere, _ = mask_surface(volume, label_mask(volume, 1, 'x'), 0.006, 'sphere')
     np.testing.assert_allclose(sphere.centroid, SPHERE_C, atol=3e-4)

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import springs as sp
+from . import skin as sk, springs as sp
 from .model import InterfaceInfo, Material, OrganInfo, TissueModel
 from .tetmesh import boundary_triangles, check, orient
 
@@ -18,6 +18,8 @@ class OrganPart:
     positions : (n, 3) float, m, scene frame
     tets : (m, 4) int
     fixed : (n,) bool, particles held by hard tissue
+    skin_vertices : (v, 3) float, m, and skin_triangles : (f, 3) int, outward winding: the
+        organ's closed skin (:mod:`.skin`); None: its tet boundary subdivided once
     """
 
     name: str
@@ -27,6 +29,8 @@ class OrganPart:
     color: tuple[float, float, float] = (0.8, 0.3, 0.3)
     fixed: np.ndarray | None = None
     notes: list[str] = field(default_factory=list)
+    skin_vertices: np.ndarray | None = None
+    skin_triangles: np.ndarray | None = None
 
 
 @dataclass
@@ -65,12 +69,29 @@ def _offsets(counts: list[int]) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(counts, dtype=np.int64)]).astype(np.int64)
 
 
+def _skin(part: OrganPart, positions: np.ndarray, tets: np.ndarray, boundary: np.ndarray,
+          base: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """The skin of one organ bound to its tets (:func:`.skin.attach`).
+
+    positions : (n, 3) float, m; tets : (m, 4) int, oriented; boundary : (t, 3) int, its
+    outward boundary; base : index of the organ's first particle in the model
+    returns : vertices (v, 3), triangles (f, 3) (indices into the organ's vertices), particles
+        (v, 4) (model indices), weights (v, 4), notes
+    """
+    if part.skin_vertices is None:
+        vertices, triangles = sk.subdivided_boundary(positions, boundary)
+    else:
+        vertices, triangles = part.skin_vertices, np.asarray(part.skin_triangles, np.int64)
+    particles, weights, vertices, notes = sk.attach(positions, tets, vertices)
+    return vertices, triangles, particles + base, weights, notes
+
+
 def assemble_model(parts: list[OrganPart], interfaces: list[InterfaceInfo],
                    hard: list[HardSurface], frame_id: str, gravity: np.ndarray,
                    scene_name: str = '', source_hash: str = '',
                    notes: list[str] | None = None) -> TissueModel:
-    """Build the springs, masses and surfaces of every organ and the interface springs between
-    them and return the model.
+    """Build the springs, masses, surfaces and skin mappings of every organ and the interface
+    springs between them and return the model.
 
     gravity : (3,) float, m/s^2, scene frame
     """
@@ -78,7 +99,7 @@ def assemble_model(parts: list[OrganPart], interfaces: list[InterfaceInfo],
     if len(set(names)) != len(names):
         raise ValueError(f'organ names must be unique, got {names}')
     positions, tets, edges, k, c, kb, tris, masses, fixed = ([] for _ in range(9))
-    organ_ids, surfaces = [], []
+    organ_ids, surfaces, skins, organ_notes = [], [], [], []
     base = 0
     for index, part in enumerate(parts):
         x = np.asarray(part.positions, dtype=np.float64)
@@ -104,6 +125,8 @@ def assemble_model(parts: list[OrganPart], interfaces: list[InterfaceInfo],
         fixed.append(np.zeros(len(x), bool) if part.fixed is None else np.asarray(part.fixed, bool))
         organ_ids.append(np.full(len(x), index, dtype=np.int32))
         surfaces.append(np.unique(boundary))
+        skins.append(_skin(part, x, t, boundary, base))
+        organ_notes.append(tuple(part.notes) + tuple(skins[-1][4]))
         base += len(x)
     particle_offsets = _offsets([len(x) for x in positions])
     all_positions = np.concatenate(positions)
@@ -128,8 +151,8 @@ def assemble_model(parts: list[OrganPart], interfaces: list[InterfaceInfo],
 
     return TissueModel(
         frame_id=frame_id, gravity=gravity,
-        organs=[OrganInfo(p.name, p.material, tuple(float(v) for v in p.color), tuple(p.notes))
-                for p in parts],
+        organs=[OrganInfo(p.name, p.material, tuple(float(v) for v in p.color), n)
+                for p, n in zip(parts, organ_notes)],
         interfaces=list(interfaces), hard_names=[h.name for h in hard],
         rest_positions=all_positions, masses=all_masses, fixed=np.concatenate(fixed),
         particle_organ=np.concatenate(organ_ids), tets=np.concatenate(tets),
@@ -151,4 +174,11 @@ def assemble_model(parts: list[OrganPart], interfaces: list[InterfaceInfo],
                            (0, 3), np.int64),
         hard_vertex_offsets=_offsets([len(h.vertices) for h in hard]),
         hard_triangle_offsets=_offsets([len(h.faces) for h in hard]),
+        skin_vertices=np.concatenate([s[0] for s in skins]),
+        skin_triangles=np.concatenate([s[1] + offset for s, offset in
+                                       zip(skins, _offsets([len(s[0]) for s in skins]))]),
+        skin_particles=np.concatenate([s[2] for s in skins]),
+        skin_weights=np.concatenate([s[3] for s in skins]),
+        skin_vertex_offsets=_offsets([len(s[0]) for s in skins]),
+        skin_triangle_offsets=_offsets([len(s[1]) for s in skins]),
         scene_name=scene_name, source_hash=source_hash, notes=list(notes or []))

@@ -2,7 +2,8 @@
 
 Organ sources: surface meshes (OBJ, STL, PLY, OFF), tetrahedral meshes (gmsh .msh, VTK/VTU),
 labelled segmentation volumes (NIfTI, NRRD) and intensity CT volumes segmented classically
-(:mod:`.segmentation`). Surfaces are tetrahedralised with gmsh at each organ's ``resolution``.
+(:mod:`.segmentation`). Surfaces are tetrahedralised with gmsh at each organ's ``resolution``;
+each soft organ also gets a finer skin from the same source surface (:mod:`.skin`).
 Built models are cached by the content hash of the scene, its input files and the software
 version (:func:`cache_dir`).
 
@@ -62,12 +63,12 @@ class _Volumes:
         return self.loaded[name]
 
 
-def _surface_from_source(source: SourceSpec, resolution: float, name: str,
-                         volumes: _Volumes) -> tuple[trimesh.Trimesh, list[str]]:
-    """Closed outward surface (m) of a mesh or volume source, decimated toward ``resolution``."""
+def _source_surface(source: SourceSpec, resolution: float, name: str,
+                    volumes: _Volumes) -> tuple[trimesh.Trimesh, list[str]]:
+    """Closed outward surface (m) of a mesh or volume source at the source's own detail: the
+    repaired mesh, or the mask's smoothed marching-cubes surface."""
     if source.mesh is not None:
-        mesh, notes = surface.load_surface(source.mesh, source.units, UNITS[source.units])
-        return surface.decimate(mesh, resolution / 2.0)[0], notes
+        return surface.load_surface(source.mesh, source.units, UNITS[source.units])
     from .volume import label_mask, mask_surface
     volume = volumes.get(source.volume)
     path = volumes.specs[source.volume].path
@@ -81,8 +82,15 @@ def _surface_from_source(source: SourceSpec, resolution: float, name: str,
     return mask_surface(volume, mask, resolution, where)
 
 
-def _organ_tets(spec, volumes: _Volumes) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """Tet mesh (m) of one organ and notes on how it was made."""
+def _organ_tets(spec, volumes: _Volumes
+                ) -> tuple[np.ndarray, np.ndarray, trimesh.Trimesh | None, list[str]]:
+    """Tet mesh (m) of one organ, its skin (None for a tet-mesh source: the assembly subdivides
+    its boundary) and notes on how they were made.
+
+    The surface the tets are made from is the source surface decimated toward half the
+    resolution (gmsh remeshes it to the resolution); the skin is the same source surface
+    decimated toward a third of it (never finer than the source).
+    """
     source = spec.source
     if source.mesh is not None and source.mesh.suffix.lower() in tetmesh.TET_SUFFIXES:
         positions, tets = tetmesh.read(source.mesh)
@@ -93,10 +101,12 @@ def _organ_tets(spec, volumes: _Volumes) -> tuple[np.ndarray, np.ndarray, list[s
         notes = [f'tet mesh read as is: {len(positions)} nodes, {len(tets)} tets']
         if unused:
             notes.append(f'dropped {unused} nodes used by no tet')
-        return positions, tetmesh.orient(positions, tets), notes
-    mesh, notes = _surface_from_source(source, spec.resolution, spec.name, volumes)
+        return positions, tetmesh.orient(positions, tets), None, notes
+    smooth, notes = _source_surface(source, spec.resolution, spec.name, volumes)
+    mesh, tet_notes = surface.decimated(smooth, spec.resolution / 2.0, 'tet surface')
+    skin, skin_notes = surface.decimated(smooth, spec.resolution / 3.0, 'skin')
     positions, tets = tetmesh.tetrahedralize(mesh.vertices, mesh.faces, spec.resolution, spec.name)
-    return positions, tets, notes
+    return positions, tets, skin, notes + tet_notes + skin_notes
 
 
 def build(scene: Scene) -> TissueModel:
@@ -104,12 +114,13 @@ def build(scene: Scene) -> TissueModel:
     volumes = _Volumes(scene)
     hard, hard_meshes = [], {}
     for spec in scene.hard_tissue:
-        mesh, _ = _surface_from_source(spec.source, spec.resolution, spec.name, volumes)
+        smooth, _ = _source_surface(spec.source, spec.resolution, spec.name, volumes)
+        mesh = surface.decimate(smooth, spec.resolution / 2.0)[0]
         hard.append(HardSurface(spec.name, np.asarray(mesh.vertices), np.asarray(mesh.faces)))
         hard_meshes[spec.name] = mesh
     parts = []
     for i, spec in enumerate(scene.organs):
-        positions, tets, notes = _organ_tets(spec, volumes)
+        positions, tets, skin, notes = _organ_tets(spec, volumes)
         fixed = np.zeros(len(positions), dtype=bool)
         for j, anchor in enumerate(spec.anchors):
             held = anchors.select(anchor, positions, hard_meshes)
@@ -117,8 +128,11 @@ def build(scene: Scene) -> TissueModel:
                 raise SceneError(f'{scene.path}: organs[{i}].anchors[{j}] ({anchor.kind}) fixes '
                                  f'no particle of {spec.name!r}')
             fixed |= held
-        parts.append(OrganPart(name=spec.name, positions=positions, tets=tets,
-                               material=spec.material, color=spec.color, fixed=fixed, notes=notes))
+        parts.append(OrganPart(
+            name=spec.name, positions=positions, tets=tets, material=spec.material,
+            color=spec.color, fixed=fixed, notes=notes,
+            skin_vertices=None if skin is None else np.asarray(skin.vertices),
+            skin_triangles=None if skin is None else np.asarray(skin.faces)))
     return assemble_model(parts, list(scene.interfaces), hard, frame_id=scene.frame_id,
                           gravity=np.asarray(scene.gravity), scene_name=scene.name,
                           source_hash=_cache_key(scene), notes=_overlap_notes(parts))
@@ -179,6 +193,9 @@ def summary(model: TissueModel) -> dict:
             'tets': t.stop - t.start,
             'springs': int(model.spring_offsets[i + 1] - model.spring_offsets[i]),
             'surface_triangles': int(model.triangle_offsets[i + 1] - model.triangle_offsets[i]),
+            'skin_vertices': int(model.skin_vertex_offsets[i + 1] - model.skin_vertex_offsets[i]),
+            'skin_triangles': int(model.skin_triangle_offsets[i + 1]
+                                  - model.skin_triangle_offsets[i]),
             'volume_m3': float(tet_volumes(model.rest_positions, model.tets[t]).sum()),
             'mass_kg': float(model.masses[p].sum()),
             'fixed': int(model.fixed[p].sum()),
@@ -202,6 +219,8 @@ def _print_summary(info: dict, out) -> None:
               f"{o['springs']:>7} springs {o['surface_triangles']:>6} surface triangles "
               f"{1e6 * o['volume_m3']:>8.1f} cm^3 {o['mass_kg']:>7.3f} kg "
               f"{o['fixed']:>5} fixed", file=out)
+        print(f"  {'':<12} skin {o['skin_vertices']:>6} vertices {o['skin_triangles']:>7} "
+              'triangles', file=out)
         for note in o['notes']:
             print(f'      - {note}', file=out)
     for i in info['interfaces']:

@@ -2,8 +2,10 @@
 
 A model is what the builder produces and what the physics consumes. All organs share one particle
 array; each organ owns a contiguous range of particles, tets, springs and surface triangles
-(``*_offsets`` arrays of length ``n_organs + 1``). Interfaces (repulsive springs between organs)
-and hard tissue (rigid surfaces, for anchors and rendering) are stored beside them.
+(``*_offsets`` arrays of length ``n_organs + 1``), and a skin: a smooth closed surface finer than
+the tets' boundary, each vertex bound to the four particles of a tet by barycentric weights
+(:mod:`.skin`). Interfaces (repulsive springs between organs) and hard tissue (rigid surfaces,
+for anchors and rendering) are stored beside them.
 
 Units are SI throughout: metres, kilograms, seconds, newtons; positions are in the scene frame
 named by ``frame_id``.
@@ -26,7 +28,7 @@ import numpy as np
 from soft_tissue_sim.errors import InputError
 
 #: Version of the .npz layout; a file of another version is refused on load.
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 class ModelFormatError(InputError):
@@ -90,6 +92,9 @@ ARRAY_FIELDS: dict[str, type] = {
     'interface_bending': np.float64, 'interface_attached': np.bool_,
     'interface_offsets': np.int64, 'hard_vertices': np.float64, 'hard_triangles': np.int64,
     'hard_vertex_offsets': np.int64, 'hard_triangle_offsets': np.int64,
+    'skin_vertices': np.float64, 'skin_triangles': np.int64, 'skin_particles': np.int64,
+    'skin_weights': np.float64, 'skin_vertex_offsets': np.int64,
+    'skin_triangle_offsets': np.int64,
 }
 
 
@@ -98,7 +103,10 @@ class TissueModel:
     """A built scene: particles, springs, surfaces, and the metadata that names them.
 
     Particle arrays have n rows, tet arrays m, spring arrays s, triangle arrays t, interface arrays
-    p; ``*_offsets`` have one entry per organ (per interface, per hard-tissue surface) plus one.
+    p, skin vertex arrays v, skin triangle arrays f; ``*_offsets`` have one entry per organ (per
+    interface, per hard-tissue surface) plus one. Skin vertex k of organ i lies at
+    ``sum_j skin_weights[k, j] * positions[skin_particles[k, j]]``, particles of organ i; its
+    rest position ``skin_vertices[k]`` is that sum at the rest positions (to 1e-12 m).
     """
 
     frame_id: str
@@ -130,6 +138,13 @@ class TissueModel:
     hard_triangles: np.ndarray          # (g, 3) int, indices into hard_vertices
     hard_vertex_offsets: np.ndarray
     hard_triangle_offsets: np.ndarray
+    skin_vertices: np.ndarray           # (v, 3) float, m, scene frame, skin rest positions
+    skin_triangles: np.ndarray          # (f, 3) int, indices into skin_vertices, outward winding,
+    #                                     each organ's part closed (watertight)
+    skin_particles: np.ndarray          # (v, 4) int, particle indices: the corners of one tet
+    skin_weights: np.ndarray            # (v, 4) float, barycentric, sum 1 (< 0 just outside)
+    skin_vertex_offsets: np.ndarray
+    skin_triangle_offsets: np.ndarray
     scene_name: str = ''
     source_hash: str = ''
     notes: list[str] = field(default_factory=list)
@@ -150,7 +165,8 @@ class TissueModel:
         raise KeyError(f'no organ named {name!r}; organs are {[o.name for o in self.organs]}')
 
     def organ_slice(self, kind: str, organ: int) -> slice:
-        """Range of organ ``organ`` in the arrays of ``kind``: particle, tet, spring or triangle."""
+        """Range of organ ``organ`` in the arrays of ``kind``: particle, tet, spring, triangle,
+        skin_vertex or skin_triangle."""
         offsets = getattr(self, f'{kind}_offsets')
         return slice(int(offsets[organ]), int(offsets[organ + 1]))
 

@@ -209,3 +209,20 @@ def decimate(mesh: trimesh.Trimesh, edge: float) -> tuple[trimesh.Trimesh, bool]
         if closed(result):
             return result, True
     return mesh, False
+
+
+def decimated(mesh: trimesh.Trimesh, edge: float, what: str) -> tuple[trimesh.Trimesh, list[str]]:
+    """:func:`decimate` toward a mean edge of about ``edge`` (m), and a note of the result.
+
+    what : what the result is for, first word of the note (``'tet surface'``, ``'skin'``)
+    returns : the (closed) mesh and one note: faces before and after, mean edge, enclosed volume
+    """
+    result, stayed_closed = decimate(mesh, edge)
+    if not stayed_closed:
+        done = 'decimation would have opened the surface: kept undecimated'
+    elif len(result.faces) < len(mesh.faces):
+        done = f'decimated from {len(mesh.faces)} to {len(result.faces)} faces'
+    else:
+        done = f'not decimated (already coarse enough: {len(mesh.faces)} faces)'
+    return result, [f'{what}: {done} (mean edge {result.edges_unique_length.mean() * 1e3:.2f} '
+                    f'mm), enclosed volume {result.volume * 1e6:.1f} mL']

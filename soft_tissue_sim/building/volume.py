@@ -4,7 +4,8 @@ A :class:`Volume` is a 3-D voxel array plus the affine that maps voxel indices t
 coordinates, RAS (+x patient right, +y anterior, +z superior), in METRES. Volumes come from NIfTI
 (.nii, .nii.gz, read with nibabel) and NRRD (.nrrd, .nhdr, read with pynrrd) files, or from the
 built-in phantom (:mod:`.phantom`). A label (or segmentation) mask becomes a closed, outward-wound
-triangle surface by :func:`mask_surface`: marching cubes, Taubin smoothing and quadric decimation.
+triangle surface by :func:`mask_surface`: marching cubes and Taubin smoothing (the builder then
+decimates it, :func:`.surface.decimated`).
 
 Voxel-centre convention: index (i, j, k) is the centre of a voxel; the voxel covers half a
 spacing either side of it.
@@ -21,7 +22,7 @@ from scipy import ndimage
 
 from soft_tissue_sim.errors import InputError, file_problem
 
-from .surface import check_size, closed, decimate
+from .surface import check_size, closed
 
 #: File name endings :func:`load_volume` reads.
 VOLUME_SUFFIXES = ('.nii', '.nii.gz', '.nrrd', '.nhdr')
@@ -234,18 +235,19 @@ def _largest_component(mask: np.ndarray) -> tuple[np.ndarray, int, int]:
 
 def mask_surface(volume: Volume, mask: np.ndarray, target_edge: float,
                  name: str) -> tuple[trimesh.Trimesh, list[str]]:
-    """A closed, outward-wound triangle surface of a voxel mask, in world metres.
+    """A closed, outward-wound, smooth triangle surface of a voxel mask, in world metres, at the
+    detail of the voxels (the builder decimates it for the tets and the skin).
 
     Steps: keep the largest 6-connected component of the mask and fill its internal cavities;
     marching cubes (scikit-image) at level 0.5 on the zero-padded mask; vertices through the
-    affine to world metres; Taubin smoothing (trimesh, keeps the volume); quadric decimation
-    (fast_simplification) to a mean edge of about ``target_edge / 2`` (the tetrahedraliser later
-    remeshes to ``target_edge``), backing off to less decimation if a result is not watertight.
+    affine to world metres; Taubin smoothing (trimesh: removes the voxel staircase and keeps
+    the volume, where plain Laplacian smoothing would shrink it).
 
-    mask : (I, J, K) bool, on the grid of ``volume``; target_edge : m; name : for messages
+    mask : (I, J, K) bool, on the grid of ``volume``; target_edge : m, the organ's resolution;
+        name : for messages
     returns : the surface (watertight, positive volume, largest component only) and notes, a
         list of plain sentences saying what was done (components dropped, cavities filled,
-        faces before and after decimation)
+        marching-cubes faces)
 
     Raises, naming ``name``, :class:`VolumeError` if the mask is empty, not on the volume's grid,
     or too small for ``target_edge`` (its equivalent-sphere diameter under 2 target edges), and
@@ -294,16 +296,7 @@ def mask_surface(volume: Volume, mask: np.ndarray, target_edge: float,
         mesh.invert()  # a negative-determinant affine mirrors the winding
     if not closed(mesh):
         raise VolumeError(f'{name}: marching cubes did not give a closed surface of the mask')
-    marching_faces = len(mesh.faces)
     trimesh.smoothing.filter_taubin(mesh, lamb=0.5, nu=0.52, iterations=_TAUBIN_ITERATIONS)
-    mesh, decimated_closed = decimate(mesh, target_edge / 2.0)
-    if not decimated_closed:
-        notes.append('decimation would have opened the surface: kept the smoothed marching-cubes '
-                     'surface undecimated')
-    decimated = (f'decimated to {len(mesh.faces)} faces' if len(mesh.faces) < marching_faces
-                 else 'not decimated (already coarse enough)')
     notes.append(f'surface from {voxels} voxels ({volume_m3 * 1e6:.1f} mL): marching cubes '
-                 f'{marching_faces} faces, Taubin-smoothed, {decimated} (mean edge '
-                 f'{mesh.edges_unique_length.mean() * 1e3:.2f} mm), enclosed volume '
-                 f'{mesh.volume * 1e6:.1f} mL')
+                 f'{len(mesh.faces)} faces, Taubin-smoothed')
     return mesh, notes
