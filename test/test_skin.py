@@ -70,9 +70,9 @@ def test_weights_of_points_in_a_tet_lie_in_0_1_and_outside_reproduce_the_point()
 def test_points_are_located_in_the_tet_that_contains_them():
     positions, tets = box_tetmesh([0.04, 0.03, 0.02], 0.005)
     rng = np.random.default_rng(7)
-    points = rng.uniform([-0.02, -0.015, -0.01], [0.02, 0.015, 0.01], size=(2000, 3))
+    points = rng.uniform([-0.02, -0.015, -0.01], [0.02, 0.015, 0.01], size=(5000, 3))  # 2 CHUNKs
     tet, weights = skin.locate(positions, tets, points)
-    assert weights.min() >= -skin.INSIDE and weights.max() <= 1 + skin.INSIDE
+    assert weights.min() >= -1e-12 and weights.max() <= 1 + 1e-12
     np.testing.assert_allclose(skin.barycentric(positions[tets[tet]], points), weights, atol=0)
     # just outside a face: the tet under it, the weight of the corner opposite slightly negative
     above = np.array([[0.0012, 0.0031, 0.0102]])

@@ -20,12 +20,13 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-#: Tets searched per vertex, by nearest centroid: the first count for every vertex, the second
-#: for a vertex that no tet of the first count contains.
-CANDIDATES = (32, 256)
+#: Tets searched per vertex, by nearest centroid. On the default scene's skins, 256 instead
+#: changes the tet of 1 vertex in 24801, and of those outside the tets none comes inside
+#: (docs/model-building.md).
+CANDIDATES = 32
 
-#: A vertex is in a tet if its smallest weight is at least -INSIDE (rounding).
-INSIDE = 1e-9
+#: Vertices located at a time.
+CHUNK = 4096
 
 #: A vertex whose smallest weight in its tet is below this lies far outside the tet mesh (more
 #: than half the tet's height beyond a face): it is moved toward the tet to this weight.
@@ -78,25 +79,18 @@ def locate(positions: np.ndarray, tets: np.ndarray, points: np.ndarray
     points = np.asarray(points, dtype=np.float64)
     corners = positions[tets]
     centroids = (corners[:, 0] + corners[:, 1] + corners[:, 2] + corners[:, 3]) * 0.25
-    tree = cKDTree(centroids)
+    count = min(CANDIDATES, len(tets))
+    _, candidates = cKDTree(centroids).query(points, k=count)
+    candidates = np.sort(np.asarray(candidates, dtype=np.int64).reshape(len(points), count),
+                         axis=1)  # ties go to the lowest tet index
     best = np.zeros(len(points), dtype=np.int64)
-    weights = np.full((len(points), 4), -np.inf)
-    pending = np.arange(len(points))
-    for count in CANDIDATES:
-        count = min(count, len(tets))
-        if len(pending) == 0:
-            break
-        _, candidates = tree.query(points[pending], k=count)
-        candidates = np.sort(np.asarray(candidates, dtype=np.int64).reshape(len(pending), count),
-                             axis=1)  # ties go to the lowest tet index
-        w = barycentric(corners[candidates], points[pending, None, :])
+    weights = np.zeros((len(points), 4))
+    for start in range(0, len(points), CHUNK):    # bounds the (chunk, count, 4, 3) temporaries
+        block = slice(start, start + CHUNK)
+        w = barycentric(corners[candidates[block]], points[block, None, :])
         pick = np.argmax(w.min(axis=2), axis=1)
-        rows = np.arange(len(pending))
-        found = w[rows, pick]
-        better = found.min(axis=1) > weights[pending].min(axis=1)
-        best[pending[better]] = candidates[rows, pick][better]
-        weights[pending[better]] = found[better]
-        pending = pending[weights[pending].min(axis=1) < -INSIDE]
+        rows = np.arange(len(pick))
+        best[block], weights[block] = candidates[block][rows, pick], w[rows, pick]
     return best, weights
 
 
