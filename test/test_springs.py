@@ -82,6 +82,10 @@ def test_model_file_round_trip_and_refusals(tmp_path):
     np.savez(other, metadata=np.array('{"format_version": 0}'))
     with pytest.raises(ModelFormatError, match='format version 0'):
         load(other)
+    np.savez(other, metadata=np.array('{"format_version": 1}'))   # written before the skin
+    with pytest.raises(ModelFormatError, match='format version 1, this software reads version 2; '
+                                               'rebuild it'):
+        load(other)
     np.savez(other, metadata=np.array('[1, 2]'))             # an AttributeError escaped
     with pytest.raises(ModelFormatError, match='metadata is a JSON list'):
         load(other)
