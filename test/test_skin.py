@@ -116,6 +116,10 @@ def test_a_hand_made_skin_is_bound_and_kept_apart_per_organ():
     np.testing.assert_array_equal(model.skin_vertices[model.organ_slice('skin_vertex', 0)],
                                   ball.vertices)
     assert model.skin_weights[model.organ_slice('skin_vertex', 0)].min() >= -1e-12  # inside
+    open_ball = OrganPart('a', x, t, MATERIAL, skin_vertices=ball.vertices,
+                          skin_triangles=ball.faces[1:])
+    with pytest.raises(ValueError, match='a: its skin is not one closed, outward-wound surface'):
+        assemble_model([open_ball], [], [], 'scene', np.zeros(3))
 
 
 def test_the_default_scene_has_a_closed_skin_per_soft_organ_near_its_tets(default_model):
@@ -129,6 +133,24 @@ def test_the_default_scene_has_a_closed_skin_per_soft_organ_near_its_tets(defaul
         _, distance, _ = trimesh.proximity.closest_point(tets, mesh.vertices)
         assert distance.mean() < 0.05 * spec.resolution and distance.max() < spec.resolution / 2
         assert mesh.edges_unique_length.mean() < spec.resolution / 2.5
+
+
+def test_real_organ_meshes_get_closed_skins_near_their_tets(shared_data, tmp_path):
+    organs = [('liver', shared_data / 'sofa/liver.msh', 'cm'),             # tet mesh
+              ('gallbladder', shared_data / 'lapgym/gallbladder_visual.stl', 'mm')]  # surface
+    path = tmp_path / 'scene.yaml'
+    path.write_text(yaml.safe_dump({'name': 'real', 'organs': [
+        {'name': name, 'source': {'mesh': str(mesh), 'units': units}, 'resolution': 0.006,
+         'material': {'E': 5000, 'rho': 1000, 'zeta': 0.1}} for name, mesh, units in organs]}))
+    model = model_for_scene(path)
+    assert_skin_bound(model)
+    for organ in range(2):
+        tets = trimesh.Trimesh(model.rest_positions, model.surface_triangles[
+            model.organ_slice('triangle', organ)], process=False)
+        _, distance, _ = trimesh.proximity.closest_point(tets, organ_skin(model, organ).vertices)
+        assert distance.max() < 0.003
+    liver = model.organ_slice('skin_vertex', 0)
+    assert model.skin_weights[liver].min() >= -1e-12    # the subdivided boundary: on the tets
 
 
 def test_a_surface_mesh_source_gets_its_skin_from_the_source(tmp_path):

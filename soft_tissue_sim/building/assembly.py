@@ -4,10 +4,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import trimesh
 from scipy.spatial import cKDTree
 
 from . import skin as sk, springs as sp
 from .model import InterfaceInfo, Material, OrganInfo, TissueModel
+from .surface import closed
 from .tetmesh import boundary_triangles, check, orient
 
 
@@ -19,7 +21,8 @@ class OrganPart:
     tets : (m, 4) int
     fixed : (n,) bool, particles held by hard tissue
     skin_vertices : (v, 3) float, m, and skin_triangles : (f, 3) int, outward winding: the
-        organ's closed skin (:mod:`.skin`); None: its tet boundary subdivided once
+        organ's skin (:mod:`.skin`), closed (:func:`.surface.closed`); None: its tet boundary
+        subdivided once
     """
 
     name: str
@@ -82,6 +85,8 @@ def _skin(part: OrganPart, positions: np.ndarray, tets: np.ndarray, boundary: np
         vertices, triangles = sk.subdivided_boundary(positions, boundary)
     else:
         vertices, triangles = part.skin_vertices, np.asarray(part.skin_triangles, np.int64)
+        if not closed(trimesh.Trimesh(vertices, triangles, process=False)):
+            raise ValueError(f'{part.name}: its skin is not one closed, outward-wound surface')
     particles, weights, vertices, notes = sk.attach(positions, tets, vertices)
     return vertices, triangles, particles + base, weights, notes
 
