@@ -41,4 +41,5 @@ haptic_bridge:
     clutch_button: -1                   # Joy button index of the clutch (-1: none)
     wrench_adapter: false               # also geometry_msgs/Wrench on servo_cf_wrench (Touch X)
     array_adapter: 0                    # Float64MultiArray on servo_cf_array: 0, 3 or 6 values
+    command_deadline: 0.02              # s, QoS deadline offered on the device outputs
     diagnostics_rate: 1.0               # Hz on /diagnostics (0: none)

@@ -18,8 +18,9 @@ Topics (relative names, remappable; QoS from :mod:`msgs_util.nodes`):
   another bridge or none, never reaches the device (replay itself refuses a live graph).
 - out ``servo_cf`` (geometry_msgs/WrenchStamped, frame ``device_frame``; offered reliable, depth
   1, ``COMMAND_QOS``: a driver subscribing reliable, the rclpy/rclcpp default, or best effort
-  gets it): the filtered device wrench (CRTK name), stamped with the stamp of the device pose it
-  answers.
+  gets it; with a QoS deadline of ``command_deadline``, which a driver may request, as long or
+  longer, to learn that commands stopped): the filtered device wrench (CRTK name), stamped with
+  the stamp of the device pose it answers.
 - out ``servo_cf_wrench`` (geometry_msgs/Wrench) if ``wrench_adapter``, for drivers that take an
   unstamped wrench (Touch X); out ``servo_cf_array`` (std_msgs/Float64MultiArray, [fx fy fz] or
   [fx fy fz tx ty tz]) if ``array_adapter`` is 3 or 6 (Force Dimension through ros2_control's
@@ -56,7 +57,8 @@ from visualization_msgs.msg import Marker
 
 from msgs_util.convert import StampedCodec, wrench, wrench_array
 from msgs_util.nodes import (COMMAND_QOS, EVENT_QOS, LATCHED_QOS, RECORD_QOS, STREAM_QOS,
-                             WARN_PERIOD_S, Intake, declare, declare_vector, run_node)
+                             WARN_PERIOD_S, Intake, declare, declare_vector, run_node,
+                             with_deadline)
 
 from .mapping import MAPPING_DEFAULTS, DeviceMapping, StampOrder, check_device_pose
 from .safety import SafetyFilter, SafetyLimits
@@ -148,6 +150,11 @@ class HapticBridge(Node):
             self, 'array_adapter', 0,
             'also publish std_msgs/Float64MultiArray on servo_cf_array: 0 no, 3 force, '
             '6 force and torque', low=0, high=6, step=3)
+        command_qos = with_deadline(COMMAND_QOS, declare(
+            self, 'command_deadline', 0.02,
+            'QoS deadline offered on servo_cf and its adapters, for a driver to watch; a driver '
+            'requesting a shorter one is incompatible and gets no command', low=1e-3, high=1.0,
+            unit='s'))
         watchdog_rate = declare(self, 'watchdog_rate', 200.0,
                                 'rate of the ramp to zero sent when device poses stop; the '
                                 'device holds each command until the next, so the zero reaches '
@@ -166,10 +173,10 @@ class HapticBridge(Node):
         self._ramping = False                    # watchdog is sending the ramp to zero
 
         self._tool_pub = self.create_publisher(PoseStamped, 'tool_pose', RECORD_QOS)
-        self._servo_pub = self.create_publisher(WrenchStamped, 'servo_cf', COMMAND_QOS)
-        self._wrench_pub = (self.create_publisher(Wrench, 'servo_cf_wrench', COMMAND_QOS)
+        self._servo_pub = self.create_publisher(WrenchStamped, 'servo_cf', command_qos)
+        self._wrench_pub = (self.create_publisher(Wrench, 'servo_cf_wrench', command_qos)
                             if wrench_adapter else None)
-        self._array_pub = (self.create_publisher(Float64MultiArray, 'servo_cf_array', COMMAND_QOS)
+        self._array_pub = (self.create_publisher(Float64MultiArray, 'servo_cf_array', command_qos)
                            if self._array_components else None)
         # CDR bytes in and out of the haptic-rate topics (msgs_util.convert.StampedCodec)
         self._device_pose = StampedCodec(PoseStamped, self.device_frame)

@@ -18,6 +18,7 @@ wrench.
 from __future__ import annotations
 
 import argparse
+import copy
 import difflib
 import math
 import signal
@@ -30,6 +31,7 @@ import rclpy
 import rclpy.exceptions
 import rclpy.utilities
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
@@ -50,7 +52,8 @@ STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 #: ``create_subscription(type, topic, depth)``, and what ros2_control's
 #: forward_command_controller asks for) and a best-effort one, toward which it behaves as best
 #: effort; a best-effort writer matches best-effort readers only. With a history of one it never
-#: blocks: a newer command replaces one not yet acknowledged (its cost: docs/workstation.md).
+#: blocks: a newer command replaces one not yet acknowledged (its cost: docs/workstation.md). The
+#: bridge offers it with a QoS deadline (its ``command_deadline``, :func:`with_deadline`).
 COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
@@ -76,6 +79,21 @@ RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
 EVENT_LOG_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                            reliability=ReliabilityPolicy.RELIABLE,
                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def with_deadline(profile: QoSProfile, deadline_s: float) -> QoSProfile:
+    """A copy of ``profile`` with a QoS deadline of ``deadline_s`` (s).
+
+    A writer offers the deadline (a sample at least every ``deadline_s``), a reader requests one
+    and gets a requested-deadline-missed event when it passes without a sample. DDS matches a
+    reader that requests no deadline or one at least as long as the writer's; a reader that
+    requests a shorter one is incompatible: it gets nothing, and both sides log "incompatible
+    QoS ... DEADLINE" (rclpy's default event callbacks).
+    """
+    profile = copy.copy(profile)
+    profile.deadline = Duration(seconds=deadline_s)
+    return profile
+
 
 #: How long spin_once() waits: also the longest delay before a signal is acted on.
 SPIN_TIMEOUT_S = 0.05
