@@ -33,4 +33,9 @@ virtual_device:
     hand_damping: 6.0                   # N s/m (about 0.67 of critical)
     max_deviation: 0.05                 # m from the set-point before the hand is reset
     force_limit: 20.0                   # N, device wrenches clamped before the hand feels them
-    force_timeout: 0.1                  # s, an older device wrench counts as zero
+    # A dead or hung bridge: with no device command for command_timeout the applied force ramps
+    # to zero over command_ramp_time (zero 70 ms after the last command), as a real driver must.
+    # command_timeout is also the QoS deadline requested on servo_cf: it must be at least the
+    # bridge's command_deadline (20 ms), or the two are incompatible and no command arrives.
+    command_timeout: 0.05               # s
+    command_ramp_time: 0.02             # s (0: a step)

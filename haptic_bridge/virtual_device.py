@@ -19,8 +19,14 @@ set-point never jumps between two poses.
 
 Nothing unsafe is published: poses are always finite; a hand state that goes non-finite or
 strays more than ``max_deviation`` from the set-point is reset onto the set-point (warned); device
-wrenches with NaN/Inf are ignored, larger than ``force_limit`` are clamped, older than
-``force_timeout`` count as zero.
+wrenches with NaN/Inf are ignored, larger than ``force_limit`` are clamped.
+
+A dead or hung bridge leaves no force on the stylus, as a real driver must ensure (README,
+"Connecting a real device"): with no device command for ``command_timeout`` the applied force
+(:attr:`VirtualDevice.applied_force`, what the hand feels) ramps linearly to zero over
+``command_ramp_time``, checked at every tick. The subscription also requests ``command_timeout``
+as its QoS deadline (the bridge offers ``command_deadline``, shorter): a missed deadline is
+counted and warned.
 
 Each ``servo_cf`` reply carries the stamp of the pose it answers (the bridge copies it): the node
 counts answered poses and the pose -> wrench round trip, and logs them on shutdown
@@ -34,11 +40,12 @@ from dataclasses import dataclass
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped, WrenchStamped
+from rclpy.event_handler import QoSRequestedDeadlineMissedInfo, SubscriptionEventCallbacks
 from rclpy.node import Node
 
 from msgs_util.convert import StampedCodec
 from msgs_util.nodes import (STREAM_QOS, WARN_PERIOD_S, Intake, ParameterError, declare,
-                             declare_vector, run_node)
+                             declare_vector, run_node, with_deadline)
 from soft_tissue_sim.errors import InputError
 from soft_tissue_sim.headless.trajectory import UNITS, Trajectory, read_trajectory
 
@@ -145,6 +152,16 @@ def _half_cosine(u: float, start: float, travel: float, duration: float) -> tupl
             travel * math.pi * math.sin(math.pi * u) / (2 * duration))
 
 
+def command_share(age: float, timeout: float, ramp_time: float) -> float:
+    """The share of the last device command applied when it is ``age`` s old: 1 up to
+    ``timeout`` s, then falling linearly to 0 over ``ramp_time`` s (0: at once); 0 for an infinite
+    age (no command yet)."""
+    late = age - timeout
+    if late <= 0.0:
+        return 1.0
+    return max(0.0, 1.0 - late / ramp_time) if ramp_time > 0.0 else 0.0
+
+
 class HandModel:
     """A hand holding the stylus: m x'' = k (x_set - x) + c (v_set - v) + F_device.
 
@@ -203,6 +220,11 @@ class VirtualDevice(Node):
     published: int                  # poses published
     answered: int                   # servo_cf replies that matched a published pose
     resets: int                     # hand model resets (diverged or strayed)
+    applied_force: np.ndarray       # (3,) N, device frame: the force applied at the last tick
+    command_time: float             # monotonic s of the last valid command's arrival
+    released_at: float              # monotonic s of the first tick at zero force since that
+    #                                 command timed out (NaN: not timed out)
+    deadlines_missed: int           # requested QoS deadlines missed on servo_cf
 
     def __init__(self, **node_options) -> None:
         """node_options : passed to rclpy's Node (e.g. context, parameter_overrides)."""
@@ -253,9 +275,14 @@ class VirtualDevice(Node):
         self._force_limit = declare(self, 'force_limit', 20.0,
                                     'device wrenches are clamped to this before the hand feels '
                                     'them', low=0.0, high=1000.0, unit='N')
-        self._force_timeout = declare(self, 'force_timeout', 0.1,
-                                      'an older device wrench counts as zero', low=1e-3,
-                                      high=10.0, unit='s')
+        self._command_timeout = declare(
+            self, 'command_timeout', 0.05, 'with no device command for this long the applied '
+            'force ramps to zero; also the QoS deadline requested on servo_cf (at least the '
+            "bridge's command_deadline, or the two are incompatible)", low=1e-3, high=1.0,
+            unit='s')
+        self._command_ramp_time = declare(
+            self, 'command_ramp_time', 0.02, 'duration of that ramp from the last command to '
+            'zero (0: a step)', low=0.0, high=1.0, unit='s')
         self._dt = 1.0 / rate
         start = self.pattern.setpoint(0.0)[0]
         self.hand = HandModel(mass, stiffness, damping, start) if use_hand else None
@@ -266,16 +293,21 @@ class VirtualDevice(Node):
                 f'unstable at rate {rate:g} Hz: its step of {self._dt * 1e3:.3g} ms must be under '
                 f'4 m / (c + sqrt(c^2 + 4 m k)) = {self.hand.max_dt * 1e3:.3g} ms (raise '
                 f'hand_mass or rate, or lower hand_stiffness or hand_damping)')
-        self.published = self.answered = self.resets = 0
+        self.published = self.answered = self.resets = self.deadlines_missed = 0
+        self.applied_force = np.zeros(3)
+        self.command_time = -math.inf
+        self.released_at = math.nan
         self._wrench_intake = Intake(self, 'device wrench', 'ignored')
-        self._force = np.zeros(3)                    # N, device frame, last valid device wrench
-        self._t_force = -math.inf                    # monotonic s of its arrival
+        self._command = np.zeros(3)                  # N, device frame, last valid device wrench
         self._sent: dict[int, None] = {}             # stamps (ns) of recent poses, oldest first
         self._latency = np.zeros(LATENCY_SAMPLES)    # s, ring buffer of round trips
         self._pose = StampedCodec(PoseStamped, self.device_frame)       # CDR bytes out and in
         self._wrench = StampedCodec(WrenchStamped, self.device_frame)
         self._pose_pub = self.create_publisher(PoseStamped, 'measured_cp', STREAM_QOS)
-        self.create_subscription(WrenchStamped, 'servo_cf', self._on_wrench, STREAM_QOS, raw=True)
+        self.create_subscription(
+            WrenchStamped, 'servo_cf', self._on_wrench,
+            with_deadline(STREAM_QOS, self._command_timeout), raw=True,
+            event_callbacks=SubscriptionEventCallbacks(deadline=self._on_deadline_missed))
         self.create_timer(self._dt, self._on_tick)
         source = (f'trajectory {trajectory}' if trajectory else
                   f'probing {self.pattern.target} along {self.pattern.direction}')
@@ -285,12 +317,11 @@ class VirtualDevice(Node):
     def _on_tick(self) -> None:
         # the pattern runs on the device's own clock, one step of dt a tick: a tick the timer ran
         # late moves the set-point no further than any other, so the hand never feels it jump
-        now = time.monotonic()
+        self._apply_force(time.monotonic())
         setpoint, velocity, orientation = self.pattern.setpoint(self.published * self._dt)
         position = setpoint
         if self.hand is not None:
-            force = self._force if now - self._t_force <= self._force_timeout else np.zeros(3)
-            position = self.hand.step(setpoint, velocity, force, self._dt)
+            position = self.hand.step(setpoint, velocity, self.applied_force, self._dt)
             deviation = position - setpoint
             if not (np.isfinite(position).all()
                     and float(deviation @ deviation) <= self._max_deviation ** 2):
@@ -306,6 +337,26 @@ class VirtualDevice(Node):
         self._sent[stamp] = None
         if len(self._sent) > 1000:                   # replies older than a second are lost
             del self._sent[next(iter(self._sent))]
+
+    def _apply_force(self, now: float) -> None:
+        """The force applied at monotonic ``now`` s: the last command, ramped to zero once it is
+        older than command_timeout; notes the first tick at zero in :attr:`released_at`."""
+        share = command_share(now - self.command_time, self._command_timeout,
+                              self._command_ramp_time)
+        self.applied_force = self._command * share
+        if share == 0.0 and math.isnan(self.released_at) and math.isfinite(self.command_time):
+            self.released_at = now
+            self.get_logger().warning(
+                f'no device command for {(now - self.command_time) * 1e3:.0f} ms: force at zero',
+                throttle_duration_sec=WARN_PERIOD_S)
+
+    def _on_deadline_missed(self, event: QoSRequestedDeadlineMissedInfo) -> None:
+        self.deadlines_missed = event.total_count
+        if math.isfinite(self.command_time):        # none expected before the first command
+            self.get_logger().warning(
+                f'servo_cf missed its QoS deadline of {self._command_timeout * 1e3:.0f} ms '
+                f'({event.total_count} in all): the force ramps to zero',
+                throttle_duration_sec=WARN_PERIOD_S)
 
     def _on_wrench(self, data: bytes) -> None:
         received = time.time_ns()
@@ -328,7 +379,7 @@ class VirtualDevice(Node):
         magnitude = float(np.sqrt(force @ force))
         if magnitude > self._force_limit:
             force = force * (self._force_limit / magnitude)
-        self._force, self._t_force = force, time.monotonic()
+        self._command, self.command_time, self.released_at = force, time.monotonic(), math.nan
 
     def latency_summary(self) -> dict[str, float]:
         """published, answered, answered_fraction, p50_ms, p99_ms (of the pose -> wrench trip)."""
@@ -343,7 +394,8 @@ class VirtualDevice(Node):
         s = self.latency_summary()
         self.get_logger().info(
             f'{s["published"]} poses, {s["answered_fraction"]:.1%} answered, pose -> wrench '
-            f'p50 {s["p50_ms"]:.3f} ms, p99 {s["p99_ms"]:.3f} ms, hand resets {self.resets}')
+            f'p50 {s["p50_ms"]:.3f} ms, p99 {s["p99_ms"]:.3f} ms, hand resets {self.resets}, '
+            f'servo_cf deadlines missed {self.deadlines_missed}')
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,9 +21,9 @@ from haptic_anatomy.simulator_node import default_scene
 from haptic_bridge.bridge_node import HapticBridge
 from haptic_bridge.mapping import DeviceMapping
 from haptic_bridge.virtual_device import (IDENTITY, HandModel, ProbingPattern, TrajectoryPattern,
-                                          VirtualDevice, VirtualDeviceError)
+                                          VirtualDevice, VirtualDeviceError, command_share)
 from msgs_util.convert import pose_from_msg
-from msgs_util.nodes import STREAM_QOS, ParameterError
+from msgs_util.nodes import COMMAND_QOS, STREAM_QOS, ParameterError, with_deadline
 from soft_tissue_sim.building.builder import model_for_scene
 from soft_tissue_sim.headless.trajectory import TrajectoryError, read_trajectory
 
@@ -319,3 +319,57 @@ def test_closed_loop_through_the_hand_settles_at_the_analytic_equilibrium():
     assert np.abs(force[:, 1]).max() <= 3.3 + 1e-9
     # released and resting above the wall: no force
     assert np.all(np.abs(force[force[:, 0] > start + 2.05, 1]) < 1e-9)
+
+
+def test_command_share_holds_then_ramps_linearly_to_zero():
+    assert command_share(0.0, 0.05, 0.02) == command_share(0.05, 0.05, 0.02) == 1.0
+    assert command_share(0.06, 0.05, 0.02) == pytest.approx(0.5)
+    assert command_share(0.07, 0.05, 0.02) == command_share(5.0, 0.05, 0.02) == 0.0
+    assert command_share(0.0501, 0.05, 0.0) == 0.0                  # no ramp: a step
+    assert command_share(np.inf, 0.05, 0.02) == 0.0                 # no command yet
+
+
+def test_applied_force_ramps_to_zero_when_commands_stop():
+    """A stand-in bridge offers servo_cf with the bridge's deadline (20 ms) at about 1 kHz, then
+    stops: the device applies each command until it is command_timeout (50 ms) old, ramps it down
+    over command_ramp_time (20 ms), is at zero 70-100 ms after the last one, and counts the missed
+    QoS deadline (50 ms, requested)."""
+    context = Context()
+    rclpy.init(context=context)
+    executor = EventsExecutor(context=context)
+    bridge = Node('bridge_stand_in', context=context)
+    servo = bridge.create_publisher(WrenchStamped, 'servo_cf', with_deadline(COMMAND_QOS, 0.02))
+    nodes = [bridge]
+    command = wrench_stamped(np.array([0.0, 2.0, 0.0]), np.zeros(3), 0, 'device')
+    try:
+        executor.add_node(bridge)
+        device = VirtualDevice(context=context, parameter_overrides=[
+            Parameter('hand_model', value=False)])
+        nodes.append(device)
+        executor.add_node(device)
+        assert not device.applied_force.any()                     # nothing commanded yet
+
+        def commanded():
+            servo.publish(command)
+            return np.array_equal(device.applied_force, [0.0, 2.0, 0.0])
+        assert spin_until(executor, commanded, 30.0)
+        end = time.monotonic() + 0.3                              # 0.3 s of fresh commands
+        while time.monotonic() < end:
+            servo.publish(command)
+            spin_until(executor, lambda: False, 0.001)
+        fresh = device.applied_force.copy()
+        missed = device.deadlines_missed
+        trace = []                                                # (s, N) after the last command
+
+        def released():
+            trace.append((time.monotonic(), device.applied_force[1]))
+            return not np.isnan(device.released_at) and device.deadlines_missed > missed
+        assert spin_until(executor, released, 5.0)
+        spin_until(executor, lambda: False, 0.2)
+    finally:
+        close(executor, nodes, context)
+    np.testing.assert_array_equal(fresh, [0.0, 2.0, 0.0])
+    assert 0.07 <= device.released_at - device.command_time <= 0.1
+    forces = np.array([f for _, f in trace])
+    assert np.all(np.diff(forces) <= 0.0) and np.all(forces >= 0.0)    # down, never back
+    assert not device.applied_force.any()
