@@ -34,8 +34,8 @@ virtual_device:
     max_deviation: 0.05                 # m from the set-point before the hand is reset
     force_limit: 20.0                   # N, device wrenches clamped before the hand feels them
     # A dead or hung bridge: with no device command for command_timeout the applied force ramps
-    # to zero over command_ramp_time (zero 70 ms after the last command), as a real driver must.
+    # to zero over command_ramp_time (zero 60 ms after the last command), as a real driver must.
     # command_timeout is also the QoS deadline requested on servo_cf: it must be at least the
     # bridge's command_deadline (20 ms), or the two are incompatible and no command arrives.
-    command_timeout: 0.05               # s
+    command_timeout: 0.04               # s
     command_ramp_time: 0.02             # s (0: a step)

@@ -276,7 +276,7 @@ class VirtualDevice(Node):
                                     'device wrenches are clamped to this before the hand feels '
                                     'them', low=0.0, high=1000.0, unit='N')
         self._command_timeout = declare(
-            self, 'command_timeout', 0.05, 'with no device command for this long the applied '
+            self, 'command_timeout', 0.04, 'with no device command for this long the applied '
             'force ramps to zero; also the QoS deadline requested on servo_cf (at least the '
             "bridge's command_deadline, or the two are incompatible)", low=1e-3, high=1.0,
             unit='s')

@@ -331,9 +331,9 @@ def test_command_share_holds_then_ramps_linearly_to_zero():
 
 def test_applied_force_ramps_to_zero_when_commands_stop():
     """A stand-in bridge offers servo_cf with the bridge's deadline (20 ms) at about 1 kHz, then
-    stops: the device applies each command until it is command_timeout (50 ms) old, ramps it down
-    over command_ramp_time (20 ms), is at zero 70-100 ms after the last one, and counts the missed
-    QoS deadline (50 ms, requested)."""
+    stops: the device applies each command until it is command_timeout (40 ms) old, ramps it down
+    over command_ramp_time (20 ms), is at zero 60-100 ms after the last one, and counts the missed
+    QoS deadline (40 ms, requested)."""
     context = Context()
     rclpy.init(context=context)
     executor = EventsExecutor(context=context)
@@ -369,7 +369,7 @@ def test_applied_force_ramps_to_zero_when_commands_stop():
     finally:
         close(executor, nodes, context)
     np.testing.assert_array_equal(fresh, [0.0, 2.0, 0.0])
-    assert 0.07 <= device.released_at - device.command_time <= 0.1
+    assert 0.06 <= device.released_at - device.command_time <= 0.1
     forces = np.array([f for _, f in trace])
     assert np.all(np.diff(forces) <= 0.0) and np.all(forces >= 0.0)    # down, never back
     assert not device.applied_force.any()
