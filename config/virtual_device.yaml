@@ -36,6 +36,7 @@ virtual_device:
     # A dead or hung bridge: with no device command for command_timeout the applied force ramps
     # to zero over command_ramp_time (zero 60 ms after the last command), as a real driver must.
     # command_timeout is also the QoS deadline requested on servo_cf: it must be at least the
-    # bridge's command_deadline (20 ms), or the two are incompatible and no command arrives.
+    # bridge's command_deadline (20 ms), or the two are incompatible and no command arrives (as
+    # from a publisher that offers no deadline, e.g. `ros2 topic pub`).
     command_timeout: 0.04               # s
     command_ramp_time: 0.02             # s (0: a step)

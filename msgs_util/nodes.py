@@ -87,8 +87,8 @@ def with_deadline(profile: QoSProfile, deadline_s: float) -> QoSProfile:
     A writer offers the deadline (a sample at least every ``deadline_s``), a reader requests one
     and gets a requested-deadline-missed event when it passes without a sample. DDS matches a
     reader that requests no deadline or one at least as long as the writer's; a reader that
-    requests a shorter one is incompatible: it gets nothing, and both sides log "incompatible
-    QoS ... DEADLINE" (rclpy's default event callbacks).
+    requests a shorter one (any, from a writer that offers none) is incompatible: it gets
+    nothing, and both sides log "incompatible QoS ... DEADLINE" (rclpy's default callbacks).
     """
     profile = copy.copy(profile)
     profile.deadline = Duration(seconds=deadline_s)
