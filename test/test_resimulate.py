@@ -31,13 +31,13 @@ REGENERATE = 'regenerate it with `make sample-session`'
 
 def rewrite(source: Path, target: Path,
             edit: Callable[[str, Message], Message | None] = lambda topic, m: m,
-            metadata: Callable[[str, dict], dict] = lambda name, data: data,
+            metadata: Callable[[str, dict], dict | None] = lambda name, data: data,
             attachment: Callable[[str, bytes], bytes | None] = lambda name, data: data,
             rename: Callable[[str], str] = lambda name: name,
             more_metadata: dict[str, dict[str, str]] | None = None) -> Path:
     """Copy a complete session, passing each message (topic, message), each metadata record
-    (name, data) and each attachment (name, data) through an edit; a message or attachment
-    edited to None is dropped; attachments are renamed by ``rename``; ``more_metadata``: records
+    (name, data) and each attachment (name, data) through an edit; a message, metadata record
+    or attachment edited to None is dropped; attachments are renamed by ``rename``; ``more_metadata``: records
     added (name -> data)."""
     summary = reading.read_summary(source)
     with SessionWriter(target) as writer:
@@ -48,8 +48,9 @@ def rewrite(source: Path, target: Path,
                 channel.topic, writer.add_schema(schema.name, schema.encoding, schema.data),
                 channel.metadata, channel.message_encoding)
         for name, data in summary.metadata.items():
-            if name != 'rosbag2':
-                writer.add_metadata(name, metadata(name, dict(data)))
+            edited = metadata(name, dict(data)) if name != 'rosbag2' else None
+            if edited is not None:
+                writer.add_metadata(name, edited)
         for name, data in (more_metadata or {}).items():
             writer.add_metadata(name, data)
         for index in summary.attachment_indexes:
@@ -221,9 +222,14 @@ def test_messages_the_recorder_lost_are_reported(sample, sample_result, tmp_path
     captured = capsys.readouterr()
     assert 'messages lost by the recorder: 271 of /measured_cp' in captured.out
     assert 'resimulate: 271 messages of /measured_cp lost by the recorder' in captured.err
-    # the sample was recorded before the record existed
-    assert sample_result.recorder_lost is None
+    # the sample lost nothing; a file of a recorder before the record says it was not recorded
+    assert sample_result.recorder_lost == {}
     cli(['resimulate', str(sample)])
+    assert 'messages lost by the recorder: none' in capsys.readouterr().out
+    older = rewrite(sample, tmp_path / 'older.mcap',
+                    metadata=lambda name, data: None if name == LOSSES_METADATA else data)
+    assert resimulate(older).recorder_lost is None
+    cli(['resimulate', str(older)])
     assert 'messages lost by the recorder: not recorded' in capsys.readouterr().out
 
 
