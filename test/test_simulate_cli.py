@@ -105,6 +105,17 @@ def test_simulate_writes_one_row_per_step(scene, tmp_path, capsys):
     assert np.all(rows[~pressing, 4:7] == 0.0)                  # no contact, no force
 
 
+def test_a_trajectory_far_from_the_organs_is_warned_about(scene, tmp_path, capsys):
+    # millimetres read as metres: the tool runs 16-30 m above a 60 mm slab, and feels nothing
+    trajectory = write(tmp_path / 'mm.csv', 't,x,y,z\n0.0,0,0,30\n0.05,0,0,16\n')
+    assert simulate(scene, trajectory, tmp_path / 'result.csv') == 0
+    err = capsys.readouterr().err
+    assert 'never comes nearer than 16 m to the organs' in err
+    assert '--trajectory-units mm' in err
+    assert simulate(scene, trajectory, tmp_path / 'result.csv', '--trajectory-units', 'mm') == 0
+    assert 'warning' not in capsys.readouterr().err
+
+
 def test_millimetre_trajectory_and_explicit_integrator(scene, tmp_path):
     metres, millimetres = tmp_path / 'm.csv', tmp_path / 'mm.csv'
     write(metres, PRESS)

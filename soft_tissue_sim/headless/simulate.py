@@ -8,12 +8,15 @@ allows from the trajectory's first time to its last, one physics step every dt w
 the trajectory's interpolated pose, and prints the real-time factor (simulated time / wall time
 of the stepping loop). RESULT.csv has one row per physics step: ``t`` (s, trajectory time),
 ``x, y, z`` (tool reference point, m, scene frame), ``fx, fy, fz`` (the feedback force on the
-user's hand, N, scene frame) and ``contacts`` (number of contact particles).
+user's hand, N, scene frame) and ``contacts`` (number of contact particles). A trajectory that
+never comes within the organs' size of them is warned about on stderr (positions in millimetres
+read as metres run metres away and feel nothing).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -52,6 +55,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              '(default 0.001)')
 
 
+def warn_if_far(path: np.ndarray, particles: np.ndarray, units: str) -> None:
+    """Say on stderr when the trajectory's positions (k, 3) m never come within the organs'
+    size of their bounding box (particles (n, 3) m): likely positions in another unit."""
+    low, high = particles.min(axis=0), particles.max(axis=0)
+    size = float(np.max(high - low))
+    gap = float(np.min(np.linalg.norm(np.maximum(0.0, np.maximum(low - path, path - high)),
+                                      axis=1)))
+    if gap > size:
+        other = ' or '.join(f'--trajectory-units {u}' for u in sorted(UNITS) if u != units)
+        print(f'haptic-anatomy simulate: warning: the trajectory never comes nearer than '
+              f'{gap:.3g} m to the organs (which span {size:.3g} m): are its positions in '
+              f'{units}? ({other} reads them in another unit)', file=sys.stderr)
+
+
 def run(args: argparse.Namespace) -> int:
     from soft_tissue_sim.building.builder import model_for_scene
 
@@ -65,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f'--tool: not a JSON/YAML mapping ({yaml_problem(exc)})') from exc
     tool = tool_from_config(tool_config, where='--tool')
     model = model_for_scene(args.scene)
+    warn_if_far(trajectory.positions, model.rest_positions, args.trajectory_units)
     engine = Engine(model, tool, args.integrator, args.dt)
 
     steps = int(np.floor((trajectory.end - trajectory.start) / engine.dt + 1e-9)) + 1
